@@ -1,0 +1,32 @@
+# One command sets everything up and runs the job: `make demo`, `make test`.
+# The venv is built once; pyproject.toml changes re-install the project.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# torch is installed first, pinned, so pip never pulls a multi-GB CUDA build. On a machine with
+# internet access and no local wheel, point TORCH_INDEX at PyTorch's CPU wheel index.
+TORCH_VERSION ?= 2.13.0
+TORCH_INDEX ?=
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test lint clean-venv
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==$(TORCH_VERSION) $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $@
+
+demo: setup
+	$(VENV)/bin/mpc-clone demo
+
+test: setup
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: setup
+	$(VENV)/bin/ruff check src datamodules lightning_modules callbacks tests
+
+clean-venv:
+	rm -rf $(VENV)

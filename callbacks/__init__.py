@@ -1,0 +1,1 @@
+"""Lightning wing: filled in by its issue."""

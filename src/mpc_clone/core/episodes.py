@@ -1,0 +1,64 @@
+"""Seeded episode specifications: what episode ``i`` of a run with ``seed`` starts from and aims at.
+
+Episode ``i`` depends only on ``(seed, i)`` (a NumPy ``SeedSequence`` with spawn key ``i``), so
+episodes can be made in any order, by any number of workers, and every controller evaluated with
+the same seed sees the same targets and initial states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.targets import CylindricalSampler, JointSpaceSampler, Target
+
+INITIAL_MODES = ("zero", "random")
+
+
+def episode_rng(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(index),)))
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    index: int
+    seed: int
+    target: Target
+    q0: np.ndarray
+    qd0: np.ndarray
+
+
+def make_episode(
+    robot: Robot,
+    sampler: CylindricalSampler | JointSpaceSampler,
+    seed: int,
+    index: int,
+    initial: str = "zero",
+    init_margin: float = 0.1,
+    init_velocity: float = 0.0,
+) -> EpisodeSpec:
+    """Spec of episode ``index``.
+
+    Args:
+        robot: the arm.
+        sampler: target sampler (deterministic in the generator it is given).
+        seed: run seed.
+        index: episode number.
+        initial: ``"zero"`` (the paper: q = 0, qd = 0) or ``"random"`` (uniform within the joint
+            limits less ``init_margin`` of each range, velocities uniform in +-``init_velocity``).
+        init_margin: fraction of each joint range kept free at both ends for random starts.
+        init_velocity: bound of random initial joint velocities in rad/s.
+    """
+    if initial not in INITIAL_MODES:
+        raise ValueError(f"initial must be one of {INITIAL_MODES}, got {initial!r}")
+    rng = episode_rng(seed, index)
+    target = sampler.sample(rng)
+    if initial == "zero":
+        q0, qd0 = robot.clip_to_limits(np.zeros(robot.n)), np.zeros(robot.n)
+    else:
+        span = robot.upper - robot.lower
+        q0 = rng.uniform(robot.lower + init_margin * span, robot.upper - init_margin * span)
+        qd0 = rng.uniform(-init_velocity, init_velocity, robot.n) if init_velocity > 0 else np.zeros(robot.n)
+    return EpisodeSpec(index=index, seed=seed, target=target, q0=q0, qd0=qd0)

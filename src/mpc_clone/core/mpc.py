@@ -1,0 +1,238 @@
+"""Linear MPC on the double integrator (paper Eq. 6-9): CasADi builds one QP once, OSQP solves it.
+
+Model: ``q_dd = u`` per joint, forward Euler with period ``dt``::
+
+    q_{k+1}  = q_k  + dt * qd_k
+    qd_{k+1} = qd_k + dt * u_k
+
+Cost: ``sum_{k=0}^{N-1} |x_k - x_ref|_Q^2 + |u_k|_R^2 + |x_N - x_ref|_QN^2``.
+
+The states are eliminated (condensed QP in the N*n controls). CasADi writes the cost
+symbolically; its Hessian (constant) and its gradient at U = 0 (linear in ``[x0, x_ref]``) are
+extracted once, so each control step is one matrix-vector product plus an OSQP solve with only
+``q``, the bounds and (optionally) the torque map updated, warm-started from the shifted plan.
+
+Constraints per step k, both of them boxes that the caller may move every solve:
+
+* ``u_min <= u_k <= u_max`` (the paper's |u| <= 50);
+* ``tau_lo <= T u_k <= tau_hi`` where ``T`` is an n x n *torque map*: how the applied joint torque
+  depends on u beyond a known offset. With ``T = I`` and ``tau = tau_limit - bias`` this keeps
+  ``u + qfrc_bias`` inside the actuator limits (``bias`` actuation); with ``T = M(q)`` it keeps
+  ``M u + bias`` inside them (``computed_torque`` actuation). Labels are then feasible by design.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import casadi as ca
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+
+@dataclass(frozen=True)
+class MPCParams:
+    """Paper values by default (SPEC section 2)."""
+
+    dt: float = 0.05
+    horizon: int = 20
+    q_weight: tuple[float, float] = (200.0, 20.0)  # (position, velocity) diagonal of Q
+    r_weight: float = 1.0
+    qn_weight: tuple[float, float] = (1000.0, 100.0)  # terminal
+    u_max: float = 50.0
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    max_iter: int = 4000
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class MPCSolution:
+    u: np.ndarray  # first control (n,)
+    solved: bool
+    status: str
+    solve_time_s: float
+    iterations: int
+    plan: np.ndarray = field(repr=False)  # (N, n) full control sequence
+
+
+def double_integrator(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete (A, B) of the forward-Euler double integrator for n joints."""
+    eye = np.eye(n)
+    a = np.block([[eye, dt * eye], [np.zeros((n, n)), eye]])
+    b = np.vstack([np.zeros((n, n)), dt * eye])
+    return a, b
+
+
+def cost_weights(n: int, params: MPCParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    q = np.diag([params.q_weight[0]] * n + [params.q_weight[1]] * n)
+    qn = np.diag([params.qn_weight[0]] * n + [params.qn_weight[1]] * n)
+    r = params.r_weight * np.eye(n)
+    return q, r, qn
+
+
+class LinearMPC:
+    """Fast condensed MPC; build once per arm.
+
+    Two OSQP problems share the condensed cost and are set up on first use: one for an identity
+    torque map (a single box per control, the u_max box and the torque box intersected) and one
+    for a dense map (box rows plus the n x n map blocks, whose values are updated when the map
+    changes).
+
+    Args:
+        n: number of joints.
+        params: horizon, weights, bounds and solver tolerances.
+    """
+
+    def __init__(self, n: int, params: MPCParams | None = None):
+        self.n = n
+        self.params = p = params or MPCParams()
+        self._nu = n * p.horizon
+        self._hessian, self._grad_map = self._condense(n, p)
+        self._p_upper = sp.triu(sp.csc_matrix(self._hessian), format="csc")
+        self._solvers: dict[str, osqp.OSQP] = {}
+        self._u_box = np.full(self._nu, p.u_max)
+        self._prev: tuple[str, np.ndarray, np.ndarray] | None = None  # (kind, x, y) for warm starts
+        self._last_map: np.ndarray | None = None
+        self._ax_template: np.ndarray | None = None
+        self._ax_index: np.ndarray | None = None
+
+    @staticmethod
+    def _condense(n: int, p: MPCParams) -> tuple[np.ndarray, np.ndarray]:
+        """Hessian and gradient map of the condensed cost, written in CasADi."""
+        a_np, b_np = double_integrator(n, p.dt)
+        q_np, r_np, qn_np = cost_weights(n, p)
+        u = ca.SX.sym("U", n * p.horizon)
+        x0 = ca.SX.sym("x0", 2 * n)
+        xref = ca.SX.sym("xref", 2 * n)
+        a, b, qm, rm, qn = (ca.DM(m) for m in (a_np, b_np, q_np, r_np, qn_np))
+        x = x0
+        cost = 0
+        for k in range(p.horizon):
+            uk = u[k * n : (k + 1) * n]
+            dx = x - xref
+            cost += ca.dot(dx, ca.mtimes(qm, dx)) + ca.dot(uk, ca.mtimes(rm, uk))
+            x = ca.mtimes(a, x) + ca.mtimes(b, uk)
+        dx = x - xref
+        cost += ca.dot(dx, ca.mtimes(qn, dx))
+        hess, grad = ca.hessian(cost, u)
+        params = ca.vertcat(x0, xref)
+        grad_at_zero = ca.substitute(grad, u, ca.DM.zeros(u.shape))
+        grad_map = ca.jacobian(grad_at_zero, params)
+        f = ca.Function("condense", [params], [hess, grad_map])
+        h_dm, g_dm = f(ca.DM.zeros(params.shape))
+        return np.array(h_dm), np.array(g_dm)
+
+    def _solver(self, kind: str) -> osqp.OSQP:
+        if kind in self._solvers:
+            return self._solvers[kind]
+        n, nu, p = self.n, self._nu, self.params
+        if kind == "identity":
+            a = sp.identity(nu, format="csc")
+        else:
+            a_map = sp.block_diag([sp.csc_matrix(np.ones((n, n)))] * p.horizon, format="csc")
+            a = sp.vstack([sp.identity(nu, format="csc"), a_map], format="csc")
+            self._ax_template = a.data.copy()
+            self._ax_index = self._map_positions(a)
+        solver = osqp.OSQP()
+        solver.setup(
+            P=self._p_upper,
+            q=np.zeros(nu),
+            A=a,
+            l=np.full(a.shape[0], -1e20),
+            u=np.full(a.shape[0], 1e20),
+            eps_abs=p.eps_abs,
+            eps_rel=p.eps_rel,
+            max_iter=p.max_iter,
+            polishing=False,
+            check_termination=5,
+            warm_starting=True,
+            verbose=False,
+        )
+        self._solvers[kind] = solver
+        return solver
+
+    def _map_positions(self, a: sp.csc_matrix) -> np.ndarray:
+        """Index into A.data of every (k, row, col) entry of the torque-map blocks."""
+        n, nu = self.n, self._nu
+        index = np.empty((self.params.horizon, n, n), dtype=np.int64)
+        for col in range(nu):
+            for pos in range(a.indptr[col], a.indptr[col + 1]):
+                row = a.indices[pos]
+                if row >= nu:
+                    k, r_in = divmod(row - nu, n)
+                    index[k, r_in, col - k * n] = pos
+        return index
+
+    def reset(self) -> None:
+        """Forget the warm start (new episode)."""
+        self._prev = None
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        x_ref: np.ndarray,
+        torque_map: np.ndarray | None = None,
+        tau_lo: np.ndarray | None = None,
+        tau_hi: np.ndarray | None = None,
+    ) -> MPCSolution:
+        """Solve from state ``x0`` (2n,) towards ``x_ref`` (2n,).
+
+        Args:
+            x0: current ``[q, qd]``.
+            x_ref: reference ``[q_des, 0]``.
+            torque_map: n x n matrix T of the constraint ``tau_lo <= T u_k <= tau_hi``; the
+                identity when ``None``.
+            tau_lo: lower bound (n,); unbounded when ``None``.
+            tau_hi: upper bound (n,); unbounded when ``None``.
+        """
+        n, p = self.n, self.params
+        t0 = time.perf_counter()
+        q_vec = self._grad_map @ np.concatenate([x0, x_ref])
+        lo = np.full(n, -1e20) if tau_lo is None else np.asarray(tau_lo, dtype=float)
+        hi = np.full(n, 1e20) if tau_hi is None else np.asarray(tau_hi, dtype=float)
+        kind = "identity" if torque_map is None else "dense"
+        solver = self._solver(kind)
+        if kind == "identity":
+            lower = np.maximum(-self._u_box, np.resize(lo, self._nu))
+            upper = np.minimum(self._u_box, np.resize(hi, self._nu))
+            solver.update(q=q_vec, l=lower, u=upper)
+        else:
+            tmap = np.asarray(torque_map, dtype=float)
+            lower = np.concatenate([-self._u_box, np.resize(lo, self._nu)])
+            upper = np.concatenate([self._u_box, np.resize(hi, self._nu)])
+            if self._last_map is None or not np.array_equal(tmap, self._last_map):
+                ax = self._ax_template.copy()
+                ax[self._ax_index] = np.broadcast_to(tmap, (p.horizon, n, n))
+                solver.update(q=q_vec, l=lower, u=upper, Ax=ax)
+                self._last_map = tmap.copy()
+            else:
+                solver.update(q=q_vec, l=lower, u=upper)
+        if self._prev is not None and self._prev[0] == kind:
+            _, x_prev, y_prev = self._prev
+            m = len(y_prev) // p.horizon
+            solver.warm_start(
+                x=np.concatenate([x_prev[n:], x_prev[-n:]]),
+                y=np.concatenate([y_prev[m:], y_prev[-m:]]) if kind == "identity" else None,
+            )
+        res = solver.solve()
+        elapsed = time.perf_counter() - t0
+        solved = int(res.info.status_val) == int(osqp.SolverStatus.OSQP_SOLVED)
+        if solved:
+            plan = np.asarray(res.x, dtype=float)
+            self._prev = (kind, plan, np.asarray(res.y, dtype=float))
+        else:
+            plan = np.full(self._nu, np.nan)
+            self._prev = None
+        return MPCSolution(
+            u=plan[:n].copy(),
+            solved=solved,
+            status=str(res.info.status),
+            solve_time_s=elapsed,
+            iterations=int(res.info.iter),
+            plan=plan.reshape(p.horizon, n),
+        )

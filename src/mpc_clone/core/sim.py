@@ -1,0 +1,145 @@
+"""Closed-loop MuJoCo simulation of an arm with a zero-order-hold control period.
+
+A control ``u`` (n,) is held for ``substeps`` physics steps. The joint torque is recomputed at
+every physics substep from the current state (``mj_step1`` computes M(q) and ``qfrc_bias`` before
+the control is set; ``mj_step2`` integrates):
+
+* ``bias`` (the paper): ``tau = u + qfrc_bias``; u is a torque beyond gravity/Coriolis.
+* ``computed_torque``: ``tau = M(q) u + qfrc_bias + D qd`` (D = passive joint damping); u is a
+  joint acceleration, so the plant matches the MPC's double integrator up to dry friction.
+
+Torques are clamped to the actuator limits; every clamped (joint, substep) is counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from mpc_clone.core.robot import Robot
+
+ACTUATION_MODES = ("bias", "computed_torque")
+
+
+@dataclass
+class StepInfo:
+    torque: np.ndarray  # mean applied joint torque over the period (n,)
+    saturated: int  # clamped (joint, substep) pairs in this period
+    unstable: bool  # non-finite state or MuJoCo's divergence warning
+
+
+class ArmSim:
+    """One MuJoCo simulation of ``robot``.
+
+    Args:
+        robot: the arm.
+        actuation: ``"bias"`` or ``"computed_torque"``.
+        control_period: seconds a control is held (0.05 s = 50 substeps of 1 ms on the paper's arm).
+    """
+
+    def __init__(self, robot: Robot, actuation: str = "computed_torque", control_period: float = 0.05):
+        if actuation not in ACTUATION_MODES:
+            raise ValueError(f"actuation must be one of {ACTUATION_MODES}, got {actuation!r}")
+        self.robot = robot
+        self.model = robot.model
+        self.data = mujoco.MjData(self.model)
+        self.actuation = actuation
+        self.control_period = control_period
+        self.substeps = max(1, int(round(control_period / robot.timestep)))
+        self.n = robot.n
+        self._qidx, self._didx, self._aidx = robot.qpos_idx, robot.dof_idx, robot.act_idx
+        self._limit = robot.torque_limit
+        self._gear = robot.gear
+        self._damping = robot.damping
+        self._vec = np.zeros(self.model.nv)
+        self._res = np.zeros(self.model.nv)
+        self._full_m = np.zeros((self.model.nv, self.model.nv))
+        self._step1_done = False
+        self._bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, q: np.ndarray, qd: np.ndarray | None = None) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._qidx] = q
+        self.data.qvel[self._didx] = 0.0 if qd is None else qd
+        mujoco.mj_step1(self.model, self.data)
+        self._step1_done = True
+
+    def state(self) -> np.ndarray:
+        """``[q, qd]`` (2n,) of the arm joints."""
+        return np.concatenate([self.data.qpos[self._qidx], self.data.qvel[self._didx]])
+
+    def ee_pos(self) -> np.ndarray:
+        return self.data.site_xpos[self.robot.site_id].copy()
+
+    def _ensure_step1(self) -> None:
+        if not self._step1_done:
+            mujoco.mj_step1(self.model, self.data)
+            self._step1_done = True
+
+    def bias(self) -> np.ndarray:
+        """``qfrc_bias`` (gravity + Coriolis) on the arm joints at the current state."""
+        self._ensure_step1()
+        return self.data.qfrc_bias[self._didx].copy()
+
+    def mass_matrix(self) -> np.ndarray:
+        """Joint-space inertia (armature included) of the arm joints, n x n."""
+        self._ensure_step1()
+        mujoco.mj_fullM(self.model, self.data, self._full_m)
+        return self._full_m[np.ix_(self._didx, self._didx)].copy()
+
+    def torque_bounds(self) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """(T, lo, hi) so that ``lo <= T u <= hi`` keeps the applied torque inside the limits now
+        (T = None stands for the identity).
+
+        Used by the expert to make its labels feasible for the actuators.
+        """
+        bias = self.bias()
+        if self.actuation == "bias":
+            offset = bias
+            tmap = None  # identity: T u = u
+        else:
+            offset = bias + self._damping * self.data.qvel[self._didx]
+            tmap = self.mass_matrix()
+        return tmap, -self._limit - offset, self._limit - offset
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, u: np.ndarray) -> StepInfo:
+        """Hold ``u`` for one control period. A non-finite ``u`` is not applied: unstable."""
+        if not np.all(np.isfinite(u)):
+            return StepInfo(torque=np.full(self.n, np.nan), saturated=0, unstable=True)
+        m, d = self.model, self.data
+        qidx, didx, aidx = self._qidx, self._didx, self._aidx
+        limit, gear = self._limit, self._gear
+        computed = self.actuation == "computed_torque"
+        vec, res = self._vec, self._res
+        if computed:
+            vec[:] = 0.0
+            vec[didx] = u
+        torque_sum = np.zeros(self.n)
+        saturated = 0
+        warn0 = d.warning[self._bad_qacc].number
+        for _ in range(self.substeps):
+            if not self._step1_done:
+                mujoco.mj_step1(m, d)
+            self._step1_done = False
+            if computed:
+                mujoco.mj_mulM(m, d, res, vec)
+                tau = res[didx] + d.qfrc_bias[didx] + self._damping * d.qvel[didx]
+            else:
+                tau = u + d.qfrc_bias[didx]
+            clipped = np.clip(tau, -limit, limit)
+            saturated += int(np.count_nonzero(clipped != tau))
+            torque_sum += clipped
+            d.ctrl[aidx] = clipped / gear
+            mujoco.mj_step2(m, d)
+        mujoco.mj_step1(m, d)  # M and bias of the new state, ready for the next decision
+        self._step1_done = True
+        unstable = bool(
+            d.warning[self._bad_qacc].number > warn0
+            or not np.all(np.isfinite(d.qpos[qidx]))
+            or not np.all(np.isfinite(d.qvel[didx]))
+        )
+        return StepInfo(torque=torque_sum / self.substeps, saturated=saturated, unstable=unstable)

@@ -1,0 +1,1 @@
+"""Workflows on top: CLI, benchmarks, demo. May import every layer."""
