@@ -15,7 +15,7 @@ import numpy as np
 from mpc_clone.core.episodes import make_episode
 from mpc_clone.core.expert import Expert, Trajectory, run_expert_episode
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.sim import ArmSim
+from mpc_clone.core.sim import DEFAULT_ACTUATION, ArmSim
 from mpc_clone.core.targets import make_sampler
 
 TOLERANCES = (0.01, 0.02, 0.03, 0.05)
@@ -42,7 +42,7 @@ def run_expert(
     episodes: int,
     seed: int,
     steps: int = 150,
-    actuation: str = "bias",
+    actuation: str = DEFAULT_ACTUATION,
     initial: str = "zero",
     sampler: str = "auto",
     control_period: float = 0.05,
@@ -57,7 +57,9 @@ def run_expert(
     t0 = time.perf_counter()
     for i in range(episodes):
         spec = make_episode(robot, samp, seed, i, initial=initial)
-        traj = run_expert_episode(expert, sim, spec.target.position, spec.q0, spec.qd0, steps, ik=spec.target.ik)
+        traj = run_expert_episode(
+            expert, sim, spec.target.position, spec.q0, spec.qd0, steps, ik=spec.target.ik
+        )
         errors = np.linalg.norm(traj.ee_pos - spec.target.position, axis=1)
         finals.append(traj.final_error)
         firsts.append(min(float(errors.min(initial=np.inf)), traj.final_error))

@@ -42,8 +42,8 @@ class MPCParams:
     r_weight: float = 1.0
     qn_weight: tuple[float, float] = (1000.0, 100.0)  # terminal
     u_max: float = 50.0
-    eps_abs: float = 1e-6
-    eps_rel: float = 1e-6
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
     max_iter: int = 4000
 
     def to_dict(self) -> dict:
@@ -96,7 +96,7 @@ class LinearMPC:
         self._p_upper = sp.triu(sp.csc_matrix(self._hessian), format="csc")
         self._solvers: dict[str, osqp.OSQP] = {}
         self._u_box = np.full(self._nu, p.u_max)
-        self._prev: tuple[str, np.ndarray, np.ndarray] | None = None  # (kind, x, y) for warm starts
+        self._prev: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # kind -> (x, y) for warm starts
         self._last_map: np.ndarray | None = None
         self._ax_template: np.ndarray | None = None
         self._ax_index: np.ndarray | None = None
@@ -169,8 +169,8 @@ class LinearMPC:
         return index
 
     def reset(self) -> None:
-        """Forget the warm start (new episode)."""
-        self._prev = None
+        """Forget the warm starts (new episode)."""
+        self._prev.clear()
 
     def solve(
         self,
@@ -195,44 +195,78 @@ class LinearMPC:
         q_vec = self._grad_map @ np.concatenate([x0, x_ref])
         lo = np.full(n, -1e20) if tau_lo is None else np.asarray(tau_lo, dtype=float)
         hi = np.full(n, 1e20) if tau_hi is None else np.asarray(tau_hi, dtype=float)
-        kind = "identity" if torque_map is None else "dense"
-        solver = self._solver(kind)
-        if kind == "identity":
+        if torque_map is None:
             lower = np.maximum(-self._u_box, np.resize(lo, self._nu))
             upper = np.minimum(self._u_box, np.resize(hi, self._nu))
-            solver.update(q=q_vec, l=lower, u=upper)
+            return self._finish(self._run("identity", q_vec, lower, upper), t0)
+        tmap = np.asarray(torque_map, dtype=float)
+        if np.any(lo > hi):
+            return self._finish(self._infeasible("infeasible bounds"), t0)
+        # Fast path, exact: solve with the u_max box only; when that plan already satisfies
+        # lo <= T u_k <= hi at every step it is the optimum of the full problem too (optimal for a
+        # relaxation and feasible). Otherwise solve the full problem with the map rows.
+        relaxed = self._run("identity", q_vec, -self._u_box, self._u_box)
+        if relaxed[0] is not None:
+            mapped = relaxed[0].reshape(p.horizon, n) @ tmap.T
+            slack = 1e-6 * (1.0 + np.abs(hi - lo))
+            if np.all(mapped >= lo - slack) and np.all(mapped <= hi + slack):
+                return self._finish(relaxed, t0)
+        lower = np.concatenate([-self._u_box, np.resize(lo, self._nu)])
+        upper = np.concatenate([self._u_box, np.resize(hi, self._nu)])
+        return self._finish(self._run("dense", q_vec, lower, upper, tmap), t0)
+
+    def _infeasible(self, status: str) -> tuple[None, str, int]:
+        self._prev.clear()
+        return None, status, 0
+
+    def _run(
+        self,
+        kind: str,
+        q_vec: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        tmap: np.ndarray | None = None,
+    ) -> tuple[np.ndarray | None, str, int]:
+        """One OSQP solve; returns (plan or None, status, iterations)."""
+        n, p = self.n, self.params
+        if not (np.all(lower <= upper) and np.all(np.isfinite(q_vec))):
+            # OSQP would reject the update and silently re-solve the previous problem
+            return self._infeasible("infeasible bounds" if np.all(np.isfinite(q_vec)) else "non-finite state")
+        solver = self._solver(kind)
+        if kind == "dense" and (self._last_map is None or not np.array_equal(tmap, self._last_map)):
+            ax = self._ax_template.copy()
+            ax[self._ax_index] = np.broadcast_to(tmap, (p.horizon, n, n))
+            solver.update(q=q_vec, l=lower, u=upper, Ax=ax)
+            self._last_map = tmap.copy()
         else:
-            tmap = np.asarray(torque_map, dtype=float)
-            lower = np.concatenate([-self._u_box, np.resize(lo, self._nu)])
-            upper = np.concatenate([self._u_box, np.resize(hi, self._nu)])
-            if self._last_map is None or not np.array_equal(tmap, self._last_map):
-                ax = self._ax_template.copy()
-                ax[self._ax_index] = np.broadcast_to(tmap, (p.horizon, n, n))
-                solver.update(q=q_vec, l=lower, u=upper, Ax=ax)
-                self._last_map = tmap.copy()
-            else:
-                solver.update(q=q_vec, l=lower, u=upper)
-        if self._prev is not None and self._prev[0] == kind:
-            _, x_prev, y_prev = self._prev
+            solver.update(q=q_vec, l=lower, u=upper)
+        prev = self._prev.get(kind)
+        if prev is not None:
+            x_prev, y_prev = prev
             m = len(y_prev) // p.horizon
             solver.warm_start(
                 x=np.concatenate([x_prev[n:], x_prev[-n:]]),
                 y=np.concatenate([y_prev[m:], y_prev[-m:]]) if kind == "identity" else None,
             )
-        res = solver.solve()
-        elapsed = time.perf_counter() - t0
-        solved = int(res.info.status_val) == int(osqp.SolverStatus.OSQP_SOLVED)
-        if solved:
-            plan = np.asarray(res.x, dtype=float)
-            self._prev = (kind, plan, np.asarray(res.y, dtype=float))
-        else:
+        res = solver.solve(raise_error=False)
+        if int(res.info.status_val) != int(osqp.SolverStatus.OSQP_SOLVED):
+            self._prev.pop(kind, None)
+            return None, str(res.info.status), int(res.info.iter)
+        plan = np.asarray(res.x, dtype=float)
+        self._prev[kind] = (plan, np.asarray(res.y, dtype=float))
+        return plan, str(res.info.status), int(res.info.iter)
+
+    def _finish(self, run: tuple[np.ndarray | None, str, int], t0: float) -> MPCSolution:
+        plan, status, iters = run
+        n, p = self.n, self.params
+        solved = plan is not None
+        if not solved:
             plan = np.full(self._nu, np.nan)
-            self._prev = None
         return MPCSolution(
             u=plan[:n].copy(),
             solved=solved,
-            status=str(res.info.status),
-            solve_time_s=elapsed,
-            iterations=int(res.info.iter),
+            status=status,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iters,
             plan=plan.reshape(p.horizon, n),
         )

@@ -40,6 +40,7 @@ class ArmJoint:
     upper: float
     torque_limit: float  # symmetric bound |tau| <= torque_limit in N*m at the joint
     damping: float
+    frictionloss: float
 
 
 class Robot:
@@ -86,6 +87,7 @@ class Robot:
         self.upper = np.array([j.upper for j in self.joints])
         self.torque_limit = np.array([j.torque_limit for j in self.joints])
         self.damping = np.array([j.damping for j in self.joints])
+        self.frictionloss = np.array([j.frictionloss for j in self.joints])
         self.timestep = float(model.opt.timestep)
         self.sha256 = hashlib.sha256(xml.encode()).hexdigest()
         self._scratch = mujoco.MjData(model)
@@ -140,6 +142,7 @@ class Robot:
                     upper=hi,
                     torque_limit=float(limit),
                     damping=float(m.dof_damping[m.jnt_dofadr[j]]),
+                    frictionloss=float(m.dof_frictionloss[m.jnt_dofadr[j]]),
                 )
             )
         if not arm:

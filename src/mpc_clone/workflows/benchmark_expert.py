@@ -13,13 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpc_clone.core.episodes import make_episode
 from mpc_clone.core.expert import Expert, run_expert_episode
 from mpc_clone.core.expert_eval import TOLERANCES, ExpertRunSummary, run_expert
-from mpc_clone.core.episodes import make_episode
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.sim import ACTUATION_MODES, ArmSim
+from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION, ArmSim
 from mpc_clone.core.targets import make_sampler
 
 
@@ -87,7 +87,11 @@ class ExpertBenchmark:
 
 
 def bench_expert(
-    robot: Robot, episodes: int = 200, latency_episodes: int = 10, seed: int = 0, actuation: str = "bias"
+    robot: Robot,
+    episodes: int = 200,
+    latency_episodes: int = 10,
+    seed: int = 0,
+    actuation: str = DEFAULT_ACTUATION,
 ) -> ExpertBenchmark:
     problems = record_problems(robot, latency_episodes, seed, actuation)
     # warm-up both, then measure side by side on the same problems
@@ -112,7 +116,10 @@ def render_expert_benchmark(b: ExpertBenchmark, console) -> None:
     lat = Table(title=f"MPC solve latency per control step ({b.solves} QPs from real episodes, 1 thread)")
     for col in ("MPC", "p50 µs", "p95 µs", "p99 µs", "mean µs"):
         lat.add_column(col, justify="right" if col != "MPC" else "left")
-    for name, s in (("fast (CasADi-built QP, OSQP warm start)", b.fast_us), ("paper-style Opti('conic')", b.reference_us)):
+    for name, s in (
+        ("fast (CasADi-built QP, OSQP warm start)", b.fast_us),
+        ("paper-style Opti('conic')", b.reference_us),
+    ):
         lat.add_row(name, *(f"{s[k]:.0f}" for k in ("p50", "p95", "p99", "mean")))
     lat.add_row("paper's reported MPC", "", "", "", "3160")
     console.print(lat)

@@ -13,9 +13,13 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 from rich.console import Console  # noqa: E402
 
 from mpc_clone.core.robot import Robot, RobotModelError  # noqa: E402
-from mpc_clone.core.sim import ACTUATION_MODES  # noqa: E402
+from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION  # noqa: E402
 
-DEFAULT_ACTUATION = "bias"
+
+def make_console() -> Console:
+    """Rich console; logs and pipes get 160 columns instead of rich's 80 so tables stay readable."""
+    console = Console()
+    return console if console.is_terminal else Console(width=160)
 
 
 def _robot_args(p: argparse.ArgumentParser) -> None:
@@ -47,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
-    console = Console()
+    console = make_console()
     try:
         robot = Robot(args.robot, site=args.site) if hasattr(args, "robot") else None
         if args.command == "benchmark" and args.what == "expert":
