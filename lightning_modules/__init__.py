@@ -1,1 +1,5 @@
-"""Lightning wing: filled in by its issue."""
+"""Lightning wing: behaviour-cloning policies (``LightningModule`` systems), nets and metrics."""
+
+from .policies import BCPolicy, GRUPolicy, MLPPolicy, WindowMLPPolicy
+
+__all__ = ["BCPolicy", "MLPPolicy", "WindowMLPPolicy", "GRUPolicy"]

@@ -169,8 +169,15 @@ class LinearMPC:
         return index
 
     def reset(self) -> None:
-        """Forget the warm starts (new episode)."""
+        """Start a new episode: forget warm starts and OSQP's adapted rho.
+
+        The solvers are set up again (well under a millisecond), so an episode's controls depend on
+        that episode alone, never on what this object solved before: data made by any number of
+        workers is identical.
+        """
         self._prev.clear()
+        self._solvers.clear()
+        self._last_map = None
 
     def solve(
         self,

@@ -1,0 +1,322 @@
+"""Policies: normalisation inside the module, masked sequence loss, GRU stepping, a tiny real fit."""
+
+from __future__ import annotations
+
+import lightning.pytorch as L
+import pytest
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Dataset
+
+from mpc_clone.lightning_modules import BCPolicy, GRUPolicy, MLPPolicy, WindowMLPPolicy
+from mpc_clone.lightning_modules.components import MLP, GRUNet
+from mpc_clone.lightning_modules.normalizer import Normalizer
+
+D, N = 5, 3
+
+
+def _stats(d: int = D, n: int = N, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "obs_mean": torch.randn(d, generator=g),
+        "obs_std": torch.rand(d, generator=g) + 0.5,
+        "act_mean": torch.randn(n, generator=g),
+        "act_std": torch.rand(n, generator=g) * 3 + 0.5,
+    }
+
+
+# ------------------------------------------------------------------ components / normalizer
+def test_mlp_shapes_and_layers():
+    net = MLP(4, 2, [8, 6], activation="tanh", dropout=0.1)
+    assert net(torch.randn(7, 4)).shape == (7, 2)
+    linears = [m for m in net.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(4, 8), (8, 6), (6, 2)]
+    with pytest.raises(ValueError, match="activation"):
+        MLP(4, 2, [8], activation="nope")
+
+
+def test_gru_net_shapes():
+    net = GRUNet(4, 2, hidden=8, layers=2)
+    y, h = net(torch.randn(3, 6, 4))
+    assert y.shape == (3, 6, 2) and h.shape == (2, 3, 8)
+
+
+def test_normalizer_round_trip_and_std_clamp():
+    norm = Normalizer(3)
+    x = torch.randn(10, 3, dtype=torch.float32)
+    torch.testing.assert_close(norm.normalize(x), x)  # identity by default
+    norm.set_stats(torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64), torch.tensor([2.0, 0.0, 0.1]))
+    assert norm.mean.dtype == torch.float32
+    assert norm.std[1].item() == pytest.approx(1e-6)
+    torch.testing.assert_close(norm.normalize(x)[:, 0], (x[:, 0] - 1.0) / 2.0)
+    torch.testing.assert_close(norm.denormalize(norm.normalize(x)), x, atol=1e-5, rtol=1e-5)
+    assert set(norm.state_dict()) == {"mean", "std"}
+    with pytest.raises(ValueError, match="dim 3"):
+        norm.set_stats(torch.zeros(4), torch.ones(4))
+
+
+# ------------------------------------------------------------------ normalisation inside the policy
+def test_forward_takes_raw_obs_and_returns_raw_actions():
+    torch.manual_seed(0)
+    model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[16, 8]).eval()
+    s = _stats()
+    model.set_normalization(**s)
+    obs = torch.randn(4, D) * 3 + 1
+    manual = model.net((obs - s["obs_mean"]) / s["obs_std"]) * s["act_std"] + s["act_mean"]
+    torch.testing.assert_close(model(obs), manual)
+    torch.testing.assert_close(model.predict_step({"obs": obs}, 0), manual)
+    torch.testing.assert_close(model.step(obs), manual)
+    assert bool(model.stats_set)
+
+
+def test_stats_survive_state_dict_and_are_not_overwritten_by_setup(tmp_path):
+    torch.manual_seed(0)
+    s = _stats(seed=1)
+    src = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8])
+    src.set_normalization(**s)
+    state = src.state_dict()
+    assert {"obs_norm.mean", "obs_norm.std", "act_norm.mean", "act_norm.std", "stats_set"} <= set(state)
+
+    dst = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8])
+    assert not bool(dst.stats_set)
+    dst.load_state_dict(state)
+    obs = torch.randn(6, D)
+    torch.testing.assert_close(dst(obs), src(obs))
+
+    other = _stats(seed=2)
+    dm = _SeqOrFlatDataModule(flat_batch(), stats=other)
+    trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.validate(dst, datamodule=dm, verbose=False)
+    torch.testing.assert_close(dst.obs_norm.mean, s["obs_mean"])  # setup kept the loaded stats
+    torch.testing.assert_close(dst.act_norm.std, s["act_std"])
+
+    fresh = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8])
+    trainer.validate(fresh, datamodule=dm, verbose=False)
+    torch.testing.assert_close(fresh.obs_norm.mean, other["obs_mean"])  # a fresh model takes them
+    assert bool(fresh.stats_set)
+
+
+def test_checkpoint_restores_hparams_and_stats(tmp_path):
+    torch.manual_seed(0)
+    model = WindowMLPPolicy(input_dim=D, output_dim=N, window=4, hidden_dims=[8], observation="joint_target")
+    trainer = L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    trainer.fit(model, datamodule=_SeqOrFlatDataModule(flat_batch(), stats=_stats(seed=3)))
+    path = tmp_path / "m.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = WindowMLPPolicy.load_from_checkpoint(path)
+    assert loaded.hparams.window == 4
+    assert loaded.hparams.hidden_dims == [8]
+    assert loaded.hparams.observation == "joint_target"
+    torch.testing.assert_close(loaded.act_norm.mean, _stats(seed=3)["act_mean"])
+    obs = torch.randn(3, D)
+    torch.testing.assert_close(loaded.eval()(obs), model.eval()(obs))
+
+
+# ------------------------------------------------------------------ losses
+def flat_batch(b: int = 32, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {"obs": torch.randn(b, D, generator=g), "act": torch.randn(b, N, generator=g) * 2}
+
+
+def test_loss_selection_mae_vs_mse_in_normalised_space():
+    batch = flat_batch()
+    s = _stats()
+    losses = {}
+    for name in ("mse", "mae"):
+        torch.manual_seed(0)
+        model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8], loss=name)
+        model.set_normalization(**s)
+        loss, preds, targets = model.model_step(batch)
+        pred_n = (preds - s["act_mean"]) / s["act_std"]
+        target_n = (batch["act"] - s["act_mean"]) / s["act_std"]
+        ref = F.mse_loss if name == "mse" else F.l1_loss
+        torch.testing.assert_close(loss, ref(pred_n, target_n), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(targets, batch["act"])  # targets in raw units
+        assert loss.requires_grad and not preds.requires_grad
+        losses[name] = loss.item()
+    assert losses["mse"] != pytest.approx(losses["mae"])
+    with pytest.raises(ValueError, match="loss"):
+        MLPPolicy(loss="huber")
+
+
+# ------------------------------------------------------------------ sequences / GRU
+def seq_batch(lengths=(7, 4, 2), seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    b, t = len(lengths), max(lengths)
+    mask = torch.arange(t)[None, :] < torch.tensor(lengths)[:, None]
+    return {"obs": torch.randn(b, t, D, generator=g), "act": torch.randn(b, t, N, generator=g), "mask": mask}
+
+
+def _gru() -> GRUPolicy:
+    torch.manual_seed(0)
+    model = GRUPolicy(input_dim=D, output_dim=N, hidden=16, layers=2).eval()
+    model.set_normalization(**_stats())
+    return model
+
+
+def test_masked_sequence_loss_ignores_padded_steps():
+    model = _gru()
+    batch = seq_batch()
+    loss, preds, targets = model.model_step(batch)
+    assert preds.shape == targets.shape == (int(batch["mask"].sum()), N)
+    model.val_metrics.update(preds, targets)
+    metrics = model.val_metrics.compute()
+    model.val_metrics.reset()
+
+    garbage = {k: v.clone() for k, v in batch.items()}
+    pad = ~batch["mask"]
+    garbage["obs"][pad] = 1e3
+    garbage["act"][pad] = -1e3
+    loss2, preds2, targets2 = model.model_step(garbage)
+    torch.testing.assert_close(loss2, loss)
+    torch.testing.assert_close(preds2, preds)
+    model.val_metrics.update(preds2, targets2)
+    for k, v in model.val_metrics.compute().items():
+        torch.testing.assert_close(v, metrics[k])
+
+    # the masked loss equals the loss over the unpadded episodes run one by one
+    lengths = batch["mask"].sum(1).tolist()
+    per_ep = [
+        model.model_step({"obs": batch["obs"][i : i + 1, :L_], "act": batch["act"][i : i + 1, :L_]})[1]
+        for i, L_ in enumerate(lengths)
+    ]
+    torch.testing.assert_close(torch.cat(per_ep), preds, atol=1e-5, rtol=1e-5)
+
+
+def test_left_padded_mask_is_rejected():
+    batch = seq_batch()
+    batch["mask"] = batch["mask"].flip(1)
+    with pytest.raises(ValueError, match="right-padded"):
+        _gru().model_step(batch)
+
+
+def test_gru_step_matches_sequence_forward():
+    model = _gru()
+    obs = seq_batch()["obs"] * 2 + 1
+    full = model(obs)
+    model.reset_state(batch_size=obs.shape[0])
+    stepped = torch.stack([model.step(obs[:, t]) for t in range(obs.shape[1])], dim=1)
+    torch.testing.assert_close(stepped, full, atol=1e-5, rtol=1e-5)
+
+    # memory is carried: without a reset the second pass starts from the old hidden state
+    not_reset = model.step(obs[:, 0])
+    assert not torch.allclose(not_reset, full[:, 0], atol=1e-4)
+    model.reset_state(obs.shape[0])
+    torch.testing.assert_close(model.step(obs[:, 0]), full[:, 0], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="reset_state"):
+        model.step(obs[:1, 0])
+    with pytest.raises(ValueError, match="sequences"):
+        model(obs[:, 0])
+
+
+# ------------------------------------------------------------------ a real tiny fit
+class _TensorDictDataset(Dataset):
+    def __init__(self, tensors: dict[str, torch.Tensor]) -> None:
+        self.tensors = tensors
+
+    def __len__(self) -> int:
+        return len(next(iter(self.tensors.values())))
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[i] for k, v in self.tensors.items()}
+
+
+class _SeqOrFlatDataModule(L.LightningDataModule):
+    def __init__(self, train: dict, val: dict | None = None, stats: dict | None = None, bs: int = 16) -> None:
+        super().__init__()
+        self.train, self.val, self.stats, self.bs = train, val or train, stats, bs
+
+    def normalization_stats(self) -> dict[str, torch.Tensor] | None:
+        return self.stats
+
+    def train_dataloader(self):
+        return DataLoader(_TensorDictDataset(self.train), batch_size=self.bs, shuffle=True)
+
+    def val_dataloader(self):
+        return DataLoader(_TensorDictDataset(self.val), batch_size=self.bs)
+
+
+def _linear_data(b: int, w: torch.Tensor, seed: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(b, D, generator=g) * torch.tensor([1.0, 5.0, 0.2, 2.0, 1.0]) + 3.0
+    return {"obs": obs, "act": obs @ w.T}
+
+
+def test_tiny_fit_learns_linear_map_and_logs_metrics():
+    torch.manual_seed(0)
+    w = torch.randn(N, D)
+    train, val = _linear_data(256, w, 1), _linear_data(64, w, 2)
+    stats = {
+        "obs_mean": train["obs"].mean(0),
+        "obs_std": train["obs"].std(0),
+        "act_mean": train["act"].mean(0),
+        "act_std": train["act"].std(0),
+    }
+    model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[32], lr=1e-2, weight_decay=0.0)
+    dm = _SeqOrFlatDataModule(train, val, stats)
+    with torch.no_grad():
+        model.set_normalization(**stats)
+        before = model.model_step(val)[0].item()
+        model.stats_set.fill_(False)  # let setup() copy them from the datamodule
+        model.obs_norm.set_stats(torch.zeros(D), torch.ones(D))
+
+    trainer = L.Trainer(
+        max_epochs=2,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
+    trainer.fit(model, datamodule=dm)
+    torch.testing.assert_close(model.obs_norm.mean, stats["obs_mean"])
+    model.eval()
+    with torch.no_grad():
+        after = model.model_step(val)[0].item()
+        preds = model(val["obs"])
+    assert after < 0.5 * before
+
+    logged = trainer.callback_metrics
+    assert {
+        "train/loss_epoch",
+        "val/loss",
+        "val/mse",
+        "val/rmse",
+        "val/direction_accuracy",
+        "val/ev_joint2",
+        "train/mse_joint0",
+    } <= set(logged)
+    # val/mse is the last epoch only (the collection was reset), in raw units
+    assert logged["val/mse"].item() == pytest.approx(F.mse_loss(preds, val["act"]).item(), rel=1e-4)
+    assert logged["val/loss"].item() == pytest.approx(after, rel=1e-4)
+
+
+def test_cosine_scheduler_anneals_over_max_epochs():
+    torch.manual_seed(0)
+    model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[4], lr=1e-2, scheduler="cosine")
+    trainer = L.Trainer(
+        max_epochs=2,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_train_batches=1,
+        limit_val_batches=0,
+    )
+    trainer.fit(model, datamodule=_SeqOrFlatDataModule(flat_batch(), stats=_stats()))
+    assert trainer.optimizers[0].param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="scheduler"):
+        MLPPolicy(scheduler="step")
+
+
+def test_hparams_and_defaults_for_cli():
+    mlp = MLPPolicy()
+    assert mlp.hparams.hidden_dims == [256, 128, 64, 32]
+    assert mlp.hparams.observation == "cartesian"
+    gru = GRUPolicy()
+    assert (gru.hparams.hidden, gru.hparams.layers) == (128, 2)
+    assert gru.net.gru.num_layers == 2 and gru.net.gru.hidden_size == 128
+    win = WindowMLPPolicy()
+    assert win.hparams.window == 5 and win.net.layers[0].in_features == 33
+    assert isinstance(win, BCPolicy)
+    with pytest.raises(ValueError, match="observation"):
+        MLPPolicy(observation="pixels")
