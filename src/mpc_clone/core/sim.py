@@ -28,6 +28,13 @@ ACTUATION_MODES = ("bias", "computed_torque")
 DEFAULT_ACTUATION = "computed_torque"
 
 
+def _as_view(index: np.ndarray) -> slice | np.ndarray:
+    """A slice when the indices are contiguous and increasing (a view, no copy), else the array."""
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]), int(index[0]) + len(index))
+    return index
+
+
 @dataclass
 class StepInfo:
     torque: np.ndarray  # mean applied joint torque over the period (n,)
@@ -74,6 +81,10 @@ class ArmSim:
         self.friction_compensation = friction_compensation and actuation == "computed_torque"
         self._friction = robot.frictionloss if self.friction_compensation else np.zeros(self.n)
         self._friction_eps = friction_eps
+        self._inv_friction_eps = 1.0 / friction_eps
+        self._inv_gear = 1.0 / self._gear
+        self._dof_view = _as_view(self._didx)
+        self._act_view = _as_view(self._aidx)
         self.torque_margin = torque_margin
         self._vec = np.zeros(self.model.nv)
         self._res = np.zeros(self.model.nv)
@@ -131,42 +142,58 @@ class ArmSim:
 
     # ------------------------------------------------------------------ stepping
     def step(self, u: np.ndarray) -> StepInfo:
-        """Hold ``u`` for one control period. A non-finite ``u`` is not applied: unstable."""
+        """Hold ``u`` for one control period. A non-finite ``u`` is not applied: unstable.
+
+        The substep loop is the cost of data generation once the MPC is fast, so it works on
+        views (slices when the arm's dofs are contiguous) and preallocated buffers.
+        """
         if not np.all(np.isfinite(u)):
             return StepInfo(torque=np.full(self.n, np.nan), saturated=0, unstable=True)
         m, d = self.model, self.data
-        qidx, didx, aidx = self._qidx, self._didx, self._aidx
-        limit, gear = self._limit, self._gear
+        dv, av = self._dof_view, self._act_view
+        bias, qvel, ctrl = d.qfrc_bias, d.qvel, d.ctrl
+        limit, neg_limit, inv_gear = self._limit, -self._limit, self._inv_gear
         computed = self.actuation == "computed_torque"
+        friction = self.friction_compensation
         vec, res = self._vec, self._res
+        tau, tmp, clipped = np.empty(self.n), np.empty(self.n), np.empty(self.n)
+        u = np.asarray(u, dtype=float)
         if computed:
             vec[:] = 0.0
-            vec[didx] = u
+            vec[dv] = u
         torque_sum = np.zeros(self.n)
         saturated = 0
         warn0 = d.warning[self._bad_qacc].number
+        step1, step2, mul_m = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_mulM
         for _ in range(self.substeps):
             if not self._step1_done:
-                mujoco.mj_step1(m, d)
+                step1(m, d)
             self._step1_done = False
             if computed:
-                mujoco.mj_mulM(m, d, res, vec)
-                mu = res[didx]
-                tau = mu + d.qfrc_bias[didx] + self._damping * d.qvel[didx]
-                if self.friction_compensation:
-                    tau += self._friction * np.tanh(mu / self._friction_eps)
+                mul_m(m, d, res, vec)
+                mu = res[dv]
+                np.multiply(self._damping, qvel[dv], out=tau)
+                tau += bias[dv]
+                tau += mu
+                if friction:
+                    np.multiply(mu, self._inv_friction_eps, out=tmp)
+                    np.tanh(tmp, out=tmp)
+                    tmp *= self._friction
+                    tau += tmp
             else:
-                tau = u + d.qfrc_bias[didx]
-            clipped = np.clip(tau, -limit, limit)
-            saturated += int(np.count_nonzero(clipped != tau))
+                np.add(u, bias[dv], out=tau)
+            np.minimum(tau, limit, out=clipped)
+            np.maximum(clipped, neg_limit, out=clipped)
+            if (clipped != tau).any():
+                saturated += int(np.count_nonzero(clipped != tau))
             torque_sum += clipped
-            d.ctrl[aidx] = clipped / gear
-            mujoco.mj_step2(m, d)
-        mujoco.mj_step1(m, d)  # M and bias of the new state, ready for the next decision
+            ctrl[av] = clipped * inv_gear
+            step2(m, d)
+        step1(m, d)  # M and bias of the new state, ready for the next decision
         self._step1_done = True
         unstable = bool(
             d.warning[self._bad_qacc].number > warn0
-            or not np.all(np.isfinite(d.qpos[qidx]))
-            or not np.all(np.isfinite(d.qvel[didx]))
+            or not np.all(np.isfinite(d.qpos[self._qidx]))
+            or not np.all(np.isfinite(d.qvel[self._didx]))
         )
         return StepInfo(torque=torque_sum / self.substeps, saturated=saturated, unstable=unstable)

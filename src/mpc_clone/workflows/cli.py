@@ -12,8 +12,11 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 from rich.console import Console  # noqa: E402
 
+from mpc_clone.core.dataset import DatasetError  # noqa: E402
+from mpc_clone.core.generation import DEFAULT_PROFILE, MPC_KINDS, PROFILES, parse_shard  # noqa: E402
 from mpc_clone.core.robot import Robot, RobotModelError  # noqa: E402
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION  # noqa: E402
+from mpc_clone.core.targets import UnreachableTargetError  # noqa: E402
 
 
 def make_console() -> Console:
@@ -40,6 +43,36 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=0)
     be.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
 
+    bg = bench_sub.add_parser(
+        "generate", help="labelled samples/s for 1 and 2 workers, fast vs paper-style MPC"
+    )
+    _robot_args(bg)
+    bg.add_argument("--episodes", type=int, default=40, help="episodes per measured run")
+    bg.add_argument("--seed", type=int, default=0)
+
+    gen = sub.add_parser("generate", help="write expert demonstrations to HDF5")
+    _robot_args(gen)
+    gen.add_argument("--out", required=True, help="HDF5 file to write")
+    gen.add_argument("--episodes", type=int, required=True, help="episodes of the whole run (all shards)")
+    gen.add_argument("--seed", type=int, required=True)
+    gen.add_argument("--workers", type=int, default=1)
+    gen.add_argument("--shard", default="0/1", help="I/N: write the I-th of N blocks of episodes")
+    gen.add_argument("--resume", action="store_true", help="complete an interrupted file")
+    gen.add_argument("--profile", choices=sorted(PROFILES), default=DEFAULT_PROFILE)
+    gen.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
+    gen.add_argument(
+        "--steps", type=int, default=None, help="control steps per episode (profile default 150)"
+    )
+    gen.add_argument(
+        "--init-margin", type=float, default=None, help="random starts: fraction of range kept free"
+    )
+    gen.add_argument("--init-velocity", type=float, default=None, help="random starts: |qd0| bound, rad/s")
+    gen.add_argument("--sampler", choices=("auto", "cylindrical", "joint"), default=None)
+    gen.add_argument("--mpc", choices=MPC_KINDS, default="fast", help=argparse.SUPPRESS)
+
+    chk = sub.add_parser("check", help="validate a dataset (file, list of files or shard directory)")
+    chk.add_argument("paths", nargs="+")
+
     demo = sub.add_parser("demo", help="the main job (see README)")
     _robot_args(demo)
     demo.add_argument("--episodes", type=int, default=100)
@@ -60,11 +93,48 @@ def main(argv: list[str] | None = None) -> int:
             render_expert_benchmark(
                 bench_expert(robot, args.episodes, args.latency_episodes, args.seed, args.actuation), console
             )
+        elif args.command == "benchmark" and args.what == "generate":
+            from mpc_clone.workflows.data_cli import bench_generate
+
+            bench_generate(console, robot, args.episodes, args.seed)
+        elif args.command == "generate":
+            from dataclasses import replace
+
+            from mpc_clone.workflows.data_cli import run_generate
+
+            overrides = {
+                k: v
+                for k, v in (
+                    ("steps", args.steps),
+                    ("init_margin", args.init_margin),
+                    ("init_velocity", args.init_velocity),
+                    ("sampler", args.sampler),
+                )
+                if v is not None
+            }
+            run_generate(
+                console,
+                robot,
+                out=args.out,
+                episodes=args.episodes,
+                seed=args.seed,
+                workers=args.workers,
+                shard=parse_shard(args.shard),
+                resume=args.resume,
+                profile=replace(PROFILES[args.profile], **overrides),
+                actuation=args.actuation,
+                mpc=args.mpc,
+            )
+        elif args.command == "check":
+            from mpc_clone.core.dataset import validate
+            from mpc_clone.workflows.data_cli import render_check
+
+            render_check(validate(args.paths), console)
         elif args.command == "demo":
             from mpc_clone.workflows.demo import run_demo
 
             run_demo(robot, args.episodes, args.seed, args.actuation, console)
-    except RobotModelError as exc:
+    except (RobotModelError, DatasetError, UnreachableTargetError, ValueError) as exc:
         console.print(f"[bold red]error:[/bold red] {exc}")
         return 2
     return 0

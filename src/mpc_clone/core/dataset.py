@@ -1,0 +1,355 @@
+"""Expert demonstrations in HDF5: schema, crash-safe writer, reader, validation.
+
+Schema (version 1), documented in ``docs/dataset.md``::
+
+    /                      attrs: schema_version, robot_mjcf, robot_sha256, site, n_joints,
+                                  actuation, control_period, expert_params (JSON), seed, profile,
+                                  profile_params (JSON), episodes_planned, shard, package_version,
+                                  created_at, complete
+    /episodes/000042       one group per kept episode (6-digit zero-padded index)
+        states   (T, 2n) float32   [q, qd] before the decision
+        targets  (T, 3)  float32   Cartesian target
+        actions  (T, n)  float32   MPC output u (the label)
+        torques  (T, n)  float32   mean applied joint torque over the control period
+        ee_pos   (T, 3)  float32   end-effector position before the decision
+        valid    (T,)    bool      the MPC solved this step (training views keep only these)
+        solve_time (T,)  float32   MPC wall time per step, s
+        saturated  (T,)  int32     clamped (joint, substep) pairs in the period
+        q_target (n,)    float64   the IK joint target of the episode
+        attrs: index, seed, ik_residual, ik_converged, reached, final_error, unstable, q0, qd0
+    /skipped/000043        an episode the profile dropped (the paper keeps only reached ones):
+        attrs: index, final_error, reason  (no data; lets --resume skip it)
+
+Crash safety: an episode is written under ``/_partial/<name>`` and moved into ``/episodes`` only
+when all its datasets are written, then the file is flushed. A killed writer leaves complete
+episodes and, at worst, a ``/_partial`` group that readers ignore and ``--resume`` deletes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+SCHEMA_VERSION = 1
+EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
+STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
+    "states": ("float32", lambda n: (2 * n,)),
+    "targets": ("float32", lambda n: (3,)),
+    "actions": ("float32", lambda n: (n,)),
+    "torques": ("float32", lambda n: (n,)),
+    "ee_pos": ("float32", lambda n: (3,)),
+    "valid": ("bool", lambda n: ()),
+    "solve_time": ("float32", lambda n: ()),
+    "saturated": ("int32", lambda n: ()),
+}
+FILE_ATTRS = (
+    "schema_version",
+    "robot_mjcf",
+    "robot_sha256",
+    "site",
+    "n_joints",
+    "actuation",
+    "control_period",
+    "expert_params",
+    "seed",
+    "profile",
+    "profile_params",
+    "episodes_planned",
+    "shard",
+    "package_version",
+    "created_at",
+)
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, malformed or inconsistent; the message names the problem."""
+
+
+def episode_name(index: int) -> str:
+    return f"{index:06d}"
+
+
+@dataclass
+class EpisodeRecord:
+    """One episode as written to / read from the file."""
+
+    index: int
+    states: np.ndarray
+    targets: np.ndarray
+    actions: np.ndarray
+    torques: np.ndarray
+    ee_pos: np.ndarray
+    valid: np.ndarray
+    solve_time: np.ndarray
+    saturated: np.ndarray
+    q_target: np.ndarray
+    attrs: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+# ---------------------------------------------------------------------- writing
+class DatasetWriter:
+    """Appends episodes to one HDF5 file, crash-safely.
+
+    Args:
+        path: the file.
+        header: file attributes (see ``FILE_ATTRS``); checked against the file on resume.
+        resume: continue an existing file instead of creating a new one.
+    """
+
+    def __init__(self, path: str | Path, header: dict, resume: bool = False):
+        self.path = Path(path)
+        if self.path.exists() and not resume:
+            raise DatasetError(f"{self.path} exists: pass --resume to complete it, or choose another --out")
+        if resume and self.path.exists():
+            try:
+                self._f = h5py.File(self.path, "a")
+            except OSError as exc:
+                raise DatasetError(f"cannot resume {self.path}: not a readable HDF5 file ({exc})") from exc
+            self._check_resume_header(header)
+            if PARTIAL in self._f:
+                del self._f[PARTIAL]  # an episode that was being written when the writer died
+                self._f.flush()
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = h5py.File(self.path, "w")
+            for key, value in header.items():
+                self._f.attrs[key] = value
+            self._f.attrs["complete"] = False
+            self._f.create_group(EPISODES)
+            self._f.create_group(SKIPPED)
+            self._f.flush()
+
+    def _check_resume_header(self, header: dict) -> None:
+        keys = ("schema_version", "robot_sha256", "seed", "profile", "profile_params", "actuation", "shard")
+        keys += ("episodes_planned", "expert_params")
+        for key in keys:
+            have = self._f.attrs.get(key)
+            want = header.get(key)
+            if have is None or str(have) != str(want):
+                self._f.close()
+                raise DatasetError(
+                    f"cannot resume {self.path}: its {key} is {have} but this run asks for {want}"
+                )
+
+    def done_indices(self) -> set[int]:
+        """Episode indices already written or skipped."""
+        return {int(k) for k in self._f[EPISODES]} | {int(k) for k in self._f[SKIPPED]}
+
+    def write_episode(self, rec: EpisodeRecord) -> None:
+        name = episode_name(rec.index)
+        partial = self._f.require_group(PARTIAL)
+        if name in partial:
+            del partial[name]
+        g = partial.create_group(name)
+        for key, (dtype, _) in STEP_FIELDS.items():
+            # contiguous (no chunking, no compression): episodes are read whole, and float noise
+            # barely compresses; small contiguous datasets are the fastest to read back
+            g.create_dataset(key, data=np.asarray(getattr(rec, key)).astype(dtype))
+        g.create_dataset("q_target", data=np.asarray(rec.q_target, dtype="float64"))
+        g.attrs["index"] = rec.index
+        for key, value in rec.attrs.items():
+            g.attrs[key] = value
+        self._f.move(f"{PARTIAL}/{name}", f"{EPISODES}/{name}")
+        self._f.flush()
+
+    def write_skipped(self, index: int, final_error: float, reason: str) -> None:
+        g = self._f[SKIPPED].create_group(episode_name(index))
+        g.attrs.update({"index": index, "final_error": final_error, "reason": reason})
+        self._f.flush()
+
+    def finish(self) -> None:
+        if PARTIAL in self._f:
+            del self._f[PARTIAL]
+        self._f.attrs["complete"] = True
+        self._f.flush()
+
+    def close(self) -> None:
+        if self._f.id.valid:
+            self._f.close()
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- reading
+def resolve_paths(path: str | Path | Iterable[str | Path]) -> list[Path]:
+    """One file, a list of files, or a directory of shard files (``*.h5``, sorted)."""
+    if isinstance(path, (str, Path)):
+        items = [Path(path)]
+    else:
+        items = [Path(p) for p in path]
+    out: list[Path] = []
+    for p in items:
+        if p.is_dir():
+            shards = sorted(p.glob("*.h5")) + sorted(p.glob("*.hdf5"))
+            if not shards:
+                raise DatasetError(f"directory {p} holds no .h5 shard files")
+            out.extend(shards)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise DatasetError(f"dataset not found: {p}")
+    if not out:
+        raise DatasetError("no dataset files given")
+    return out
+
+
+def _open(path: Path) -> h5py.File:
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise DatasetError(f"{path} is not a readable HDF5 file ({exc})") from exc
+
+
+def _header(f: h5py.File, path: Path) -> dict:
+    if "schema_version" not in f.attrs:
+        raise DatasetError(f"{path}: no schema_version attribute: not an mpc-clone dataset")
+    version = int(f.attrs["schema_version"])
+    if version != SCHEMA_VERSION:
+        raise DatasetError(
+            f"{path}: unknown schema version {version} (this mpc-clone reads {SCHEMA_VERSION})"
+        )
+    missing = [k for k in FILE_ATTRS if k not in f.attrs]
+    if missing:
+        raise DatasetError(f"{path}: missing file attributes {missing}")
+    if EPISODES not in f:
+        raise DatasetError(f"{path}: no /{EPISODES} group")
+    head = {k: f.attrs[k] for k in f.attrs}
+    head = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in head.items()}
+    return head
+
+
+@dataclass
+class DatasetInfo:
+    paths: list[Path]
+    header: dict  # attributes of the first file (shards agree on robot, schema, seed, profile)
+    episodes: int
+    samples: int
+    valid_samples: int
+    skipped: int
+    reached: int
+    complete: bool
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.header["n_joints"])
+
+    @property
+    def fingerprint(self) -> str:
+        """Short hash naming this data (robot, seed, profile, episode set) for run tags."""
+        h = hashlib.sha256()
+        for key in ("robot_sha256", "seed", "profile", "profile_params", "actuation", "expert_params"):
+            h.update(str(self.header.get(key)).encode())
+        h.update(f"{self.episodes}:{self.samples}".encode())
+        return h.hexdigest()[:16]
+
+
+def _check_episode(g: h5py.Group, n: int, where: str) -> int:
+    t = None
+    for key, (dtype, tail) in STEP_FIELDS.items():
+        if key not in g:
+            raise DatasetError(f"{where}: missing dataset {key!r}")
+        ds = g[key]
+        want = tail(n)
+        if ds.ndim != 1 + len(want) or tuple(ds.shape[1:]) != want:
+            raise DatasetError(
+                f"{where}/{key}: shape {ds.shape}, expected (T, {', '.join(map(str, want))})"[:200]
+            )
+        if np.dtype(ds.dtype) != np.dtype(dtype):
+            raise DatasetError(f"{where}/{key}: dtype {ds.dtype}, expected {dtype}")
+        if t is None:
+            t = ds.shape[0]
+        elif ds.shape[0] != t:
+            raise DatasetError(f"{where}/{key}: {ds.shape[0]} steps, other datasets have {t}")
+        if ds.dtype.kind == "f":
+            data = ds[()]
+            if not np.all(np.isfinite(data)):
+                bad = int(np.count_nonzero(~np.isfinite(data)))
+                raise DatasetError(f"{where}/{key}: {bad} NaN/inf values")
+    if "q_target" not in g or tuple(g["q_target"].shape) != (n,):
+        raise DatasetError(f"{where}: missing or misshapen q_target (expected ({n},))")
+    if not np.all(np.isfinite(g["q_target"][()])):
+        raise DatasetError(f"{where}/q_target: NaN/inf values")
+    return int(t)
+
+
+def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
+    """Check schema version, attributes, shapes, dtypes, NaN/inf, joint count and robot hash."""
+    paths = resolve_paths(path)
+    first: dict | None = None
+    episodes = samples = valid = skipped = reached = 0
+    complete = True
+    seen: dict[int, Path] = {}
+    for p in paths:
+        with _open(p) as f:
+            head = _header(f, p)
+            n = int(head["n_joints"])
+            robot_hash = hashlib.sha256(str(head["robot_mjcf"]).encode()).hexdigest()
+            if robot_hash != head["robot_sha256"]:
+                raise DatasetError(
+                    f"{p}: robot_sha256 does not match the stored MJCF (file edited or corrupt)"
+                )
+            if first is None:
+                first = head
+            else:
+                for key in ("robot_sha256", "n_joints", "actuation", "control_period", "profile"):
+                    if str(head[key]) != str(first[key]):
+                        raise DatasetError(
+                            f"{p}: {key} {head[key]!r} differs from {paths[0]}'s {first[key]!r}"
+                        )
+            complete &= bool(head.get("complete", False))
+            for name, g in f[EPISODES].items():
+                where = f"{p}:/{EPISODES}/{name}"
+                if not isinstance(g, h5py.Group):
+                    raise DatasetError(f"{where}: not a group")
+                t = _check_episode(g, n, where)
+                idx = int(g.attrs.get("index", -1))
+                if idx in seen:
+                    raise DatasetError(f"{where}: episode {idx} also in {seen[idx]}")
+                seen[idx] = p
+                episodes += 1
+                samples += t
+                valid += int(np.count_nonzero(g["valid"][()]))
+                reached += int(bool(g.attrs.get("reached", False)))
+            skipped += len(f[SKIPPED]) if SKIPPED in f else 0
+    assert first is not None
+    return DatasetInfo(paths, first, episodes, samples, valid, skipped, reached, complete)
+
+
+def iter_episodes(path: str | Path | Iterable[str | Path]) -> Iterator[EpisodeRecord]:
+    """Every kept episode of a file, list or shard directory, in episode-index order per file."""
+    for p in resolve_paths(path):
+        with _open(p) as f:
+            head = _header(f, p)
+            n = int(head["n_joints"])
+            for name in sorted(f[EPISODES]):
+                g = f[EPISODES][name]
+                _check_episode(g, n, f"{p}:/{EPISODES}/{name}")
+                data = {key: g[key][()] for key in STEP_FIELDS}
+                attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
+                yield EpisodeRecord(
+                    index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data
+                )
+
+
+def read_header(path: str | Path | Iterable[str | Path]) -> dict:
+    """File attributes of the first file (cheap: no episode is read)."""
+    p = resolve_paths(path)[0]
+    with _open(p) as f:
+        return _header(f, p)
+
+
+def header_json(obj: dict) -> str:
+    return json.dumps(obj, sort_keys=True)

@@ -1,0 +1,281 @@
+"""Expert demonstrations: episode profiles, parallel deterministic generation, resume.
+
+Episode ``i`` of a run depends only on ``(seed, i)``: its target and start come from
+:func:`~mpc_clone.core.episodes.make_episode` and the MPC is reset per episode, so any number of
+workers, any shard split and any resume produce identical arrays.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+from mpc_clone import __version__
+from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
+from mpc_clone.core.episodes import make_episode
+from mpc_clone.core.expert import Expert, run_expert_episode
+from mpc_clone.core.mpc_reference import ReferenceMPC
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.sim import DEFAULT_ACTUATION, ArmSim
+from mpc_clone.core.targets import make_sampler
+
+MPC_KINDS = ("fast", "reference")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How episodes are made.
+
+    Args:
+        name: profile name.
+        steps: control steps per episode at most.
+        initial: ``"zero"`` (q = 0, qd = 0) or ``"random"`` (within the limits).
+        stop_tol: stop an episode at the first entry into this tolerance; run the full horizon
+            when ``None`` (so holding at the target is in the data).
+        keep_failed: keep episodes that never reached 2 cm (marked ``reached=False``).
+        init_margin: fraction of each joint range kept free at both ends for random starts.
+        init_velocity: bound of random initial joint velocities, rad/s.
+        sampler: target sampler, ``"auto"``, ``"cylindrical"`` or ``"joint"``.
+    """
+
+    name: str
+    steps: int = 150
+    initial: str = "random"
+    stop_tol: float | None = None
+    keep_failed: bool = True
+    init_margin: float = 0.1
+    init_velocity: float = 0.5
+    sampler: str = "auto"
+
+    def to_json(self) -> str:
+        return header_json(asdict(self))
+
+
+PROFILES = {
+    # faithful to the original: q = 0 start, stop at the first 2 cm entry, drop episodes that missed
+    "paper": Profile("paper", steps=150, initial="zero", stop_tol=0.02, keep_failed=False, init_velocity=0.0),
+    # better coverage: random starts, full horizon (holding is in the data), every episode kept
+    "coverage": Profile("coverage"),
+}
+DEFAULT_PROFILE = "coverage"
+
+
+def shard_range(episodes: int, shard: tuple[int, int]) -> range:
+    """Contiguous block of episode indices of shard ``I`` of ``N``."""
+    i, n = shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard must be I/N with 0 <= I < N, got {i}/{n}")
+    return range(i * episodes // n, (i + 1) * episodes // n)
+
+
+# ---------------------------------------------------------------------- one episode
+class EpisodeMaker:
+    """Builds the expert and simulation once; makes episode ``i`` on demand."""
+
+    def __init__(self, robot_xml: str, site: str, seed: int, profile: Profile, actuation: str, mpc: str):
+        self.robot = Robot(xml=robot_xml, site=site)
+        self.expert = Expert(self.robot, mpc=ReferenceMPC(self.robot.n) if mpc == "reference" else None)
+        self.sim = ArmSim(self.robot, actuation)
+        self.sampler = make_sampler(profile.sampler, self.expert.ik)
+        self.seed, self.profile = seed, profile
+
+    def make(self, index: int) -> tuple[int, EpisodeRecord | None, float]:
+        p = self.profile
+        spec = make_episode(
+            self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity
+        )
+        traj = run_expert_episode(
+            self.expert,
+            self.sim,
+            spec.target.position,
+            spec.q0,
+            spec.qd0,
+            p.steps,
+            p.stop_tol,
+            ik=spec.target.ik,
+        )
+        if not traj.reached and not p.keep_failed:
+            return index, None, traj.final_error
+        rec = EpisodeRecord(
+            index=index,
+            states=traj.states,
+            targets=traj.targets,
+            actions=traj.actions,
+            torques=traj.torques,
+            ee_pos=traj.ee_pos,
+            valid=traj.solved.copy(),
+            solve_time=traj.solve_time_s,
+            saturated=traj.saturated,
+            q_target=traj.ik.q,
+            attrs={
+                "seed": self.seed,
+                "ik_residual": traj.ik.residual,
+                "ik_converged": traj.ik.converged,
+                "reached": traj.reached,
+                "final_error": traj.final_error,
+                "unstable": traj.unstable,
+                "q0": spec.q0,
+                "qd0": spec.qd0,
+            },
+        )
+        return index, rec, traj.final_error
+
+
+_WORKER: EpisodeMaker | None = None
+
+
+def _init_worker(*args) -> None:
+    global _WORKER
+    _WORKER = EpisodeMaker(*args)
+
+
+def _make_in_worker(index: int):
+    assert _WORKER is not None
+    return _WORKER.make(index)
+
+
+# ---------------------------------------------------------------------- a run
+@dataclass
+class Progress:
+    done: int
+    total: int
+    samples: int
+    failures: int  # episodes that never reached 2 cm (kept or skipped)
+    elapsed_s: float
+
+
+@dataclass
+class GenerateResult:
+    path: Path
+    written: int
+    skipped: int
+    already_done: int
+    samples: int
+    failures: int
+    elapsed_s: float
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.samples / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+
+def expert_params(robot: Robot, sim: ArmSim, expert: Expert, mpc: str) -> str:
+    return header_json(
+        {
+            "ik": expert.ik.params.to_dict(),
+            "mpc": expert.mpc_params.to_dict(),
+            "mpc_implementation": mpc,
+            "friction_compensation": sim.friction_compensation,
+            "torque_margin": sim.torque_margin,
+        }
+    )
+
+
+def generate(
+    out: str | Path,
+    episodes: int,
+    seed: int,
+    robot: Robot,
+    workers: int = 1,
+    shard: tuple[int, int] = (0, 1),
+    resume: bool = False,
+    profile: Profile | str = DEFAULT_PROFILE,
+    actuation: str = DEFAULT_ACTUATION,
+    mpc: str = "fast",
+    control_period: float = 0.05,
+    on_progress: Callable[[Progress], None] | None = None,
+) -> GenerateResult:
+    """Generate (or complete, with ``resume``) a dataset file.
+
+    Args:
+        out: HDF5 file to write.
+        episodes: total episodes of the run (all shards together).
+        seed: run seed.
+        robot: the arm.
+        workers: worker processes (1 runs in this process).
+        shard: ``(I, N)``: this file holds the I-th of N contiguous blocks of episode indices.
+        resume: complete an existing file (its header must match this run).
+        profile: episode profile or its name (``"paper"``, ``"coverage"``).
+        actuation: simulation actuation mode.
+        mpc: ``"fast"`` or ``"reference"`` (paper-style; for benchmarks).
+        control_period: seconds per control step.
+        on_progress: called after every episode.
+    """
+    if mpc not in MPC_KINDS:
+        raise ValueError(f"mpc must be one of {MPC_KINDS}, got {mpc!r}")
+    prof = PROFILES[profile] if isinstance(profile, str) else profile
+    indices = shard_range(episodes, shard)
+    # the header describes the expert exactly; build one to read its parameters
+    probe = EpisodeMaker(robot.xml, robot.site_name, seed, prof, actuation, "fast")
+    header = {
+        "schema_version": SCHEMA_VERSION,
+        "robot_mjcf": robot.xml,
+        "robot_sha256": robot.sha256,
+        "site": robot.site_name,
+        "n_joints": robot.n,
+        "actuation": actuation,
+        "control_period": control_period,
+        "expert_params": expert_params(robot, probe.sim, probe.expert, mpc),
+        "seed": seed,
+        "profile": prof.name,
+        "profile_params": prof.to_json(),
+        "episodes_planned": episodes,
+        "shard": f"{shard[0]}/{shard[1]}",
+        "package_version": __version__,
+        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    t0 = time.perf_counter()
+    with DatasetWriter(out, header, resume=resume) as writer:
+        done = writer.done_indices()
+        todo = [i for i in indices if i not in done]
+        written = skipped = samples = failures = 0
+
+        def consume(index: int, rec: EpisodeRecord | None, final_error: float) -> None:
+            nonlocal written, skipped, samples, failures
+            if rec is None:
+                writer.write_skipped(index, final_error, "did not reach 2 cm")
+                skipped += 1
+                failures += 1
+            else:
+                writer.write_episode(rec)
+                written += 1
+                samples += len(rec)
+                failures += int(not rec.attrs["reached"])
+            if on_progress is not None:
+                n_done = written + skipped
+                on_progress(Progress(n_done, len(todo), samples, failures, time.perf_counter() - t0))
+
+        args = (robot.xml, robot.site_name, seed, prof, actuation, mpc)
+        if workers <= 1 or len(todo) <= 1:
+            maker = probe if mpc == "fast" else EpisodeMaker(*args)
+            for i in todo:
+                consume(*maker.make(i))
+        else:
+            ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+            with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+                for result in pool.imap(_make_in_worker, todo, chunksize=1):
+                    consume(*result)
+        writer.finish()
+    return GenerateResult(
+        path=Path(out),
+        written=written,
+        skipped=skipped,
+        already_done=len(done & set(indices)),
+        samples=samples,
+        failures=failures,
+        elapsed_s=time.perf_counter() - t0,
+    )
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError as exc:
+        raise ValueError(f"--shard must look like I/N (e.g. 0/4), got {text!r}") from exc
+    shard_range(1, (i, n))
+    return i, n
