@@ -24,6 +24,10 @@ class IKParams:
     max_iters: int = 100
     tol: float = 1e-4  # m
     restarts: int = 8  # extra seeds tried when the first start fails
+    # a descent whose error fell by less than stall_ratio over stall_window iterations has
+    # stalled (not in the paper: it makes unreachable targets cheap to reject)
+    stall_window: int = 10
+    stall_ratio: float = 0.01
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -58,12 +62,16 @@ class IKSolver:
         robot = self.robot
         eye = np.eye(3)
         err = np.inf
+        history: list[float] = []
         for it in range(1, p.max_iters + 1):
             pos, jac = robot.jacobian(q)
             e = p_des - pos
             err = float(np.linalg.norm(e))
             if err < p.tol:
                 return q, err, it - 1
+            history.append(err)
+            if len(history) > p.stall_window and err > (1.0 - p.stall_ratio) * history[-1 - p.stall_window]:
+                return q, err, it  # stalled (unreachable, or stuck at a limit): restart elsewhere
             dq = jac.T @ np.linalg.solve(jac @ jac.T + p.damping_sq * eye, e)
             norm = float(np.linalg.norm(dq))
             if norm > p.max_step:
