@@ -1,1 +1,3 @@
-"""Lightning wing: filled in by its issue."""
+from .run_checkpoint import CKPT_KEY, RunCheckpoint, run_metadata
+
+__all__ = ["CKPT_KEY", "RunCheckpoint", "run_metadata"]

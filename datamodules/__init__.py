@@ -1,1 +1,3 @@
-"""Lightning wing: filled in by its issue."""
+from .mpc_datamodule import VIEWS, MPCDataModule, split_episodes
+
+__all__ = ["MPCDataModule", "VIEWS", "split_episodes"]

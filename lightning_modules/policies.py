@@ -6,8 +6,9 @@ loss is computed in normalised action space (so large-torque joints do not domin
 see raw units.
 
 Batches are dicts: ``{"obs": [B, d], "act": [B, n]}`` for the flat and window views,
-``{"obs": [B, T, d], "act": [B, T, n], "mask": [B, T] bool}`` for the sequence view (True = valid
-step, padding at the end of each row only).
+``{"obs": [B, T, d], "act": [B, T, n], "mask": [B, T] bool}`` for the sequence view (True = the
+step counts for loss and metrics: False for the padding at the end of a row and for steps the
+expert flagged as failed).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ class BCPolicy(L.LightningModule):
     """
 
     net: nn.Module
+    expected_view = "flat"
 
     def __init__(
         self,
@@ -94,10 +96,11 @@ class BCPolicy(L.LightningModule):
 
         Statistics restored from a checkpoint (``stats_set`` is a buffer) are never overwritten.
         """
-        if bool(self.stats_set):
-            return
         trainer = self._trainer
         datamodule = getattr(trainer, "datamodule", None) if trainer is not None else None
+        self._check_data(datamodule)
+        if bool(self.stats_set):
+            return
         get_stats = getattr(datamodule, "normalization_stats", None)
         stats = get_stats() if callable(get_stats) else None
         if stats is None:
@@ -110,6 +113,23 @@ class BCPolicy(L.LightningModule):
         if missing:
             raise KeyError(f"normalization_stats() is missing {missing}")
         self.set_normalization(**{k: stats[k] for k in _STAT_KEYS})
+
+    def _check_data(self, datamodule: Any) -> None:
+        """Refuse a datamodule whose view, window or observation this policy cannot consume."""
+        view = getattr(datamodule, "view", None)
+        if view is not None and view != self.expected_view:
+            raise ValueError(
+                f"{type(self).__name__} trains on the {self.expected_view!r} view but the data has "
+                f"view={view!r}: set --data.view {self.expected_view}"
+            )
+        window = self.hparams.get("window")
+        if window is not None and getattr(datamodule, "window", window) != window:
+            raise ValueError(f"model window={window} but data window={datamodule.window}: they must match")
+        observation = getattr(datamodule, "observation", None)
+        if observation is not None and observation != self.hparams.observation:
+            raise ValueError(
+                f"model observation={self.hparams.observation!r} but data observation={observation!r}"
+            )
 
     # ----------------------------------------------------------------- forward
     def net_forward(self, obs_n: Tensor) -> Tensor:
@@ -154,8 +174,6 @@ class BCPolicy(L.LightningModule):
         mask = batch.get("mask")
         if mask is not None:
             mask = mask.bool()
-            if mask.dim() == 2 and bool((mask[:, 1:] & ~mask[:, :-1]).any()):
-                raise ValueError("sequence mask must be right-padded (valid steps first in each row)")
             pred_n, target_n, act = pred_n[mask], target_n[mask], act[mask]
         n = act.shape[-1]
         pred_n, target_n, act = pred_n.reshape(-1, n), target_n.reshape(-1, n), act.reshape(-1, n)
@@ -274,6 +292,8 @@ class WindowMLPPolicy(MLPPolicy):
         observation: Observation mode of each stacked state/goal.
     """
 
+    expected_view = "window"
+
     def __init__(
         self,
         input_dim: int = 33,
@@ -323,6 +343,8 @@ class GRUPolicy(BCPolicy):
         scheduler: ``"cosine"`` or ``None``.
         observation: Observation mode: ``cartesian``, ``cartesian_error`` or ``joint_target``.
     """
+
+    expected_view = "sequence"
 
     def __init__(
         self,

@@ -51,3 +51,15 @@ def two_link_path(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def two_link_robot(two_link_path) -> Robot:
     return Robot(two_link_path, site="tip")
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, paper_robot) -> Path:
+    """20 coverage episodes x 30 steps of the paper's arm (about 1 s to make)."""
+    from dataclasses import replace
+
+    from mpc_clone.core.generation import PROFILES, generate
+
+    path = tmp_path_factory.mktemp("data") / "tiny.h5"
+    generate(path, 20, seed=0, robot=paper_robot, profile=replace(PROFILES["coverage"], steps=30))
+    return path

@@ -183,11 +183,17 @@ def test_masked_sequence_loss_ignores_padded_steps():
     torch.testing.assert_close(torch.cat(per_ep), preds, atol=1e-5, rtol=1e-5)
 
 
-def test_left_padded_mask_is_rejected():
+def test_masked_out_steps_inside_a_sequence_do_not_count():
+    """Flagged expert steps in the middle of an episode are masked out like padding."""
     batch = seq_batch()
-    batch["mask"] = batch["mask"].flip(1)
-    with pytest.raises(ValueError, match="right-padded"):
-        _gru().model_step(batch)
+    batch["mask"][0, 2] = False
+    model = _gru()
+    loss, preds, _ = model.model_step(batch)
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["act"][0, 2] += 100.0  # the label of the masked step
+    loss2, preds2, _ = model.model_step(changed)
+    torch.testing.assert_close(loss, loss2)
+    assert preds.shape[0] == int(batch["mask"].sum())
 
 
 def test_gru_step_matches_sequence_forward():

@@ -81,10 +81,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+
+def _lightning(argv: list[str], console: Console, from_command_line: bool) -> int:
+    """fit/validate/test/predict go to LightningCLI unchanged (its own --help, --print_config)."""
+    from mpc_clone.workflows.train_cli import CheckpointError, cli_main
+
+    try:
+        # LightningCLI reads sys.argv itself when run from the shell; args= is for Python callers
+        cli_main(None if from_command_line else argv)
+    except (CheckpointError, DatasetError) as exc:
+        console.print(f"[bold red]error:[/bold red] {exc}")
+        return 2
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    from_command_line = argv is None
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser().parse_args(argv)
     console = make_console()
+    if argv and argv[0] in LIGHTNING_COMMANDS:
+        return _lightning(argv, console, from_command_line)
+    parser = build_parser()
+    sub = parser._subparsers._group_actions[0]  # document the Lightning commands in --help
+    for name in LIGHTNING_COMMANDS:
+        sub.add_parser(name, help=f"LightningCLI {name} (see `mpc-clone {name} --help`)", add_help=False)
+    args = parser.parse_args(argv)
     try:
         robot = Robot(args.robot, site=args.site) if hasattr(args, "robot") else None
         if args.command == "benchmark" and args.what == "expert":

@@ -1,0 +1,92 @@
+"""ModelCheckpoint that files checkpoints per MLflow run and records the run in every checkpoint.
+
+With an SQLite MLflow store the logger has no ``save_dir``, so checkpoints get an explicit
+directory: ``<root>/<run_id>`` (root ``checkpoints`` by default). Every checkpoint carries a small
+``mpc_clone`` section (MLflow run, observation mode, view, window, dataset fingerprint) so that
+``mpc-clone test --ckpt_path`` logs into the same run as the ``fit`` that made it, and the
+evaluator and exporter know what input the policy expects.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as L
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import MLFlowLogger
+
+CKPT_KEY = "mpc_clone"
+
+
+def run_metadata(trainer: L.Trainer) -> dict[str, Any]:
+    """Plain-type facts about the run that a checkpoint must carry."""
+    meta: dict[str, Any] = {}
+    logger = trainer.logger
+    if isinstance(logger, MLFlowLogger):
+        meta.update(
+            mlflow_run_id=logger.run_id,
+            mlflow_tracking_uri=logger._tracking_uri,
+            mlflow_experiment=logger._experiment_name,
+        )
+    dm = getattr(trainer, "datamodule", None)
+    if dm is not None:
+        for key in ("view", "window", "observation", "fingerprint", "n_joints"):
+            if hasattr(dm, key):
+                meta[key] = getattr(dm, key)
+        header = getattr(dm, "header", {}) or {}
+        for key in ("robot_sha256", "actuation", "control_period"):
+            if key in header:
+                value = header[key]
+                meta[key] = value.item() if hasattr(value, "item") else value
+    return meta
+
+
+class RunCheckpoint(ModelCheckpoint):
+    """``ModelCheckpoint`` with a per-run directory and run metadata in the checkpoint.
+
+    Args:
+        root: directory under which each run's checkpoints go (``<root>/<run_id>``); used only
+            when ``dirpath`` is not given.
+        dirpath: explicit checkpoint directory (overrides ``root``).
+        filename: checkpoint file name pattern.
+        monitor: metric to select the best checkpoint.
+        mode: ``min`` or ``max``.
+        save_last: also keep ``last.ckpt``.
+        save_top_k: number of best checkpoints to keep.
+        every_n_epochs: checkpoint period in epochs.
+    """
+
+    def __init__(
+        self,
+        root: str = "checkpoints",
+        dirpath: str | None = None,
+        filename: str | None = "best-{epoch:02d}",
+        monitor: str | None = "val/loss",
+        mode: str = "min",
+        save_last: bool | None = True,
+        save_top_k: int = 1,
+        every_n_epochs: int | None = None,
+    ) -> None:
+        super().__init__(
+            dirpath=dirpath,
+            filename=filename,
+            monitor=monitor,
+            mode=mode,
+            save_last=save_last,
+            save_top_k=save_top_k,
+            every_n_epochs=every_n_epochs,
+            auto_insert_metric_name=False,
+        )
+        self.root = root
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if self.dirpath is None and isinstance(trainer.logger, MLFlowLogger):
+            run_id = trainer.logger.run_id if trainer.is_global_zero else None
+            run_id = trainer.strategy.broadcast(run_id)
+            self.dirpath = str(Path(self.root) / str(run_id))
+        super().setup(trainer, pl_module, stage)
+
+    def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict) -> None:
+        checkpoint[CKPT_KEY] = run_metadata(trainer)
+        super().on_save_checkpoint(trainer, pl_module, checkpoint)

@@ -1,0 +1,263 @@
+"""LightningDataModule over an HDF5 expert dataset: flat, sequence and window views.
+
+* ``flat`` (paper Eq. 10): every valid step is an i.i.d. sample ``obs -> action``.
+* ``sequence`` (Eq. 11): one episode per item, right-padded, with a mask (False on padding and
+  on steps the expert flagged as failed).
+* ``window`` (Eq. 12): the current and previous W-1 states plus the goal once; episode starts
+  are padded by repeating the first state.
+
+Data is read once in ``setup()`` into tensors; batches are gathered by index from those tensors
+(no per-sample Python ``__getitem__``). The split is by episode, seeded, and derivable from
+``(episode indices, split_seed, fractions)``, so ``test`` sees the episodes ``fit`` held out.
+Augmentation noise is drawn fresh for every training batch, on a copy.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning.pytorch as L
+import numpy as np
+import torch
+from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
+
+from mpc_clone.core.dataset import EpisodeRecord, iter_episodes, read_header, resolve_paths, validate
+from mpc_clone.core.observation import OBS_MODES, build_observations, obs_dim
+
+VIEWS = ("flat", "sequence", "window")
+
+
+class _IndexedTensors(Dataset):
+    """A dataset whose items are whole batches: ``__getitem__`` takes a list of row indices."""
+
+    def __init__(self, tensors: dict[str, torch.Tensor]):
+        self.tensors = tensors
+        self.length = len(next(iter(tensors.values())))
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, rows: list[int]) -> dict[str, torch.Tensor]:
+        idx = torch.as_tensor(rows, dtype=torch.long)
+        return {k: v[idx] for k, v in self.tensors.items()}
+
+
+def split_episodes(
+    indices: list[int], val_fraction: float, test_fraction: float, seed: int
+) -> dict[str, list[int]]:
+    """Seeded split of episode indices into train / val / test (sorted lists)."""
+    if not (0 <= val_fraction < 1 and 0 <= test_fraction < 1 and val_fraction + test_fraction < 1):
+        raise ValueError(f"bad split fractions val={val_fraction}, test={test_fraction}")
+    order = np.random.default_rng(seed).permutation(np.asarray(sorted(indices)))
+    n = len(order)
+    n_val = int(round(val_fraction * n))
+    n_test = int(round(test_fraction * n))
+    if n - n_val - n_test < 1:
+        raise ValueError(
+            f"{n} episodes are too few for a split with val={val_fraction}, test={test_fraction}"
+        )
+    return {
+        "test": sorted(order[:n_test].tolist()),
+        "val": sorted(order[n_test : n_test + n_val].tolist()),
+        "train": sorted(order[n_test + n_val :].tolist()),
+    }
+
+
+class MPCDataModule(L.LightningDataModule):
+    """Expert demonstrations for behaviour cloning.
+
+    Args:
+        path: HDF5 file, list of files, or directory of shard files.
+        view: ``flat``, ``sequence`` or ``window``.
+        window: states per window-view sample (paper: 5).
+        observation: goal part of the input: ``cartesian`` (paper), ``cartesian_error`` or
+            ``joint_target``.
+        batch_size: samples (flat/window) or episodes (sequence) per batch.
+        val_fraction: fraction of episodes held out for validation.
+        test_fraction: fraction of episodes held out for testing.
+        split_seed: seed of the episode split.
+        max_samples: use a random subset of the training episodes (chosen by episode, seeded by
+            ``split_seed``) with about this many steps; all when ``None`` (paper's data-scale study).
+        state_noise_std: Gaussian noise on the state part of training observations (paper: 0.01).
+        action_noise_std: Gaussian noise on training labels (paper: 0.005).
+        num_workers: DataLoader worker processes (0: batches are gathered in the main process,
+            which is the fastest for in-memory tensors).
+    """
+
+    def __init__(
+        self,
+        path: str | list[str],
+        view: str = "flat",
+        window: int = 5,
+        observation: str = "cartesian",
+        batch_size: int = 64,
+        val_fraction: float = 0.1,
+        test_fraction: float = 0.1,
+        split_seed: int = 0,
+        max_samples: int | None = None,
+        state_noise_std: float = 0.01,
+        action_noise_std: float = 0.005,
+        num_workers: int = 0,
+    ) -> None:
+        super().__init__()
+        if view not in VIEWS:
+            raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+        if observation not in OBS_MODES:
+            raise ValueError(f"observation must be one of {OBS_MODES}, got {observation!r}")
+        if view == "window" and window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.save_hyperparameters()
+        self.path = path
+        self.view, self.window, self.observation = view, window, observation
+        self.batch_size = batch_size
+        self.val_fraction, self.test_fraction, self.split_seed = val_fraction, test_fraction, split_seed
+        self.max_samples = max_samples
+        self.state_noise_std, self.action_noise_std = state_noise_std, action_noise_std
+        self.num_workers = num_workers
+        header = read_header(path)  # cheap: known before setup() for the CLI's argument links
+        self.header = header
+        self.n_joints = int(header["n_joints"])
+        self.obs_dim = obs_dim(observation, self.n_joints, window if view == "window" else 1)
+        self.act_dim = self.n_joints
+        self.state_dim = 2 * self.n_joints * (window if view == "window" else 1)
+        self.splits: dict[str, list[int]] | None = None
+        self.fingerprint: str | None = None
+        self._data: dict[str, dict[str, torch.Tensor]] = {}
+        self._stats: dict[str, torch.Tensor] | None = None
+
+    # ------------------------------------------------------------------ loading
+    def prepare_data(self) -> None:
+        resolve_paths(self.path)  # fail early with a clear message on a missing path
+
+    def setup(self, stage: str | None = None) -> None:
+        if self._data:
+            return
+        info = validate(self.path)
+        self.fingerprint = info.fingerprint
+        episodes = {rec.index: rec for rec in iter_episodes(self.path)}
+        splits = split_episodes(list(episodes), self.val_fraction, self.test_fraction, self.split_seed)
+        if self.max_samples is not None:
+            splits["train"] = self._subset(splits["train"], episodes)
+        self.splits = splits
+        for name, idx in splits.items():
+            self._data[name] = self._tensors([episodes[i] for i in idx])
+        self._stats = self._compute_stats(self._data["train"])
+
+    def _subset(self, train: list[int], episodes: dict[int, EpisodeRecord]) -> list[int]:
+        order = np.random.default_rng(self.split_seed + 1).permutation(train)
+        chosen, total = [], 0
+        for i in order:
+            if total >= self.max_samples:
+                break
+            chosen.append(int(i))
+            total += int(np.count_nonzero(episodes[int(i)].valid))
+        return sorted(chosen)
+
+    def _episode_obs(self, rec: EpisodeRecord) -> np.ndarray:
+        window = self.window if self.view == "window" else 1
+        return build_observations(self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, window)
+
+    def _tensors(self, recs: list[EpisodeRecord]) -> dict[str, torch.Tensor]:
+        d, n = self.obs_dim, self.act_dim
+        if self.view == "sequence":
+            t_max = max((len(r) for r in recs), default=1)
+            obs = np.zeros((len(recs), t_max, d), np.float32)
+            act = np.zeros((len(recs), t_max, n), np.float32)
+            mask = np.zeros((len(recs), t_max), bool)
+            for i, r in enumerate(recs):
+                obs[i, : len(r)] = self._episode_obs(r)
+                act[i, : len(r)] = r.actions
+                mask[i, : len(r)] = r.valid
+            return {
+                "obs": torch.from_numpy(obs),
+                "act": torch.from_numpy(act),
+                "mask": torch.from_numpy(mask),
+            }
+        obs_parts, act_parts = [], []
+        for r in recs:
+            keep = r.valid.astype(bool)  # flagged steps never reach a batch
+            obs_parts.append(self._episode_obs(r)[keep])
+            act_parts.append(r.actions[keep])
+        obs = np.concatenate(obs_parts) if obs_parts else np.zeros((0, d))
+        act = np.concatenate(act_parts) if act_parts else np.zeros((0, n))
+        return {
+            "obs": torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)),
+            "act": torch.from_numpy(np.ascontiguousarray(act, dtype=np.float32)),
+        }
+
+    @staticmethod
+    def _compute_stats(train: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        obs, act = train["obs"], train["act"]
+        if "mask" in train:
+            obs, act = obs[train["mask"]], act[train["mask"]]
+        if len(obs) < 2:
+            raise ValueError("the training split has fewer than 2 valid steps: generate more episodes")
+        return {
+            "obs_mean": obs.mean(0).double(),
+            "obs_std": obs.std(0).double(),
+            "act_mean": act.mean(0).double(),
+            "act_std": act.std(0).double(),
+        }
+
+    def normalization_stats(self) -> dict[str, torch.Tensor]:
+        """Observation and action mean/std of the training split (valid steps only)."""
+        if self._stats is None:
+            self.setup()
+        assert self._stats is not None
+        return self._stats
+
+    def split_tensors(self, split: str) -> dict[str, torch.Tensor]:
+        """The stored (noise-free) tensors of ``train``, ``val`` or ``test``."""
+        if not self._data:
+            self.setup()
+        return self._data[split]
+
+    # ------------------------------------------------------------------ loaders
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        data = _IndexedTensors(self.split_tensors(split))
+        base = RandomSampler(range(len(data))) if shuffle else SequentialSampler(range(len(data)))
+        sampler = BatchSampler(base, batch_size=self.batch_size, drop_last=False)
+        return DataLoader(
+            data,
+            sampler=sampler,
+            batch_size=None,  # items are whole batches already
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def on_after_batch_transfer(self, batch: dict[str, torch.Tensor], dataloader_idx: int) -> dict:
+        """Training augmentation: fresh noise per batch on a copy; stored tensors never change."""
+        trainer = self.trainer
+        if trainer is None or not trainer.training:
+            return batch
+        out = dict(batch)
+        if self.state_noise_std > 0:
+            obs = batch["obs"].clone()
+            s = self.state_dim
+            obs[..., :s] += self.state_noise_std * torch.randn_like(obs[..., :s])
+            out["obs"] = obs
+        if self.action_noise_std > 0:
+            out["act"] = batch["act"] + self.action_noise_std * torch.randn_like(batch["act"])
+        return out
+
+    def describe(self) -> dict[str, object]:
+        """Plain-type summary for run tags and the README's tables."""
+        return {
+            "path": str(self.path) if isinstance(self.path, (str, Path)) else [str(p) for p in self.path],
+            "view": self.view,
+            "observation": self.observation,
+            "fingerprint": self.fingerprint,
+            "episodes": {k: len(v) for k, v in (self.splits or {}).items()},
+        }

@@ -1,0 +1,137 @@
+from types import SimpleNamespace
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from mpc_clone.core.dataset import iter_episodes
+from mpc_clone.datamodules import MPCDataModule, split_episodes
+
+
+def _dm(path, **kw):
+    dm = MPCDataModule(str(path), **kw)
+    dm.setup("fit")
+    return dm
+
+
+def test_dims_known_before_setup(tiny_dataset):
+    assert MPCDataModule(str(tiny_dataset)).obs_dim == 9
+    assert MPCDataModule(str(tiny_dataset), view="window", window=5).obs_dim == 33
+    assert MPCDataModule(str(tiny_dataset), observation="cartesian_error").obs_dim == 12
+    assert MPCDataModule(str(tiny_dataset), observation="joint_target").obs_dim == 9
+    assert MPCDataModule(str(tiny_dataset)).act_dim == 3
+
+
+def test_split_is_by_episode_seeded_and_complete(tiny_dataset):
+    dm = _dm(tiny_dataset)
+    s = dm.splits
+    assert len(s["train"]) == 16 and len(s["val"]) == 2 and len(s["test"]) == 2
+    assert sorted(s["train"] + s["val"] + s["test"]) == list(range(20))
+    assert split_episodes(list(range(20)), 0.1, 0.1, 0) == s
+    assert split_episodes(list(range(20)), 0.1, 0.1, 1) != s
+
+
+def test_flat_view_rows_are_the_episodes_steps(tiny_dataset):
+    dm = _dm(tiny_dataset)
+    recs = {r.index: r for r in iter_episodes(tiny_dataset)}
+    train = dm.split_tensors("train")
+    assert train["obs"].shape == (16 * 30, 9) and train["act"].shape == (16 * 30, 3)
+    first = recs[dm.splits["train"][0]]
+    np.testing.assert_allclose(train["obs"][:30, :6].numpy(), first.states)
+    np.testing.assert_allclose(train["obs"][:30, 6:].numpy(), first.targets)
+    np.testing.assert_allclose(train["act"][:30].numpy(), first.actions)
+
+
+def test_window_view_stacks_oldest_first_and_pads_with_the_first_state(tiny_dataset):
+    dm = _dm(tiny_dataset, view="window", window=5)
+    first = {r.index: r for r in iter_episodes(tiny_dataset)}[dm.splits["train"][0]]
+    obs = dm.split_tensors("train")["obs"][:30].numpy()
+    assert obs.shape == (30, 33)
+    windows = obs[:, :30].reshape(30, 5, 6)
+    np.testing.assert_allclose(windows[0], np.repeat(first.states[:1], 5, axis=0))  # start: repeated
+    np.testing.assert_allclose(windows[2], np.concatenate([first.states[:1]] * 3 + [first.states[1:3]]))
+    np.testing.assert_allclose(windows[10], first.states[6:11])
+    np.testing.assert_allclose(obs[:, 30:], first.targets)  # the goal once
+
+
+def test_sequence_view_pads_and_masks(tiny_dataset):
+    dm = _dm(tiny_dataset, view="sequence", batch_size=4)
+    train = dm.split_tensors("train")
+    assert train["obs"].shape == (16, 30, 9) and train["mask"].shape == (16, 30)
+    assert bool(train["mask"].all())
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["obs"].shape == (4, 30, 9) and batch["mask"].dtype == torch.bool
+
+
+def test_observation_modes(tiny_dataset):
+    rec = {r.index: r for r in iter_episodes(tiny_dataset)}
+    dm = _dm(tiny_dataset, observation="cartesian_error")
+    first = rec[dm.splits["train"][0]]
+    obs = dm.split_tensors("train")["obs"][:30].numpy()
+    np.testing.assert_allclose(obs[:, 9:], first.targets - first.ee_pos, atol=1e-6)
+    dm = _dm(tiny_dataset, observation="joint_target")
+    obs = dm.split_tensors("train")["obs"][:30].numpy()
+    np.testing.assert_allclose(obs[:, 6:], np.tile(first.q_target, (30, 1)), atol=1e-6)
+
+
+def test_flagged_steps_never_reach_a_batch(tiny_dataset, tmp_path):
+    path = tmp_path / "flagged.h5"
+    path.write_bytes(tiny_dataset.read_bytes())
+    with h5py.File(path, "a") as f:
+        for name in f["episodes"]:
+            v = f["episodes"][name]["valid"]
+            v[5:10] = False  # pretend the MPC failed on five steps of every episode
+    flat = _dm(path)
+    assert len(flat.split_tensors("train")["obs"]) == 16 * 25
+    seq = _dm(path, view="sequence")
+    assert int(seq.split_tensors("train")["mask"].sum()) == 16 * 25
+    assert not bool(seq.split_tensors("train")["mask"][:, 5:10].any())
+
+
+def test_normalization_stats_come_from_the_training_split(tiny_dataset):
+    dm = _dm(tiny_dataset)
+    train = dm.split_tensors("train")
+    stats = dm.normalization_stats()
+    torch.testing.assert_close(stats["obs_mean"].float(), train["obs"].mean(0))
+    torch.testing.assert_close(stats["act_std"].float(), train["act"].std(0))
+
+
+def test_noise_is_fresh_per_batch_and_never_in_place(tiny_dataset):
+    dm = _dm(tiny_dataset)
+    stored = {k: v.clone() for k, v in dm.split_tensors("train").items()}
+    dm.trainer = SimpleNamespace(training=True)
+    batch = next(iter(dm.train_dataloader()))
+    raw = {k: v.clone() for k, v in batch.items()}
+    a = dm.on_after_batch_transfer(batch, 0)
+    b = dm.on_after_batch_transfer(batch, 0)
+    for k in ("obs", "act"):
+        torch.testing.assert_close(batch[k], raw[k])  # the batch itself is untouched
+        torch.testing.assert_close(dm.split_tensors("train")[k], stored[k])  # and so is the store
+        assert not torch.equal(a[k], b[k])  # fresh noise each time
+    # noise only on the state part of the observation, with the configured scale
+    torch.testing.assert_close(a["obs"][:, 6:], raw["obs"][:, 6:])
+    assert 0.005 < float((a["obs"][:, :6] - raw["obs"][:, :6]).std()) < 0.02
+    dm.trainer = SimpleNamespace(training=False)
+    assert dm.on_after_batch_transfer(batch, 0) is batch  # no noise outside training
+
+
+def test_max_samples_takes_whole_training_episodes(tiny_dataset):
+    dm = _dm(tiny_dataset, max_samples=100)
+    n = len(dm.split_tensors("train")["obs"])
+    assert n == 120  # 4 whole episodes of 30 steps reach 100
+    assert len(dm.splits["train"]) == 4
+    full = _dm(tiny_dataset)
+    assert set(dm.splits["train"]) <= set(full.splits["train"])
+    assert dm.splits["val"] == full.splits["val"] and dm.splits["test"] == full.splits["test"]
+
+
+def test_bad_arguments_are_named(tiny_dataset, tmp_path):
+    with pytest.raises(ValueError, match="view must be one of"):
+        MPCDataModule(str(tiny_dataset), view="image")
+    with pytest.raises(ValueError, match="observation must be one of"):
+        MPCDataModule(str(tiny_dataset), observation="pixels")
+    from mpc_clone.core.dataset import DatasetError
+
+    with pytest.raises(DatasetError, match="dataset not found"):
+        MPCDataModule(str(tmp_path / "none.h5"))
