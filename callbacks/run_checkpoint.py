@@ -16,12 +16,15 @@ import lightning.pytorch as L
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 
-CKPT_KEY = "mpc_clone"
+from mpc_clone.lightning_modules.closed_loop import CKPT_KEY
 
 
-def run_metadata(trainer: L.Trainer) -> dict[str, Any]:
+def run_metadata(trainer: L.Trainer, pl_module: L.LightningModule | None = None) -> dict[str, Any]:
     """Plain-type facts about the run that a checkpoint must carry."""
     meta: dict[str, Any] = {}
+    if pl_module is not None:
+        cls = type(pl_module)
+        meta["model_class"] = f"{cls.__module__}.{cls.__qualname__}"
     logger = trainer.logger
     if isinstance(logger, MLFlowLogger):
         meta.update(
@@ -35,7 +38,7 @@ def run_metadata(trainer: L.Trainer) -> dict[str, Any]:
             if hasattr(dm, key):
                 meta[key] = getattr(dm, key)
         header = getattr(dm, "header", {}) or {}
-        for key in ("robot_sha256", "actuation", "control_period"):
+        for key in ("robot_sha256", "actuation", "control_period", "robot_mjcf", "site"):
             if key in header:
                 value = header[key]
                 meta[key] = value.item() if hasattr(value, "item") else value
@@ -88,5 +91,5 @@ class RunCheckpoint(ModelCheckpoint):
         super().setup(trainer, pl_module, stage)
 
     def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict) -> None:
-        checkpoint[CKPT_KEY] = run_metadata(trainer)
+        checkpoint[CKPT_KEY] = run_metadata(trainer, pl_module)
         super().on_save_checkpoint(trainer, pl_module, checkpoint)

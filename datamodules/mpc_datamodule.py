@@ -42,9 +42,7 @@ class _IndexedTensors(Dataset):
         return {k: v[idx] for k, v in self.tensors.items()}
 
 
-def split_episodes(
-    indices: list[int], val_fraction: float, test_fraction: float, seed: int
-) -> dict[str, list[int]]:
+def split_episodes(indices: list[int], val_fraction: float, test_fraction: float, seed: int) -> dict[str, list[int]]:
     """Seeded split of episode indices into train / val / test (sorted lists)."""
     if not (0 <= val_fraction < 1 and 0 <= test_fraction < 1 and val_fraction + test_fraction < 1):
         raise ValueError(f"bad split fractions val={val_fraction}, test={test_fraction}")
@@ -53,9 +51,7 @@ def split_episodes(
     n_val = int(round(val_fraction * n))
     n_test = int(round(test_fraction * n))
     if n - n_val - n_test < 1:
-        raise ValueError(
-            f"{n} episodes are too few for a split with val={val_fraction}, test={test_fraction}"
-        )
+        raise ValueError(f"{n} episodes are too few for a split with val={val_fraction}, test={test_fraction}")
     return {
         "test": sorted(order[:n_test].tolist()),
         "val": sorted(order[n_test : n_test + n_val].tolist()),

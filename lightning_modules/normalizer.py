@@ -35,9 +35,7 @@ class Normalizer(nn.Module):
         mean = torch.as_tensor(mean).reshape(-1)
         std = torch.as_tensor(std).reshape(-1)
         if mean.numel() != self.dim or std.numel() != self.dim:
-            raise ValueError(
-                f"normalizer of dim {self.dim} got mean of {mean.numel()} and std of {std.numel()} values"
-            )
+            raise ValueError(f"normalizer of dim {self.dim} got mean of {mean.numel()} and std of {std.numel()} values")
         if not (torch.isfinite(mean).all() and torch.isfinite(std).all()):
             raise ValueError("normalization statistics must be finite")
         self.mean.copy_(mean.to(self.mean))

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
+from torchmetrics import MeanMetric
 
 from .components import MLP, GRUNet
 from .metrics import make_metrics
@@ -76,6 +77,7 @@ class BCPolicy(L.LightningModule):
         self.train_metrics = make_metrics(output_dim, prefix="train/")
         self.val_metrics = make_metrics(output_dim, prefix="val/")
         self.test_metrics = make_metrics(output_dim, prefix="test/")
+        self.loss_means = nn.ModuleDict({f"{stage}_loss": MeanMetric() for stage in ("train", "val", "test")})
 
     # ----------------------------------------------------------------- normalisation
     def set_normalization(self, obs_mean: Tensor, obs_std: Tensor, act_mean: Tensor, act_std: Tensor) -> None:
@@ -127,9 +129,7 @@ class BCPolicy(L.LightningModule):
             raise ValueError(f"model window={window} but data window={datamodule.window}: they must match")
         observation = getattr(datamodule, "observation", None)
         if observation is not None and observation != self.hparams.observation:
-            raise ValueError(
-                f"model observation={self.hparams.observation!r} but data observation={observation!r}"
-            )
+            raise ValueError(f"model observation={self.hparams.observation!r} but data observation={observation!r}")
 
     # ----------------------------------------------------------------- forward
     def net_forward(self, obs_n: Tensor) -> Tensor:
@@ -181,30 +181,45 @@ class BCPolicy(L.LightningModule):
         preds = self.act_norm.denormalize(pred_n.detach())
         return loss, preds, act
 
-    def _shared_step(self, batch: Mapping[str, Tensor], stage: str) -> Tensor:
+    def _shared_step(self, batch: Mapping[str, Tensor], stage: str, batch_idx: int) -> Tensor:
+        """Update the stage's metrics and loss mean; log once per epoch (see ``_log_epoch``).
+
+        ``self.log`` costs ~0.3 ms a call in Lightning 2.6, so logging the 11 metrics and the loss
+        every step tripled the epoch time of MLP_Deep (``mpc-clone benchmark train``). Metrics and
+        the loss mean are torchmetrics objects updated per step and logged at epoch end; the
+        training step loss goes to the progress bar every ``log_every_n_steps`` steps.
+        """
         loss, preds, targets = self.model_step(batch)
-        metrics = getattr(self, f"{stage}_metrics")
-        metrics.update(preds, targets)
-        # batch_size = number of valid rows, so the epoch loss is a per-step average.
-        self.log(
-            f"{stage}/loss",
-            loss,
-            on_step=stage == "train",
-            on_epoch=True,
-            prog_bar=True,
-            batch_size=preds.shape[0],
-        )
-        self.log_dict(metrics, on_step=False, on_epoch=True)
+        getattr(self, f"{stage}_metrics").update(preds, targets)
+        # weighted by the number of valid rows, so the epoch loss is a per-step average
+        self.loss_means[f"{stage}_loss"].update(loss.detach(), weight=preds.shape[0])
+        if stage == "train" and self._trainer is not None and batch_idx % self.trainer.log_every_n_steps == 0:
+            self.log("train/loss_step", loss.detach(), on_step=True, on_epoch=False, prog_bar=True)
         return loss
 
+    def _log_epoch(self, stage: str) -> None:
+        self.log(
+            f"{stage}/loss", self.loss_means[f"{stage}_loss"], on_step=False, on_epoch=True, prog_bar=stage != "test"
+        )
+        self.log_dict(getattr(self, f"{stage}_metrics"), on_step=False, on_epoch=True)
+
     def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
-        return self._shared_step(batch, "train")
+        return self._shared_step(batch, "train", batch_idx)
 
     def validation_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
-        return self._shared_step(batch, "val")
+        return self._shared_step(batch, "val", batch_idx)
 
     def test_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
-        return self._shared_step(batch, "test")
+        return self._shared_step(batch, "test", batch_idx)
+
+    def on_train_epoch_end(self) -> None:
+        self._log_epoch("train")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_epoch("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_epoch("test")
 
     def predict_step(self, batch: Any, batch_idx: int, dataloader_idx: int = 0) -> Tensor:
         """Return raw actions for ``batch["obs"]`` (a bare tensor or ``(obs, ...)`` also works)."""
@@ -218,9 +233,7 @@ class BCPolicy(L.LightningModule):
 
     # ----------------------------------------------------------------- optim
     def configure_optimizers(self) -> Any:
-        optimizer = torch.optim.AdamW(
-            self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay
-        )
+        optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
         if self.hparams.scheduler is None:
             return optimizer
         max_epochs = self.trainer.max_epochs

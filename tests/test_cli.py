@@ -26,7 +26,5 @@ def test_bad_robot_is_one_clear_error(tmp_path, capsys):
 
 
 def test_console_script_is_installed():
-    res = subprocess.run(
-        [sys.executable, "-m", "mpc_clone.workflows.cli", "--help"], capture_output=True, text=True
-    )
+    res = subprocess.run([sys.executable, "-m", "mpc_clone.workflows.cli", "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "benchmark" in res.stdout and "demo" in res.stdout

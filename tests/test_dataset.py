@@ -26,9 +26,7 @@ def _assert_same(a, b):
     assert sorted(a) == sorted(b)
     for i in a:
         for key in ("states", "targets", "actions", "torques", "ee_pos", "valid", "saturated", "q_target"):
-            np.testing.assert_array_equal(
-                getattr(a[i], key), getattr(b[i], key), err_msg=f"episode {i} {key}"
-            )
+            np.testing.assert_array_equal(getattr(a[i], key), getattr(b[i], key), err_msg=f"episode {i} {key}")
 
 
 @pytest.fixture(scope="module")
@@ -115,10 +113,7 @@ def test_kill_9_then_resume(tmp_path, one_worker_file, paper_robot):
     assert 0 < info.episodes < 60 and not info.complete
     for rec in iter_episodes(path):
         assert len(rec) == 30
-    assert (
-        main(["generate", "--out", str(path), "--episodes", "60", "--seed", "5", "--steps", "30", "--resume"])
-        == 0
-    )
+    assert main(["generate", "--out", str(path), "--episodes", "60", "--seed", "5", "--steps", "30", "--resume"]) == 0
     done = validate(path)
     assert done.complete and done.episodes == 60
     recs = _arrays(path)

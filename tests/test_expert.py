@@ -51,9 +51,7 @@ def test_stop_at_first_entry_like_the_paper(paper_robot):
     expert = Expert(paper_robot)
     sim = ArmSim(paper_robot, "bias")
     spec = make_episode(paper_robot, make_sampler("auto", expert.ik), seed=3, index=0)
-    traj = run_expert_episode(
-        expert, sim, spec.target.position, spec.q0, steps=150, stop_tol=0.02, ik=spec.target.ik
-    )
+    traj = run_expert_episode(expert, sim, spec.target.position, spec.q0, steps=150, stop_tol=0.02, ik=spec.target.ik)
     assert traj.reached and len(traj) < 150
     errors = np.linalg.norm(traj.ee_pos - spec.target.position, axis=1)
     assert np.all(errors >= 0.02)  # every recorded step is before the first entry

@@ -93,9 +93,7 @@ def test_qp_optimum_by_brute_force_active_sets():
 
 def test_infeasible_bounds_are_reported_not_applied():
     mpc = LinearMPC(2)
-    sol = mpc.solve(
-        np.zeros(4), np.array([1.0, 1.0, 0, 0]), np.eye(2), np.array([1.0, 1.0]), np.array([-1.0, -1.0])
-    )
+    sol = mpc.solve(np.zeros(4), np.array([1.0, 1.0, 0, 0]), np.eye(2), np.array([1.0, 1.0]), np.array([-1.0, -1.0]))
     assert not sol.solved
     assert np.all(np.isnan(sol.u))
 

@@ -283,7 +283,7 @@ def test_tiny_fit_learns_linear_map_and_logs_metrics():
 
     logged = trainer.callback_metrics
     assert {
-        "train/loss_epoch",
+        "train/loss",
         "val/loss",
         "val/mse",
         "val/rmse",

@@ -46,7 +46,7 @@ def test_fit_leaves_a_complete_mlflow_run(fitted):
     tmp, client, run = fitted
     assert run.info.status == "FINISHED" and run.info.run_name == "mlp_deep"
     assert "val/mse" in run.data.metrics and "val/direction_accuracy" in run.data.metrics
-    assert "train/loss_epoch" in run.data.metrics
+    assert "train/loss" in run.data.metrics
     params = run.data.params
     assert params["config/model.init_args.hidden_dims"] == "[256, 128, 64, 32]"
     assert params["config/data.view"] == "flat"
@@ -61,8 +61,7 @@ def test_fit_leaves_a_complete_mlflow_run(fitted):
     local = list((tmp / "checkpoints" / run.info.run_id).glob("*.ckpt"))
     assert {p.name for p in local} >= {"last.ckpt"}
     config = yaml.safe_load(
-        client.download_artifacts(run.info.run_id, "config.yaml", str(tmp))
-        and (tmp / "config.yaml").read_text()
+        client.download_artifacts(run.info.run_id, "config.yaml", str(tmp)) and (tmp / "config.yaml").read_text()
     )
     assert config["model"]["class_path"] == "mpc_clone.lightning_modules.MLPPolicy"
 

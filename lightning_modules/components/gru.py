@@ -16,9 +16,7 @@ class GRUNet(nn.Module):
         dropout: Dropout between GRU layers (only used when ``layers > 1``).
     """
 
-    def __init__(
-        self, input_dim: int, output_dim: int, hidden: int, layers: int, dropout: float = 0.0
-    ) -> None:
+    def __init__(self, input_dim: int, output_dim: int, hidden: int, layers: int, dropout: float = 0.0) -> None:
         super().__init__()
         if layers < 1:
             raise ValueError(f"layers must be >= 1, got {layers}")

@@ -136,9 +136,7 @@ class DatasetWriter:
             want = header.get(key)
             if have is None or str(have) != str(want):
                 self._f.close()
-                raise DatasetError(
-                    f"cannot resume {self.path}: its {key} is {have} but this run asks for {want}"
-                )
+                raise DatasetError(f"cannot resume {self.path}: its {key} is {have} but this run asks for {want}")
 
     def done_indices(self) -> set[int]:
         """Episode indices already written or skipped."""
@@ -218,9 +216,7 @@ def _header(f: h5py.File, path: Path) -> dict:
         raise DatasetError(f"{path}: no schema_version attribute: not an mpc-clone dataset")
     version = int(f.attrs["schema_version"])
     if version != SCHEMA_VERSION:
-        raise DatasetError(
-            f"{path}: unknown schema version {version} (this mpc-clone reads {SCHEMA_VERSION})"
-        )
+        raise DatasetError(f"{path}: unknown schema version {version} (this mpc-clone reads {SCHEMA_VERSION})")
     missing = [k for k in FILE_ATTRS if k not in f.attrs]
     if missing:
         raise DatasetError(f"{path}: missing file attributes {missing}")
@@ -264,9 +260,7 @@ def _check_episode(g: h5py.Group, n: int, where: str) -> int:
         ds = g[key]
         want = tail(n)
         if ds.ndim != 1 + len(want) or tuple(ds.shape[1:]) != want:
-            raise DatasetError(
-                f"{where}/{key}: shape {ds.shape}, expected (T, {', '.join(map(str, want))})"[:200]
-            )
+            raise DatasetError(f"{where}/{key}: shape {ds.shape}, expected (T, {', '.join(map(str, want))})"[:200])
         if np.dtype(ds.dtype) != np.dtype(dtype):
             raise DatasetError(f"{where}/{key}: dtype {ds.dtype}, expected {dtype}")
         if t is None:
@@ -298,17 +292,13 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
             n = int(head["n_joints"])
             robot_hash = hashlib.sha256(str(head["robot_mjcf"]).encode()).hexdigest()
             if robot_hash != head["robot_sha256"]:
-                raise DatasetError(
-                    f"{p}: robot_sha256 does not match the stored MJCF (file edited or corrupt)"
-                )
+                raise DatasetError(f"{p}: robot_sha256 does not match the stored MJCF (file edited or corrupt)")
             if first is None:
                 first = head
             else:
                 for key in ("robot_sha256", "n_joints", "actuation", "control_period", "profile"):
                     if str(head[key]) != str(first[key]):
-                        raise DatasetError(
-                            f"{p}: {key} {head[key]!r} differs from {paths[0]}'s {first[key]!r}"
-                        )
+                        raise DatasetError(f"{p}: {key} {head[key]!r} differs from {paths[0]}'s {first[key]!r}")
             complete &= bool(head.get("complete", False))
             for name, g in f[EPISODES].items():
                 where = f"{p}:/{EPISODES}/{name}"
@@ -339,9 +329,7 @@ def iter_episodes(path: str | Path | Iterable[str | Path]) -> Iterator[EpisodeRe
                 _check_episode(g, n, f"{p}:/{EPISODES}/{name}")
                 data = {key: g[key][()] for key in STEP_FIELDS}
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
-                yield EpisodeRecord(
-                    index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data
-                )
+                yield EpisodeRecord(index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data)
 
 
 def read_header(path: str | Path | Iterable[str | Path]) -> dict:

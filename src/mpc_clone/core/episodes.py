@@ -1,8 +1,10 @@
 """Seeded episode specifications: what episode ``i`` of a run with ``seed`` starts from and aims at.
 
-Episode ``i`` depends only on ``(seed, i)`` (a NumPy ``SeedSequence`` with spawn key ``i``), so
-episodes can be made in any order, by any number of workers, and every controller evaluated with
-the same seed sees the same targets and initial states.
+Episode ``i`` depends only on ``(seed, stream, i)`` (a NumPy ``SeedSequence`` with spawn key
+``(stream, i)``), so episodes can be made in any order, by any number of workers, and every
+controller evaluated with the same seed sees the same targets and initial states. Data
+generation draws from stream 0 and evaluation from stream 1, so evaluating with the seed the data
+was made with does not replay the training targets.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import CylindricalSampler, JointSpaceSampler, Target
 
 INITIAL_MODES = ("zero", "random")
+DATA_STREAM, EVAL_STREAM = 0, 1
 
 
-def episode_rng(seed: int, index: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(index),)))
+def episode_rng(seed: int, index: int, stream: int = DATA_STREAM) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(stream), int(index))))
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,7 @@ def make_episode(
     initial: str = "zero",
     init_margin: float = 0.1,
     init_velocity: float = 0.0,
+    stream: int = DATA_STREAM,
 ) -> EpisodeSpec:
     """Spec of episode ``index``.
 
@@ -50,10 +54,11 @@ def make_episode(
             limits less ``init_margin`` of each range, velocities uniform in +-``init_velocity``).
         init_margin: fraction of each joint range kept free at both ends for random starts.
         init_velocity: bound of random initial joint velocities in rad/s.
+        stream: random stream (``DATA_STREAM`` for generation, ``EVAL_STREAM`` for evaluation).
     """
     if initial not in INITIAL_MODES:
         raise ValueError(f"initial must be one of {INITIAL_MODES}, got {initial!r}")
-    rng = episode_rng(seed, index)
+    rng = episode_rng(seed, index, stream)
     target = sampler.sample(rng)
     if initial == "zero":
         q0, qd0 = robot.clip_to_limits(np.zeros(robot.n)), np.zeros(robot.n)

@@ -57,9 +57,7 @@ def run_expert(
     t0 = time.perf_counter()
     for i in range(episodes):
         spec = make_episode(robot, samp, seed, i, initial=initial)
-        traj = run_expert_episode(
-            expert, sim, spec.target.position, spec.q0, spec.qd0, steps, ik=spec.target.ik
-        )
+        traj = run_expert_episode(expert, sim, spec.target.position, spec.q0, spec.qd0, steps, ik=spec.target.ik)
         errors = np.linalg.norm(traj.ee_pos - spec.target.position, axis=1)
         finals.append(traj.final_error)
         firsts.append(min(float(errors.min(initial=np.inf)), traj.final_error))

@@ -7,8 +7,6 @@ workers, any shard split and any resume produce identical arrays.
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -18,6 +16,7 @@ from pathlib import Path
 from mpc_clone import __version__
 from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
 from mpc_clone.core.episodes import make_episode
+from mpc_clone.core.evaluation import worker_context
 from mpc_clone.core.expert import Expert, run_expert_episode
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
@@ -86,9 +85,7 @@ class EpisodeMaker:
 
     def make(self, index: int) -> tuple[int, EpisodeRecord | None, float]:
         p = self.profile
-        spec = make_episode(
-            self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity
-        )
+        spec = make_episode(self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity)
         traj = run_expert_episode(
             self.expert,
             self.sim,
@@ -256,8 +253,7 @@ def generate(
             for i in todo:
                 consume(*maker.make(i))
         else:
-            ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-            with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+            with worker_context().Pool(workers, initializer=_init_worker, initargs=args) as pool:
                 for result in pool.imap(_make_in_worker, todo, chunksize=1):
                     consume(*result)
         writer.finish()

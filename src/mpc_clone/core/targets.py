@@ -94,9 +94,7 @@ class JointSpaceSampler:
             t = _accept(self.ik, robot.fk(rng.uniform(lo, hi)))
             if t is not None:
                 return t
-        raise UnreachableTargetError(
-            f"IK reached none of {self.max_tries} joint-space targets on {robot.source}"
-        )
+        raise UnreachableTargetError(f"IK reached none of {self.max_tries} joint-space targets on {robot.source}")
 
 
 def make_sampler(kind: str, ik: IKSolver) -> CylindricalSampler | JointSpaceSampler:

@@ -43,9 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=0)
     be.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
 
-    bg = bench_sub.add_parser(
-        "generate", help="labelled samples/s for 1 and 2 workers, fast vs paper-style MPC"
-    )
+    bg = bench_sub.add_parser("generate", help="labelled samples/s for 1 and 2 workers, fast vs paper-style MPC")
     _robot_args(bg)
     bg.add_argument("--episodes", type=int, default=40, help="episodes per measured run")
     bg.add_argument("--seed", type=int, default=0)
@@ -60,12 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--resume", action="store_true", help="complete an interrupted file")
     gen.add_argument("--profile", choices=sorted(PROFILES), default=DEFAULT_PROFILE)
     gen.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
-    gen.add_argument(
-        "--steps", type=int, default=None, help="control steps per episode (profile default 150)"
-    )
-    gen.add_argument(
-        "--init-margin", type=float, default=None, help="random starts: fraction of range kept free"
-    )
+    gen.add_argument("--steps", type=int, default=None, help="control steps per episode (profile default 150)")
+    gen.add_argument("--init-margin", type=float, default=None, help="random starts: fraction of range kept free")
     gen.add_argument("--init-velocity", type=float, default=None, help="random starts: |qd0| bound, rad/s")
     gen.add_argument("--sampler", choices=("auto", "cylindrical", "joint"), default=None)
     gen.add_argument("--mpc", choices=MPC_KINDS, default="fast", help=argparse.SUPPRESS)
@@ -86,7 +80,8 @@ LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
 def _lightning(argv: list[str], console: Console, from_command_line: bool) -> int:
     """fit/validate/test/predict go to LightningCLI unchanged (its own --help, --print_config)."""
-    from mpc_clone.workflows.train_cli import CheckpointError, cli_main
+    from mpc_clone.lightning_modules.closed_loop import CheckpointError
+    from mpc_clone.workflows.train_cli import cli_main
 
     try:
         # LightningCLI reads sys.argv itself when run from the shell; args= is for Python callers

@@ -90,9 +90,7 @@ def bench_generate(console: Console, robot: Robot, episodes: int, seed: int) -> 
     table.add_column("1 worker", justify="right")
     table.add_column("2 workers", justify="right")
     table.add_row("fast MPC (CasADi-built QP + OSQP)", f"{rates['fast/1']:.0f}", f"{rates['fast/2']:.0f}")
-    table.add_row(
-        "paper-style Opti('conic') MPC", f"{rates['reference/1']:.0f}", f"{rates['reference/2']:.0f}"
-    )
+    table.add_row("paper-style Opti('conic') MPC", f"{rates['reference/1']:.0f}", f"{rates['reference/2']:.0f}")
     table.add_row(
         "ratio fast / paper-style",
         f"{rates['fast/1'] / rates['reference/1']:.2f}x",
@@ -100,7 +98,5 @@ def bench_generate(console: Console, robot: Robot, episodes: int, seed: int) -> 
     )
     console.print(table)
     paper_size = 1715 * 150 / rates["fast/2"]
-    console.print(
-        f"a paper-size set (1,715 episodes x 150 steps) takes about {paper_size:.0f} s with 2 workers"
-    )
+    console.print(f"a paper-size set (1,715 episodes x 150 steps) takes about {paper_size:.0f} s with 2 workers")
     return rates

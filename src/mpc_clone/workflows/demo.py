@@ -18,9 +18,7 @@ def run_demo(robot: Robot, episodes: int, seed: int, actuation: str, console: Co
         TextColumn("expert episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
     ) as progress:
         task = progress.add_task("run", total=episodes)
-        summary = run_expert(
-            robot, episodes, seed, actuation=actuation, on_episode=lambda i, t: progress.advance(task)
-        )
+        summary = run_expert(robot, episodes, seed, actuation=actuation, on_episode=lambda i, t: progress.advance(task))
     lat = percentiles_us(summary.solve_time_s)
     table = Table(title="Expert vs the paper's expert (SPEC §4)")
     table.add_column("controller")

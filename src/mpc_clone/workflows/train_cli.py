@@ -2,36 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import torch
 from lightning.pytorch.callbacks import RichModelSummary, RichProgressBar
 from lightning.pytorch.cli import ArgsType, LightningCLI
 
-from mpc_clone.callbacks import CKPT_KEY, RunCheckpoint
+from mpc_clone.callbacks import RunCheckpoint
 from mpc_clone.datamodules import MPCDataModule
 from mpc_clone.lightning_modules import BCPolicy
+from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
 from mpc_clone.workflows.tracking import MLflowSaveConfigCallback
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
-
-
-class CheckpointError(FileNotFoundError):
-    """A checkpoint given with --ckpt_path is missing or not an mpc-clone checkpoint."""
-
-
-def read_checkpoint_meta(path: str | Path) -> dict:
-    """The ``mpc_clone`` section of a checkpoint (MLflow run, observation, view...)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many types for a corrupt file
-        raise CheckpointError(f"{path} is not a readable checkpoint ({exc})") from exc
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise CheckpointError(f"{path} is not a Lightning checkpoint")
-    return dict(ckpt.get(CKPT_KEY, {}))
 
 
 class MpcCLI(LightningCLI):
@@ -48,13 +28,13 @@ class MpcCLI(LightningCLI):
         if sub is None or sub == "fit":
             cfg = self.config.get(sub, self.config) if sub else self.config
             if sub == "fit" and cfg.get("ckpt_path"):
-                read_checkpoint_meta(cfg["ckpt_path"])  # resuming: fail early on a bad path
+                checkpoint_meta(cfg["ckpt_path"])  # resuming: fail early on a bad path
             return
         cfg = self.config[sub]
         ckpt_path = cfg.get("ckpt_path")
         if not ckpt_path or ckpt_path in ("best", "last"):
             return
-        meta = read_checkpoint_meta(ckpt_path)
+        meta = checkpoint_meta(ckpt_path)
         logger = cfg.get("trainer", {}).get("logger")
         run_id = meta.get("mlflow_run_id")
         if run_id and logger is not None and hasattr(logger, "init_args"):
@@ -62,6 +42,14 @@ class MpcCLI(LightningCLI):
             logger.init_args.run_id = run_id
             if meta.get("mlflow_tracking_uri") and not logger.init_args.get("tracking_uri"):
                 logger.init_args.tracking_uri = meta["mlflow_tracking_uri"]
+
+    def _instantiate_trainer(self, config: dict, callbacks: list):
+        # the rich bar is a default, not a requirement: --trainer.enable_progress_bar false wins
+        if config.get("enable_progress_bar") is False:
+            self.trainer_defaults["callbacks"] = [
+                c for c in self.trainer_defaults.get("callbacks", []) if not isinstance(c, RichProgressBar)
+            ]
+        return super()._instantiate_trainer(config, callbacks)
 
 
 def cli_main(args: ArgsType = None, run: bool = True) -> MpcCLI:

@@ -1,0 +1,187 @@
+"""Closed-loop MuJoCo evaluation of the policy being trained, through the shared core evaluator.
+
+At the end of ``fit`` the best checkpoint is evaluated on seeded episodes of the data's robot and
+actuation mode, next to the expert on the same episodes (cached), and the run gets
+``eval/success@<eps>``, errors, latencies, the per-episode JSON and four figures. With
+``every_n_epochs`` a smaller evaluation also runs during training and is logged from
+``on_validation_epoch_end``, so ``ModelCheckpoint(monitor="eval/success@0.02", mode="max")`` can
+select on it.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from functools import partial
+from typing import Any
+
+import lightning.pytorch as L
+from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities import rank_zero_info
+
+from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, EvalResult, evaluate, evaluate_expert_cached
+from mpc_clone.core.robot import Robot
+from mpc_clone.lightning_modules.closed_loop import ModulePolicy, load_checkpoint_policy
+
+
+def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, float]:
+    """Flat scalar metrics of an evaluation summary (``eval/success@0.02``, ...)."""
+    out = {f"{prefix}success@{k}": v for k, v in summary["success_rate"].items()}
+    out.update({f"{prefix}first_passage@{k}": v for k, v in summary["first_passage_rate"].items()})
+    out[f"{prefix}mean_final_error_m"] = summary["mean_final_error_m"]
+    out[f"{prefix}mean_tracking_error_m"] = summary["mean_tracking_error_m"]
+    out[f"{prefix}failed_episodes"] = float(summary["failed_episodes"])
+    for k, v in (summary.get("latency_us") or {}).items():
+        out[f"{prefix}latency_us_{k}"] = v
+    return {k: float(v) for k, v in out.items() if v is not None}
+
+
+class ClosedLoopEvalCallback(Callback):
+    """Evaluate the policy in closed loop at the end of fit (and every ``every_n_epochs``).
+
+    Args:
+        episodes: episodes of the final evaluation.
+        steps: control steps per episode.
+        seed: evaluation seed (targets and starts; the same for the expert).
+        protocol: ``paper`` (q = 0 start) or ``random-start``.
+        tolerances: success tolerances in m.
+        every_n_epochs: also evaluate every this many epochs (``None``: only at the end).
+        periodic_episodes: episodes of each periodic evaluation.
+        workers: evaluation worker processes.
+        latency_decisions: batch-1 decisions timed at the end of fit (0 to skip).
+        figures: log the figures to the run.
+        render: episodes to render into a GIF artifact when an off-screen backend exists.
+    """
+
+    def __init__(
+        self,
+        episodes: int = 200,
+        steps: int = 150,
+        seed: int = 0,
+        protocol: str = "paper",
+        tolerances: list[float] = list(TOLERANCES),  # noqa: B006 (copied)
+        every_n_epochs: int | None = None,
+        periodic_episodes: int = 50,
+        workers: int = 2,
+        latency_decisions: int = 2000,
+        figures: bool = True,
+        render: int = 0,
+    ) -> None:
+        super().__init__()
+        self.episodes, self.steps, self.seed, self.protocol = episodes, steps, seed, protocol
+        self.tolerances = [float(t) for t in tolerances]
+        self.every_n_epochs, self.periodic_episodes = every_n_epochs, periodic_episodes
+        self.workers, self.latency_decisions = workers, latency_decisions
+        self.figures, self.render = figures, render
+        self.result: EvalResult | None = None
+        self.expert: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _robot_and_config(self, trainer: L.Trainer, episodes: int) -> tuple[Robot, EvalConfig]:
+        header = getattr(trainer.datamodule, "header", None)
+        if not header:
+            raise RuntimeError("ClosedLoopEvalCallback needs an MPCDataModule (robot and actuation come from the data)")
+        robot = Robot(xml=str(header["robot_mjcf"]), site=str(header["site"]))
+        cfg = EvalConfig(
+            episodes=episodes,
+            steps=self.steps,
+            seed=self.seed,
+            protocol=self.protocol,
+            actuation=str(header["actuation"]),
+            control_period=float(header["control_period"]),
+            tolerances=tuple(self.tolerances),
+            workers=self.workers,
+            record_qpos=self.render,
+        )
+        return robot, cfg
+
+    # ------------------------------------------------------------------ periodic
+    def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self.every_n_epochs or trainer.sanity_checking:
+            return
+        if (trainer.current_epoch + 1) % self.every_n_epochs:
+            return
+        value = None
+        if trainer.is_global_zero:
+            robot, cfg = self._robot_and_config(trainer, self.periodic_episodes)
+            was_training = pl_module.training
+            cfg.workers = 1  # the module in memory: in this process
+            try:
+                policy = ModulePolicy(pl_module, name=type(pl_module).__name__)
+                res = evaluate(robot, lambda _r: policy, cfg, name=policy.name, latency_decisions=0)
+            finally:
+                pl_module.train(was_training)
+            value = eval_metrics(res.summary)
+        value = trainer.strategy.broadcast(value)
+        for key in (f"eval/success@{t}" for t in self.tolerances):
+            pl_module.log(key, value[key], on_epoch=True, sync_dist=False)
+        pl_module.log("eval/mean_final_error_m", value["eval/mean_final_error_m"], on_epoch=True)
+
+    # ------------------------------------------------------------------ end of fit
+    def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.is_global_zero:
+            return
+        best = getattr(trainer.checkpoint_callback, "best_model_path", "") if trainer.checkpoint_callback else ""
+        was_training = pl_module.training
+        robot, cfg = self._robot_and_config(trainer, self.episodes)
+        name = type(pl_module).__name__
+        if best:  # workers load the best checkpoint themselves
+            factory = partial(load_checkpoint_policy, best, name=name)
+        else:  # no checkpoint: the module in memory, in this process
+            cfg.workers = 1
+            policy = ModulePolicy(pl_module, name=name)
+            factory = lambda _r: policy  # noqa: E731
+        try:
+            self.result = evaluate(robot, factory, cfg, name, self.latency_decisions)
+        finally:
+            pl_module.train(was_training)
+        self.expert = evaluate_expert_cached(robot, cfg, latency_decisions=self.latency_decisions)
+        summary = self.result.summary
+        metrics = eval_metrics(summary)
+        metrics.update({f"expert/success@{k}": v for k, v in self.expert["success_rate"].items()})
+        rank_zero_info(
+            "closed-loop: "
+            + ", ".join(f"success@{k} {100 * v:.1f}%" for k, v in summary["success_rate"].items())
+            + f", mean final error {100 * summary['mean_final_error_m']:.2f} cm"
+        )
+        logger = trainer.logger
+        if logger is None:
+            return
+        with warnings.catch_warnings():  # MLflow forbids "@": Lightning logs eval/success@0.02 as eval/success0.02
+            warnings.filterwarnings("ignore", message=".*special characters in metric name.*")
+            logger.log_metrics(metrics, step=trainer.global_step)
+        if isinstance(logger, MLFlowLogger):
+            self._log_artifacts(logger, robot)
+
+    def _log_artifacts(self, logger: MLFlowLogger, robot: Robot) -> None:
+        assert self.result is not None and self.expert is not None
+        client, run_id = logger.experiment, logger.run_id
+        client.log_text(run_id, self.result.to_json(), "eval/policy.json")
+        expert_summary = {k: v for k, v in self.expert.items() if k != "per_episode"}
+        client.log_text(run_id, json.dumps(expert_summary, indent=2), "eval/expert.json")
+        if self.figures:
+            import matplotlib.pyplot as plt
+
+            from mpc_clone.callbacks.eval_figures import evaluation_figures
+
+            for name, fig in evaluation_figures(self.result, self.expert).items():
+                client.log_figure(run_id, fig, f"eval/{name}")
+                plt.close(fig)
+        if self.render:
+            self._log_render(client, run_id, robot)
+
+    def _log_render(self, client, run_id: str, robot: Robot) -> None:
+        import tempfile
+        from pathlib import Path
+
+        from mpc_clone.core.render import render_episodes
+
+        assert self.result is not None
+        import numpy as np
+
+        episodes = [(np.array(e.qpos), np.array(e.target)) for e in self.result.episodes if e.qpos]
+        with tempfile.TemporaryDirectory() as tmp:
+            path = render_episodes(robot, episodes[: self.render], Path(tmp) / "episodes.gif")
+            if path is not None:
+                client.log_artifact(run_id, str(path), "eval")

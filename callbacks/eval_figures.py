@@ -1,0 +1,103 @@
+"""Figures of a closed-loop evaluation (matplotlib, Agg backend: no display needed)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mpc_clone.core.evaluation import EvalResult  # noqa: E402
+
+PAPER_EXPERT = {"0.02": 0.903, "0.03": 0.945, "0.05": 0.995}
+PAPER_MLP_DEEP = {"0.02": 0.6416, "0.03": 0.7048, "0.05": 0.8498}
+
+
+def success_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure:
+    """Success rate by tolerance: this policy, the expert, and the paper's numbers."""
+    tols = list(policy["success_rate"])
+    x = np.arange(len(tols))
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    rows = [
+        (policy["controller"], [policy["success_rate"][t] for t in tols]),
+        ("expert (same targets)", [expert["success_rate"].get(t, np.nan) for t in tols]),
+        ("paper MLP_Deep", [PAPER_MLP_DEEP.get(t, np.nan) for t in tols]),
+        ("paper expert", [PAPER_EXPERT.get(t, np.nan) for t in tols]),
+    ]
+    width = 0.8 / len(rows)
+    for i, (label, vals) in enumerate(rows):
+        ax.bar(x + (i - 1.5) * width, np.array(vals) * 100, width, label=label)
+    ax.set_xticks(x, [f"{float(t) * 100:.0f} cm" for t in tols])
+    ax.set_ylabel("success (final error) %")
+    ax.set_ylim(0, 130)
+    ax.legend(fontsize=7, loc="upper center", ncol=2)
+    ax.set_title(f"closed-loop success, {policy['episodes']} episodes, {policy['protocol']} protocol")
+    fig.tight_layout()
+    return fig
+
+
+def error_cdf_figure(policy: EvalResult, expert_finals: list[float]) -> plt.Figure:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for label, finals in (
+        (policy.summary["controller"], [e.final_error for e in policy.episodes]),
+        ("expert", expert_finals),
+    ):
+        v = np.sort(np.asarray(finals, dtype=float)) * 100
+        ax.step(v, np.arange(1, len(v) + 1) / max(len(v), 1), where="post", label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("final end-effector error (cm)")
+    ax.set_ylabel("fraction of episodes")
+    for tol in policy.summary["success_rate"]:
+        ax.axvline(float(tol) * 100, color="grey", lw=0.5, ls=":")
+    ax.legend()
+    ax.set_title("final-error CDF")
+    fig.tight_layout()
+    return fig
+
+
+def latency_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    names = [policy["controller"], "expert"]
+    stats = [policy.get("latency_us") or {}, expert.get("latency_us") or {}]
+    keys = ["p50", "p95", "p99", "mean"]
+    x = np.arange(len(keys))
+    for i, (name, st) in enumerate(zip(names, stats, strict=True)):
+        ax.bar(x + (i - 0.5) * 0.4, [st.get(k, np.nan) for k in keys], 0.4, label=name)
+    ax.set_xticks(x, keys)
+    ax.set_yscale("log")
+    ax.set_ylabel("decision latency (µs, batch 1, 1 thread)")
+    ax.legend()
+    ax.set_title("latency per control step")
+    fig.tight_layout()
+    return fig
+
+
+def error_over_time_figure(policy: EvalResult, expert_episodes: list[dict], count: int = 5) -> plt.Figure:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, ep in enumerate(policy.episodes[:count]):
+        c = colors[i % len(colors)]
+        ax.plot(np.asarray(ep.errors) * 100, color=c, label=f"episode {ep.index}")
+        if i < len(expert_episodes):
+            ax.plot(np.asarray(expert_episodes[i]["errors"]) * 100, color=c, ls="--", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel("control step")
+    ax.set_ylabel("end-effector error (cm)")
+    ax.set_title("error over time (solid: policy, dashed: expert)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def evaluation_figures(policy: EvalResult, expert: dict[str, Any]) -> dict[str, plt.Figure]:
+    """All four figures, keyed by artifact file name."""
+    expert_eps = expert.get("per_episode", [])
+    return {
+        "success_by_tolerance.png": success_figure(policy.summary, expert),
+        "final_error_cdf.png": error_cdf_figure(policy, [e["final_error"] for e in expert_eps]),
+        "latency.png": latency_figure(policy.summary, expert),
+        "error_over_time.png": error_over_time_figure(policy, expert_eps),
+    }
