@@ -98,7 +98,7 @@ class ClosedLoopEvalCallback(Callback):
 
     # ------------------------------------------------------------------ periodic
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if not self.every_n_epochs or trainer.sanity_checking:
+        if not self.every_n_epochs or trainer.sanity_checking or trainer.fast_dev_run:
             return
         if (trainer.current_epoch + 1) % self.every_n_epochs:
             return
@@ -121,6 +121,9 @@ class ClosedLoopEvalCallback(Callback):
     # ------------------------------------------------------------------ end of fit
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not trainer.is_global_zero:
+            return
+        if trainer.fast_dev_run:
+            rank_zero_info("ClosedLoopEvalCallback: fast_dev_run, no closed-loop evaluation")
             return
         best = getattr(trainer.checkpoint_callback, "best_model_path", "") if trainer.checkpoint_callback else ""
         was_training = pl_module.training

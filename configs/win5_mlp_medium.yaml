@@ -6,6 +6,17 @@ trainer:
   accelerator: cpu
   devices: 1
   log_every_n_steps: 50
+  callbacks:
+    # closed-loop MuJoCo success at the end of fit (200 episodes beside the expert) and every 10 epochs
+    - class_path: mpc_clone.callbacks.ClosedLoopEvalCallback
+      init_args:
+        episodes: 200
+        steps: 150
+        seed: 0
+        protocol: paper
+        every_n_epochs: 10
+        periodic_episodes: 20
+        workers: 2
   logger:
     class_path: mpc_clone.workflows.tracking.MpcMLFlowLogger
     init_args:

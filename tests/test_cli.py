@@ -11,10 +11,14 @@ def test_benchmark_expert_prints_ratio_and_success(capsys):
     assert "computed_torque" in out and "bias" in out
 
 
-def test_demo_runs_the_expert(capsys):
-    assert main(["demo", "--episodes", "2"]) == 0
+def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
+    args = ["demo", "--data", str(tmp_path / "demo.h5"), "--episodes", "12", "--max-epochs", "1"]
+    args += ["--eval-episodes", "4", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db", "--workers", "1"]
+    assert main(args) == 0
     out = capsys.readouterr().out
-    assert "paper's MPC expert" in out and "this expert" in out
+    assert "paper: MPC expert" in out and "MLPPolicy" in out and "expert (same episodes)" in out
+    assert (tmp_path / "demo.h5").is_file()
 
 
 def test_bad_robot_is_one_clear_error(tmp_path, capsys):

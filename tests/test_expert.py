@@ -3,7 +3,6 @@ import pytest
 
 from mpc_clone.core.episodes import make_episode
 from mpc_clone.core.expert import Expert, run_expert_episode
-from mpc_clone.core.expert_eval import run_expert
 from mpc_clone.core.sim import ArmSim
 from mpc_clone.core.targets import make_sampler
 
@@ -69,9 +68,13 @@ def test_same_seed_same_episodes(paper_robot, two_link_robot):
         assert robot.within_limits(a.q0)
 
 
-def test_run_expert_summary(paper_robot):
-    s = run_expert(paper_robot, episodes=3, seed=0, steps=120)
-    assert set(s.success_rate) == {"0.01", "0.02", "0.03", "0.05"}
-    assert s.success_rate["0.02"] == 1.0
-    assert s.first_passage_rate["0.02"] >= s.success_rate["0.02"]
-    assert len(s.solve_time_s) == 3 * 120 and s.unsolved_steps == 0
+def test_expert_through_the_shared_evaluator(paper_robot, two_link_robot):
+    from mpc_clone.core.evaluation import EvalConfig, ExpertController, evaluate
+
+    for robot in (paper_robot, two_link_robot):
+        res = evaluate(robot, ExpertController, EvalConfig(episodes=3, steps=120), "expert", latency_decisions=0)
+        s = res.summary
+        assert set(s["success_rate"]) == {"0.01", "0.02", "0.03", "0.05"}
+        assert s["success_rate"]["0.02"] == 1.0 and s["failed_episodes"] == 0
+        assert s["first_passage_rate"]["0.02"] >= s["success_rate"]["0.02"]
+        assert all(len(e.errors) == 121 for e in res.episodes)

@@ -13,14 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpc_clone.core.episodes import make_episode
+from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, ExpertController, episode_specs, evaluate
 from mpc_clone.core.expert import Expert, run_expert_episode
-from mpc_clone.core.expert_eval import TOLERANCES, ExpertRunSummary, run_expert
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION, ArmSim
-from mpc_clone.core.targets import make_sampler
 
 
 class _RecordingMPC:
@@ -43,9 +41,8 @@ def record_problems(robot: Robot, episodes: int, seed: int, actuation: str) -> l
     rec = _RecordingMPC(LinearMPC(robot.n))
     expert = Expert(robot, mpc=rec)
     sim = ArmSim(robot, actuation)
-    sampler = make_sampler("auto", expert.ik)
-    for i in range(episodes):
-        spec = make_episode(robot, sampler, seed, i)
+    specs, _ = episode_specs(robot, EvalConfig(episodes=episodes, seed=seed, actuation=actuation), range(episodes))
+    for spec in specs:
         run_expert_episode(expert, sim, spec.target.position, spec.q0, spec.qd0, 150, ik=spec.target.ik)
     return rec.problems
 
@@ -79,7 +76,7 @@ class ExpertBenchmark:
     reference_us: dict[str, float]
     solves: int
     max_control_diff: float
-    success: dict[str, ExpertRunSummary]
+    success: dict[str, dict]  # actuation mode -> evaluator summary
 
     @property
     def ratio_p50(self) -> float:
@@ -100,7 +97,13 @@ def bench_expert(
     replay(ReferenceMPC(robot.n), warm)
     fast_t, fast_u = replay(LinearMPC(robot.n), problems)
     ref_t, ref_u = replay(ReferenceMPC(robot.n), problems)
-    success = {mode: run_expert(robot, episodes, seed, actuation=mode) for mode in ACTUATION_MODES}
+    success = {}
+    for mode in ACTUATION_MODES:  # one process: the shared evaluator, in this process
+        cfg = EvalConfig(episodes=episodes, seed=seed, actuation=mode, workers=1)
+        summary = evaluate(robot, ExpertController, cfg, "expert", latency_decisions=0).summary
+        substeps = max(1, round(cfg.control_period / robot.timestep))
+        summary["clamped_fraction"] = summary["saturated_substeps"] / (episodes * cfg.steps * substeps * robot.n)
+        success[mode] = summary
     return ExpertBenchmark(
         fast_us=percentiles_us(fast_t),
         reference_us=percentiles_us(ref_t),
@@ -130,16 +133,16 @@ def render_expert_benchmark(b: ExpertBenchmark, console) -> None:
     succ.add_column("actuation")
     for t in TOLERANCES:
         succ.add_column(f"{t * 100:.0f} cm", justify="right")
-    for col in ("mean final error", "saturated", "unsolved", "episodes"):
+    for col in ("mean final error", "clamped substeps", "failed", "episodes"):
         succ.add_column(col, justify="right")
     for mode, s in b.success.items():
         succ.add_row(
             mode,
-            *(f"{100 * s.success_rate[str(t)]:.1f} %" for t in TOLERANCES),
-            f"{100 * s.mean_final_error_m:.2f} cm",
-            f"{100 * s.saturation_fraction:.2f} %",
-            str(s.unsolved_steps),
-            str(s.episodes),
+            *(f"{100 * s['success_rate'][str(t)]:.1f} %" for t in TOLERANCES),
+            f"{100 * s['mean_final_error_m']:.2f} cm",
+            f"{100 * s['clamped_fraction']:.2f} %",
+            str(s["failed_episodes"]),
+            str(s["episodes"]),
         )
     succ.add_row("paper's expert", "—", "90.3 %", "94.5 %", "99.5 %", "2.08 cm", "—", "—", "1000")
     console.print(succ)

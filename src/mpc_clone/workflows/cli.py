@@ -48,6 +48,24 @@ def build_parser() -> argparse.ArgumentParser:
     bg.add_argument("--episodes", type=int, default=40, help="episodes per measured run")
     bg.add_argument("--seed", type=int, default=0)
 
+    bt = bench_sub.add_parser("train", help="epoch time of Lightning fit vs a bare PyTorch loop, and the ratio")
+    bt.add_argument("--data", required=True, help="HDF5 dataset (file, list or shard directory)")
+    bt.add_argument("--epochs", type=int, default=3, help="timed epochs after one warm-up epoch")
+    bt.add_argument("--batch-size", type=int, default=64)
+
+    ev = sub.add_parser("evaluate", help="closed-loop success and latency of the expert or a checkpoint")
+    ev.add_argument("--policy", required=True, help="'expert' or a checkpoint (.ckpt) written by fit")
+    ev.add_argument("--episodes", type=int, default=1000)
+    ev.add_argument("--steps", type=int, default=150)
+    ev.add_argument("--seed", type=int, default=0)
+    _robot_args(ev)
+    ev.add_argument("--out", default=None, help="summary + per-episode JSON")
+    ev.add_argument("--protocol", choices=("paper", "random-start"), default="paper")
+    ev.add_argument("--workers", type=int, default=2)
+    ev.add_argument("--actuation", choices=ACTUATION_MODES, default=None, help="default: the policy's data")
+    ev.add_argument("--latency-decisions", type=int, default=2000, help="batch-1 decisions timed (0: skip)")
+    ev.add_argument("--render", type=int, default=0, help="save a GIF of the first N episodes")
+
     gen = sub.add_parser("generate", help="write expert demonstrations to HDF5")
     _robot_args(gen)
     gen.add_argument("--out", required=True, help="HDF5 file to write")
@@ -67,11 +85,16 @@ def build_parser() -> argparse.ArgumentParser:
     chk = sub.add_parser("check", help="validate a dataset (file, list of files or shard directory)")
     chk.add_argument("paths", nargs="+")
 
-    demo = sub.add_parser("demo", help="the main job (see README)")
+    demo = sub.add_parser("demo", help="the main job: data, MLP_Deep fit, closed-loop evaluation (see README)")
     _robot_args(demo)
-    demo.add_argument("--episodes", type=int, default=100)
+    demo.add_argument("--data", default="data/demo.h5", help="dataset to make (reused/resumed if present)")
+    demo.add_argument("--episodes", type=int, default=400, help="expert episodes of the dataset")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
+    demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--max-epochs", type=int, default=15)
+    demo.add_argument("--eval-episodes", type=int, default=200)
+    demo.add_argument("--experiment", default="demo", help="MLflow experiment")
+    demo.add_argument("--tracking-uri", default=None, help="MLflow store (default sqlite:///mlruns/mlflow.db)")
     return parser
 
 
@@ -104,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         sub.add_parser(name, help=f"LightningCLI {name} (see `mpc-clone {name} --help`)", add_help=False)
     args = parser.parse_args(argv)
     try:
-        robot = Robot(args.robot, site=args.site) if hasattr(args, "robot") else None
+        robot = Robot(args.robot, site=args.site) if hasattr(args, "robot") and args.command != "evaluate" else None
         if args.command == "benchmark" and args.what == "expert":
             from mpc_clone.workflows.benchmark_expert import bench_expert, render_expert_benchmark
 
@@ -115,6 +138,21 @@ def main(argv: list[str] | None = None) -> int:
             from mpc_clone.workflows.data_cli import bench_generate
 
             bench_generate(console, robot, args.episodes, args.seed)
+        elif args.command == "benchmark" and args.what == "train":
+            from mpc_clone.workflows.benchmark_train import bench_train
+
+            bench_train(args.data, epochs=args.epochs, batch_size=args.batch_size, console=console)
+        elif args.command == "evaluate":
+            from mpc_clone.core.evaluation import EvalConfig
+            from mpc_clone.workflows.evaluate_cli import run_evaluate
+
+            cfg = EvalConfig(
+                episodes=args.episodes, steps=args.steps, seed=args.seed, protocol=args.protocol, workers=args.workers
+            )
+            run_evaluate(
+                console, args.policy, cfg, args.robot, args.site, args.out, args.actuation,
+                args.latency_decisions, args.render,
+            )  # fmt: skip
         elif args.command == "generate":
             from dataclasses import replace
 
@@ -149,10 +187,15 @@ def main(argv: list[str] | None = None) -> int:
 
             render_check(validate(args.paths), console)
         elif args.command == "demo":
-            from mpc_clone.workflows.demo import run_demo
+            from mpc_clone.workflows.demo import DemoSettings, run_demo
 
-            run_demo(robot, args.episodes, args.seed, args.actuation, console)
-    except (RobotModelError, DatasetError, UnreachableTargetError, ValueError) as exc:
+            settings = DemoSettings(
+                data=args.data, episodes=args.episodes, seed=args.seed, workers=args.workers,
+                max_epochs=args.max_epochs, eval_episodes=args.eval_episodes, experiment=args.experiment,
+                tracking_uri=args.tracking_uri,
+            )  # fmt: skip
+            run_demo(console, robot, settings)
+    except (RobotModelError, DatasetError, UnreachableTargetError, ValueError, FileNotFoundError) as exc:
         console.print(f"[bold red]error:[/bold red] {exc}")
         return 2
     return 0

@@ -1,37 +1,76 @@
-"""`mpc-clone demo`: the main job. First version: the expert in closed loop against the paper."""
+"""`mpc-clone demo`: the whole pipeline on an embedded default, in minutes, with no server.
+
+1. generate a modest coverage dataset of expert demonstrations (resumed/reused if present);
+2. fit MLP_Deep with LightningCLI (configs/mlp_deep.yaml's settings), logged to MLflow;
+3. the ClosedLoopEvalCallback evaluates the best checkpoint in closed loop beside the expert;
+4. print the summary table against the paper's numbers.
+"""
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
-from mpc_clone.core.expert_eval import TOLERANCES, run_expert
 from mpc_clone.core.robot import Robot
-from mpc_clone.workflows.benchmark_expert import percentiles_us
+from mpc_clone.workflows.data_cli import run_generate
 
 
-def run_demo(robot: Robot, episodes: int, seed: int, actuation: str, console: Console) -> None:
-    console.rule("[bold]mpc-clone demo: IK + MPC expert, paper protocol")
-    console.print(f"robot: {robot}\nactuation: {actuation}, episodes: {episodes}, seed: {seed}")
-    with Progress(
-        TextColumn("expert episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
-    ) as progress:
-        task = progress.add_task("run", total=episodes)
-        summary = run_expert(robot, episodes, seed, actuation=actuation, on_episode=lambda i, t: progress.advance(task))
-    lat = percentiles_us(summary.solve_time_s)
-    table = Table(title="Expert vs the paper's expert (SPEC §4)")
-    table.add_column("controller")
-    for t in TOLERANCES:
-        table.add_column(f"success {t * 100:.0f} cm", justify="right")
-    table.add_column("mean final error", justify="right")
-    table.add_column("MPC latency p50 / mean", justify="right")
-    table.add_row(
-        f"this expert ({actuation})",
-        *(f"{100 * summary.success_rate[str(t)]:.1f} %" for t in TOLERANCES),
-        f"{100 * summary.mean_final_error_m:.2f} cm",
-        f"{lat['p50'] / 1000:.3f} / {lat['mean'] / 1000:.3f} ms",
+@dataclass
+class DemoSettings:
+    """The embedded default; every field has a CLI flag."""
+
+    data: str = "data/demo.h5"
+    episodes: int = 400  # 60,000 labelled steps
+    seed: int = 0
+    workers: int = 2
+    max_epochs: int = 15
+    eval_episodes: int = 200
+    experiment: str = "demo"
+    tracking_uri: str | None = None
+
+
+def demo_config() -> str:
+    """``configs/mlp_deep.yaml`` of this checkout (the demo overrides data, epochs and experiment)."""
+    for base in (Path.cwd(), Path(__file__).resolve().parents[3]):
+        path = base / "configs" / "mlp_deep.yaml"
+        if path.is_file():
+            return str(path)
+    raise FileNotFoundError("configs/mlp_deep.yaml not found: run the demo from the mpc-clone checkout")
+
+
+def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
+    from mpc_clone.callbacks import ClosedLoopEvalCallback
+    from mpc_clone.workflows.evaluate_cli import render_table
+    from mpc_clone.workflows.train_cli import cli_main
+
+    t0 = time.perf_counter()
+    console.rule("[bold]1/3 expert demonstrations")
+    path = Path(s.data)
+    run_generate(console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers, resume=path.exists())
+    t_data = time.perf_counter() - t0
+
+    console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
+    args = ["fit", "--config", demo_config(), "--data.path", str(path)]
+    args += ["--trainer.max_epochs", str(s.max_epochs), "--trainer.callbacks.episodes", str(s.eval_episodes)]
+    args += ["--trainer.logger.init_args.experiment_name", s.experiment]
+    args += ["--trainer.logger.init_args.run_name", "demo_mlp_deep"]
+    if s.tracking_uri:
+        args += ["--trainer.logger.init_args.tracking_uri", s.tracking_uri]
+    cli = cli_main(args)
+    t_fit = time.perf_counter() - t0 - t_data
+
+    console.rule("[bold]3/3 closed loop (best checkpoint, same episodes as the expert)")
+    callback = next(c for c in cli.trainer.callbacks if isinstance(c, ClosedLoopEvalCallback))
+    assert callback.result is not None and callback.expert is not None
+    render_table(console, callback.result.summary, callback.expert)
+    total = time.perf_counter() - t0
+    run_id = cli.trainer.logger.run_id
+    console.print(
+        f"demo done in {total:.0f} s (data {t_data:.0f} s, fit + evaluation {t_fit:.0f} s); MLflow run {run_id}"
+        f" in experiment '{s.experiment}'.\nBrowse: mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db"
+        " --host 127.0.0.1"
     )
-    table.add_row("paper's MPC expert", "—", "90.3 %", "94.5 %", "99.5 %", "2.08 cm", "— / 3.16 ms")
-    console.print(table)
-    console.print(f"wall time: {summary.wall_time_s:.1f} s")
+    return {"summary": callback.result.summary, "expert": callback.expert, "run_id": run_id, "wall_time_s": total}

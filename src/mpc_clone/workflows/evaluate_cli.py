@@ -1,0 +1,135 @@
+"""`mpc-clone evaluate`: one controller through the shared evaluator, beside the expert and the paper."""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from mpc_clone.core.evaluation import (
+    EvalConfig,
+    EvalResult,
+    ExpertController,
+    evaluate,
+    evaluate_expert_cached,
+)
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.sim import DEFAULT_ACTUATION
+
+# SPEC section 4: the paper's closed-loop numbers (1000 episodes, 150 steps)
+PAPER_ROWS = [
+    ("paper: MPC expert", {"0.02": 0.903, "0.03": 0.945, "0.05": 0.995}, 0.0208, {"mean": 3160.0}),
+    ("paper: MLP_Deep (5 runs)", {"0.02": 0.6416, "0.03": 0.7048, "0.05": 0.8498}, 0.0306, {"mean": 1100.0}),
+    ("paper: sklearn MLPRegressor", {"0.02": 0.228, "0.03": 0.331, "0.05": 0.574}, 0.091, {"mean": 180.0}),
+]
+
+
+def resolve_controller(policy: str, robot_path: str | None, site: str, actuation: str | None):
+    """(robot, factory, name, actuation) for ``expert`` or a checkpoint path."""
+    if policy == "expert":
+        return Robot(robot_path, site=site), ExpertController, "expert", actuation or DEFAULT_ACTUATION
+    path = Path(policy)
+    if path.suffix == ".ckpt" or path.is_file():
+        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+
+        meta = checkpoint_meta(path)
+        if robot_path is not None:
+            robot = Robot(robot_path, site=site)
+        elif meta.get("robot_mjcf"):
+            robot = Robot(xml=meta["robot_mjcf"], site=meta.get("site", site))
+        else:
+            robot = Robot(None, site=site)
+        return (
+            robot,
+            partial(load_checkpoint_policy, str(path)),
+            path.stem,
+            actuation or meta.get("actuation", DEFAULT_ACTUATION),
+        )
+    raise FileNotFoundError(f"--policy must be 'expert' or a checkpoint file (.ckpt); not found: {policy}")
+
+
+def run_evaluate(
+    console: Console,
+    policy: str,
+    cfg: EvalConfig,
+    robot_path: str | None = None,
+    site: str = "ee_site",
+    out: str | None = None,
+    actuation: str | None = None,
+    latency_decisions: int = 2000,
+    render: int = 0,
+) -> tuple[EvalResult, dict[str, Any]]:
+    robot, factory, name, cfg.actuation = resolve_controller(policy, robot_path, site, actuation)
+    cfg.record_qpos = render
+    with Progress(
+        TextColumn(f"[bold]evaluate {name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
+    ) as bar:
+        task = bar.add_task("episodes", total=cfg.episodes)
+        result = evaluate(
+            robot, factory, cfg, name, latency_decisions, on_progress=lambda d, t: bar.update(task, completed=d)
+        )
+    if name == "expert":
+        expert = json.loads(result.to_json())
+    else:
+        with console.status("expert on the same episodes (cached after the first run)"):
+            expert = evaluate_expert_cached(robot, cfg, latency_decisions=latency_decisions)
+    render_table(console, result.summary, expert)
+    if out:
+        payload = json.loads(result.to_json())
+        payload["expert_reference"] = {k: v for k, v in expert.items() if k != "per_episode"}
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(payload, indent=2))
+        console.print(f"wrote {out}")
+    if render:
+        import numpy as np
+
+        from mpc_clone.core.render import render_episodes
+
+        gif = Path(out).with_suffix(".gif") if out else Path(f"{name}-episodes.gif")
+        episodes = [(np.array(e.qpos), np.array(e.target)) for e in result.episodes if e.qpos]
+        if render_episodes(robot, episodes[:render], gif) is not None:
+            console.print(f"wrote {gif}")
+    return result, expert
+
+
+def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any]) -> None:
+    tols = list(policy["success_rate"])
+    table = Table(
+        title=f"closed loop: {policy['episodes']} episodes x {policy['steps']} steps, {policy['protocol']} protocol,"
+        f" seed {policy['seed']}, {policy['actuation']} actuation"
+    )
+    table.add_column("controller")
+    for t in tols:
+        table.add_column(f"{float(t) * 100:.0f} cm", justify="right")
+    for col in ("mean final error", "mean tracking error", "latency p50 / p99 µs", "failed"):
+        table.add_column(col, justify="right")
+
+    def row(label: str, s: dict[str, Any]) -> None:
+        lat = s.get("latency_us") or {}
+        table.add_row(
+            label,
+            *(f"{100 * s['success_rate'][t]:.1f} %" if t in s["success_rate"] else "—" for t in tols),
+            f"{100 * s['mean_final_error_m']:.2f} cm",
+            f"{100 * s['mean_tracking_error_m']:.2f} cm",
+            f"{lat['p50']:.0f} / {lat['p99']:.0f}" if lat else "—",
+            str(s.get("failed_episodes", 0)),
+        )
+
+    row(f"[bold]{policy['controller']}[/bold]", policy)
+    if policy["controller"] != "expert":
+        row("expert (same episodes)", expert)
+    for label, success, final, lat in PAPER_ROWS:
+        table.add_row(
+            f"[dim]{label}[/dim]",
+            *(f"{100 * success[t]:.1f} %" if t in success else "—" for t in tols),
+            f"{100 * final:.2f} cm",
+            "—",
+            f"mean {lat['mean']:.0f}",
+            "—",
+        )
+    console.print(table)

@@ -1,0 +1,168 @@
+"""The shared closed-loop evaluator: batching, workers, observations, failures, JSON, cache, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mpc_clone.core.episodes import DATA_STREAM, EVAL_STREAM, make_episode
+from mpc_clone.core.evaluation import (
+    EvalConfig,
+    ExpertController,
+    episode_specs,
+    evaluate,
+    evaluate_expert_cached,
+)
+from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.targets import make_sampler
+from mpc_clone.workflows.cli import main
+
+
+class JointPD:
+    """A policy in joint_target mode: u = kp (q_des - q) - kd qd (an acceleration: computed torque)."""
+
+    observation = "joint_target"
+    window = 1
+
+    def __init__(self, robot=None, kp=30.0, kd=10.0):
+        self.kp, self.kd = kp, kd
+        self.resets: list[int] = []
+
+    def reset(self, batch_size):
+        self.resets.append(batch_size)
+
+    def __call__(self, obs):
+        n = obs.shape[1] // 3
+        q, qd, q_des = obs[:, :n], obs[:, n : 2 * n], obs[:, 2 * n :]
+        return self.kp * (q_des - q) - self.kd * qd
+
+
+class HalfNaN(JointPD):
+    def __call__(self, obs):
+        out = super().__call__(obs)
+        out[::2] = np.nan
+        return out
+
+
+class WindowProbe:
+    """Records what a window policy is given."""
+
+    observation = "cartesian"
+    window = 3
+
+    def __init__(self):
+        self.seen = []
+
+    def __call__(self, obs):
+        self.seen.append(obs.copy())
+        return np.zeros((len(obs), 3))
+
+
+def test_same_seed_same_episodes_and_eval_stream_differs_from_data(paper_robot):
+    cfg = EvalConfig(episodes=4, seed=3)
+    a, _ = episode_specs(paper_robot, cfg, range(4))
+    b, _ = episode_specs(paper_robot, cfg, range(4))
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.target.position, y.target.position)
+    sampler = make_sampler("auto", IKSolver(paper_robot))
+    data = make_episode(paper_robot, sampler, 3, 0, stream=DATA_STREAM)
+    ev = make_episode(paper_robot, sampler, 3, 0, stream=EVAL_STREAM)
+    assert not np.array_equal(data.target.position, ev.target.position)
+    other, _ = episode_specs(paper_robot, EvalConfig(episodes=1, seed=4), range(1))
+    assert not np.array_equal(other[0].target.position, a[0].target.position)
+
+
+def test_a_plain_policy_reaches_and_batching_changes_nothing(paper_robot):
+    one = evaluate(paper_robot, JointPD, EvalConfig(episodes=6, steps=60, batch_per_worker=1), latency_decisions=0)
+    many = evaluate(paper_robot, JointPD, EvalConfig(episodes=6, steps=60, batch_per_worker=6), latency_decisions=0)
+    assert one.summary["success_rate"]["0.02"] == 1.0
+    for a, b in zip(one.episodes, many.episodes, strict=True):
+        np.testing.assert_allclose(a.errors, b.errors, rtol=0, atol=1e-12)
+
+
+def test_workers_give_the_same_result(two_link_robot):
+    cfg = EvalConfig(episodes=4, steps=40, batch_per_worker=2)
+    a = evaluate(two_link_robot, JointPD, cfg, latency_decisions=0)
+    cfg.workers = 2
+    b = evaluate(two_link_robot, JointPD, cfg, latency_decisions=0)
+    assert [e.final_error for e in a.episodes] == [e.final_error for e in b.episodes]
+    assert a.summary["success_rate"]["0.02"] == 1.0  # the evaluator drives a 2-link arm too
+
+
+def test_expert_reaches_on_the_two_link_arm(two_link_robot):
+    res = evaluate(two_link_robot, ExpertController, EvalConfig(episodes=3, steps=80), "expert", latency_decisions=0)
+    assert res.summary["success_rate"]["0.02"] == 1.0
+
+
+def test_nan_policy_fails_its_episodes_without_crashing(paper_robot):
+    res = evaluate(paper_robot, HalfNaN, EvalConfig(episodes=6, steps=30), latency_decisions=0)
+    s = res.summary
+    assert s["failed_episodes"] == 3 and s["failure_reasons"] == {"non-finite action": 3}
+    assert [e.failed is not None for e in res.episodes] == [True, False] * 3
+    assert np.isfinite(s["mean_final_error_m"])  # over the episodes that ran
+    assert all(np.isinf(e.final_error) for e in res.episodes if e.failed)
+
+
+def test_window_observations_stack_states_and_reset_per_batch(paper_robot):
+    probe = WindowProbe()
+    evaluate(paper_robot, lambda _r: probe, EvalConfig(episodes=2, steps=3), latency_decisions=0)
+    first, second = probe.seen[0], probe.seen[1]
+    assert first.shape == (2, 3 * 6 + 3)
+    np.testing.assert_array_equal(first[:, 0:6], first[:, 12:18])  # start: the first state repeated
+    np.testing.assert_array_equal(second[:, 6:12], first[:, 12:18])  # then it shifts, oldest first
+    pd = JointPD()
+    evaluate(paper_robot, lambda _r: pd, EvalConfig(episodes=5, steps=2, batch_per_worker=2), latency_decisions=0)
+    assert pd.resets == [2, 2, 1]
+
+
+def test_policy_for_another_arm_is_refused(two_link_robot):
+    class Wrong(JointPD):
+        input_dim = 9  # a 3-joint policy
+
+    with pytest.raises(ValueError, match="is --robot the arm the policy was trained on"):
+        evaluate(two_link_robot, Wrong, EvalConfig(episodes=1, steps=2), latency_decisions=0)
+
+
+def test_summary_json_has_the_contract_keys(paper_robot, tmp_path):
+    res = evaluate(paper_robot, JointPD, EvalConfig(episodes=2, steps=20), name="pd", latency_decisions=100)
+    data = json.loads(res.to_json(tmp_path / "x.json"))
+    for key in (
+        "controller",
+        "observation",
+        "episodes",
+        "steps",
+        "seed",
+        "robot_sha256",
+        "success_rate",
+        "first_passage_rate",
+        "mean_final_error_m",
+        "mean_tracking_error_m",
+        "latency_us",
+        "cpu_percent",
+    ):
+        assert key in data, key
+    assert set(data["success_rate"]) >= {"0.01", "0.02", "0.03", "0.05"}
+    assert set(data["latency_us"]) == {"p50", "p95", "p99", "mean"}
+    assert data["latency_decisions"] == 100 and data["observation"] == "joint_target"
+    assert len(data["per_episode"]) == 2
+
+
+def test_expert_is_cached(paper_robot, tmp_path, monkeypatch):
+    cfg = EvalConfig(episodes=2, steps=20)
+    first = evaluate_expert_cached(paper_robot, cfg, tmp_path, latency_decisions=0)
+    import mpc_clone.core.evaluation as ev
+
+    monkeypatch.setattr(ev, "evaluate", lambda *a, **k: pytest.fail("the cache was not used"))
+    assert evaluate_expert_cached(paper_robot, cfg, tmp_path, latency_decisions=0) == first
+
+
+def test_evaluate_cli_writes_json_and_refuses_missing_checkpoints(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "expert.json"
+    args = ["evaluate", "--policy", "expert", "--episodes", "2", "--steps", "80", "--workers", "1"]
+    assert main(args + ["--latency-decisions", "50", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["controller"] == "expert" and data["success_rate"]["0.05"] == 1.0
+    assert "paper: MPC expert" in capsys.readouterr().out
+    assert main(["evaluate", "--policy", str(tmp_path / "nope.ckpt"), "--episodes", "1"]) == 2
+    assert "nope.ckpt" in capsys.readouterr().out
