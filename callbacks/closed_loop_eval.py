@@ -24,6 +24,10 @@ from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, EvalResult, evalua
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.closed_loop import ModulePolicy, load_checkpoint_policy
 
+# MLflow forbids "@" in metric names; Lightning stores eval/success@0.02 as eval/success0.02 and
+# warns on every call. The rename is documented (README, "MLflow"), the warning is noise.
+warnings.filterwarnings("ignore", message=".*special characters in metric name.*")
+
 
 def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, float]:
     """Flat scalar metrics of an evaluation summary (``eval/success@0.02``, ...)."""
@@ -151,9 +155,7 @@ class ClosedLoopEvalCallback(Callback):
         logger = trainer.logger
         if logger is None:
             return
-        with warnings.catch_warnings():  # MLflow forbids "@": Lightning logs eval/success@0.02 as eval/success0.02
-            warnings.filterwarnings("ignore", message=".*special characters in metric name.*")
-            logger.log_metrics(metrics, step=trainer.global_step)
+        logger.log_metrics(metrics, step=trainer.global_step)
         if isinstance(logger, MLFlowLogger):
             self._log_artifacts(logger, robot)
 
