@@ -20,7 +20,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
-from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, EvalResult, evaluate, evaluate_expert_cached
+from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, EvalResult, evaluate, expert_reference
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.closed_loop import ModulePolicy, load_checkpoint_policy
 
@@ -143,7 +143,7 @@ class ClosedLoopEvalCallback(Callback):
             self.result = evaluate(robot, factory, cfg, name, self.latency_decisions)
         finally:
             pl_module.train(was_training)
-        self.expert = evaluate_expert_cached(robot, cfg, latency_decisions=self.latency_decisions)
+        self.expert = expert_reference(robot, cfg, self.latency_decisions)
         summary = self.result.summary
         metrics = eval_metrics(summary)
         metrics.update({f"expert/success@{k}": v for k, v in self.expert["success_rate"].items()})

@@ -494,6 +494,17 @@ def evaluate_expert_cached(
     return json.loads(path.read_text())
 
 
+def expert_reference(robot: Robot, cfg: EvalConfig, latency_decisions: int = 2000) -> dict[str, Any]:
+    """The expert on the same episodes (cached), with its latency measured now, in this process, so
+    that policy and expert latencies always come from one process and one machine state."""
+    expert = evaluate_expert_cached(robot, cfg, latency_decisions=0)
+    if latency_decisions > 0:
+        lat = measure_latency(robot, ExpertController(robot), cfg, latency_decisions)
+        expert["latency_us"] = {k: lat[k] for k in ("p50", "p95", "p99", "mean")}
+        expert["cpu_percent"] = lat["cpu_percent"]
+    return expert
+
+
 def check_policy_dims(controller: Any, robot: Robot) -> None:
     """Raise a clear error when a policy's declared input size does not fit this robot."""
     expected = getattr(controller, "input_dim", None)

@@ -16,7 +16,7 @@ from mpc_clone.core.evaluation import (
     EvalResult,
     ExpertController,
     evaluate,
-    evaluate_expert_cached,
+    expert_reference,
 )
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION
@@ -77,7 +77,7 @@ def run_evaluate(
         expert = json.loads(result.to_json())
     else:
         with console.status("expert on the same episodes (cached after the first run)"):
-            expert = evaluate_expert_cached(robot, cfg, latency_decisions=latency_decisions)
+            expert = expert_reference(robot, cfg, latency_decisions)
     render_table(console, result.summary, expert)
     if out:
         payload = json.loads(result.to_json())
