@@ -33,14 +33,25 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
     (run,) = client.search_runs([client.get_experiment_by_name("paper-architectures").experiment_id])
     metrics = run.data.metrics
     # MLflow forbids "@" in metric names: Lightning stores eval/success@0.02 as eval/success0.02
-    for key in ("eval/success0.02", "eval/success0.05", "eval/mean_final_error_m", "expert/success0.02",
-                "eval/latency_us_p50"):
+    for key in (
+        "eval/success0.02",
+        "eval/success0.05",
+        "eval/mean_final_error_m",
+        "expert/success0.02",
+        "eval/latency_us_p50",
+    ):
         assert key in metrics, key
     assert metrics["expert/success0.02"] == callback.expert["success_rate"]["0.02"]
     assert len(client.get_metric_history(run.info.run_id, "eval/success0.02")) >= 3  # 2 periodic + final
     files = {f.path for f in client.list_artifacts(run.info.run_id, "eval")}
-    for name in ("success_by_tolerance.png", "final_error_cdf.png", "latency.png", "error_over_time.png",
-                 "policy.json", "expert.json"):
+    for name in (
+        "success_by_tolerance.png",
+        "final_error_cdf.png",
+        "latency.png",
+        "error_over_time.png",
+        "policy.json",
+        "expert.json",
+    ):
         assert f"eval/{name}" in files, name
     local = Path(client.download_artifacts(run.info.run_id, "eval/policy.json", str(tmp_path)))
     data = json.loads(local.read_text())

@@ -93,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--max-epochs", type=int, default=15)
     demo.add_argument("--eval-episodes", type=int, default=200)
+    demo.add_argument(
+        "--observation",
+        choices=("cartesian", "cartesian_error", "joint_target"),
+        default="joint_target",
+        help="policy input; cartesian is the paper's",
+    )
     demo.add_argument("--experiment", default="demo", help="MLflow experiment")
     demo.add_argument("--tracking-uri", default=None, help="MLflow store (default sqlite:///mlruns/mlflow.db)")
     return parser
@@ -192,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             settings = DemoSettings(
                 data=args.data, episodes=args.episodes, seed=args.seed, workers=args.workers,
                 max_epochs=args.max_epochs, eval_episodes=args.eval_episodes, experiment=args.experiment,
+                observation=args.observation,
                 tracking_uri=args.tracking_uri,
             )  # fmt: skip
             run_demo(console, robot, settings)

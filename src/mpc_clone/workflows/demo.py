@@ -28,6 +28,9 @@ class DemoSettings:
     workers: int = 2
     max_epochs: int = 15
     eval_episodes: int = 200
+    # joint_target ([q, qd, q_des], IK once per target) closes most of the paper's precision gap;
+    # the paper's own input is "cartesian" (measured in the issue notes: 88.5 % vs 6 % at 2 cm)
+    observation: str = "joint_target"
     experiment: str = "demo"
     tracking_uri: str | None = None
 
@@ -56,7 +59,8 @@ def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
     args = ["fit", "--config", demo_config(), "--data.path", str(path)]
     args += ["--trainer.max_epochs", str(s.max_epochs), "--trainer.callbacks.episodes", str(s.eval_episodes)]
     args += ["--trainer.logger.init_args.experiment_name", s.experiment]
-    args += ["--trainer.logger.init_args.run_name", "demo_mlp_deep"]
+    args += ["--trainer.logger.init_args.run_name", f"demo_mlp_deep_{s.observation}"]
+    args += ["--data.observation", s.observation]
     if s.tracking_uri:
         args += ["--trainer.logger.init_args.tracking_uri", s.tracking_uri]
     cli = cli_main(args)

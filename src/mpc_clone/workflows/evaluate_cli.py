@@ -120,7 +120,8 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
             str(s.get("failed_episodes", 0)),
         )
 
-    row(f"[bold]{policy['controller']}[/bold]", policy)
+    label = policy["controller"] + (f" ({policy['observation']})" if policy.get("observation") else "")
+    row(f"[bold]{label}[/bold]", policy)
     if policy["controller"] != "expert":
         row("expert (same episodes)", expert)
     for label, success, final, lat in PAPER_ROWS:
