@@ -21,7 +21,6 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
-from torchmetrics import MeanMetric
 
 from .components import MLP, GRUNet
 from .metrics import make_metrics
@@ -77,7 +76,9 @@ class BCPolicy(L.LightningModule):
         self.train_metrics = make_metrics(output_dim, prefix="train/")
         self.val_metrics = make_metrics(output_dim, prefix="val/")
         self.test_metrics = make_metrics(output_dim, prefix="test/")
-        self.loss_means = nn.ModuleDict({f"{stage}_loss": MeanMetric() for stage in ("train", "val", "test")})
+        # epoch loss as a plain (sum, rows) pair: a torchmetrics MeanMetric update costs ~0.2 ms a
+        # step inside Lightning's loop, more than the rest of the bookkeeping together
+        self._loss_acc: dict[str, list] = {stage: [None, 0] for stage in ("train", "val", "test")}
 
     # ----------------------------------------------------------------- normalisation
     def set_normalization(self, obs_mean: Tensor, obs_std: Tensor, act_mean: Tensor, act_std: Tensor) -> None:
@@ -192,15 +193,23 @@ class BCPolicy(L.LightningModule):
         loss, preds, targets = self.model_step(batch)
         getattr(self, f"{stage}_metrics").update(preds, targets)
         # weighted by the number of valid rows, so the epoch loss is a per-step average
-        self.loss_means[f"{stage}_loss"].update(loss.detach(), weight=preds.shape[0])
-        if stage == "train" and self._trainer is not None and batch_idx % self.trainer.log_every_n_steps == 0:
+        acc, rows = self._loss_acc[stage], preds.shape[0]
+        acc[0] = loss.detach() * rows if acc[0] is None else acc[0] + loss.detach() * rows
+        acc[1] += rows
+        if stage == "train" and batch_idx % self._log_every == 0:
             self.log("train/loss_step", loss.detach(), on_step=True, on_epoch=False, prog_bar=True)
         return loss
 
+    @property
+    def _log_every(self) -> int:
+        return self._trainer.log_every_n_steps if self._trainer is not None else 50
+
     def _log_epoch(self, stage: str) -> None:
-        self.log(
-            f"{stage}/loss", self.loss_means[f"{stage}_loss"], on_step=False, on_epoch=True, prog_bar=stage != "test"
-        )
+        acc = self._loss_acc[stage]
+        if acc[0] is not None:
+            mean = acc[0] / max(acc[1], 1)
+            self.log(f"{stage}/loss", mean, on_step=False, on_epoch=True, prog_bar=stage != "test", sync_dist=True)
+        self._loss_acc[stage] = [None, 0]
         self.log_dict(getattr(self, f"{stage}_metrics"), on_step=False, on_epoch=True)
 
     def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
