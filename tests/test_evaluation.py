@@ -166,3 +166,26 @@ def test_evaluate_cli_writes_json_and_refuses_missing_checkpoints(tmp_path, monk
     assert "paper: MPC expert" in capsys.readouterr().out
     assert main(["evaluate", "--policy", str(tmp_path / "nope.ckpt"), "--episodes", "1"]) == 2
     assert "nope.ckpt" in capsys.readouterr().out
+
+
+def test_a_gru_module_runs_statefully_through_the_evaluator(paper_robot):
+    import torch
+
+    from mpc_clone.lightning_modules import GRUPolicy
+    from mpc_clone.lightning_modules.closed_loop import ModulePolicy
+
+    torch.manual_seed(0)
+    module = GRUPolicy(input_dim=9, output_dim=3, hidden=8, layers=1)
+    policy = ModulePolicy(module)
+    seen = []
+    real_step = module.step
+
+    def step(obs):
+        seen.append(None if module._h is None else module._h.clone())
+        return real_step(obs) * 0.0  # keep the arm still: this checks the plumbing, not control
+
+    module.step = step
+    res = evaluate(paper_robot, lambda _r: policy, EvalConfig(episodes=3, steps=4), latency_decisions=0)
+    assert res.summary["failed_episodes"] == 0
+    assert seen[0] is None and all(h is not None for h in seen[1:4])  # carried within the episode batch
+    assert policy.window == 1 and policy.observation == "cartesian"
