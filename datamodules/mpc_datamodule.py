@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 
-from mpc_clone.core.dataset import EpisodeRecord, iter_episodes, read_header, resolve_paths, validate
+from mpc_clone.core.dataset import EpisodeRecord, iter_episodes, resolve_paths, validate
 from mpc_clone.core.observation import OBS_MODES, build_observations, obs_dim
 
 VIEWS = ("flat", "sequence", "window")
@@ -110,14 +110,17 @@ class MPCDataModule(L.LightningDataModule):
         self.max_samples = max_samples
         self.state_noise_std, self.action_noise_std = state_noise_std, action_noise_std
         self.num_workers = num_workers
-        header = read_header(path)  # cheap: known before setup() for the CLI's argument links
+        # validated here, before a Trainer or an MLflow run exists: bad data fails with one message
+        # and leaves nothing behind; the header gives obs_dim/act_dim for the CLI's argument links
+        self.info = validate(path)
+        header = self.info.header
         self.header = header
         self.n_joints = int(header["n_joints"])
         self.obs_dim = obs_dim(observation, self.n_joints, window if view == "window" else 1)
         self.act_dim = self.n_joints
         self.state_dim = 2 * self.n_joints * (window if view == "window" else 1)
         self.splits: dict[str, list[int]] | None = None
-        self.fingerprint: str | None = None
+        self.fingerprint: str = self.info.fingerprint
         self._data: dict[str, dict[str, torch.Tensor]] = {}
         self._stats: dict[str, torch.Tensor] | None = None
 
@@ -128,8 +131,6 @@ class MPCDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self._data:
             return
-        info = validate(self.path)
-        self.fingerprint = info.fingerprint
         episodes = {rec.index: rec for rec in iter_episodes(self.path)}
         splits = split_episodes(list(episodes), self.val_fraction, self.test_fraction, self.split_seed)
         if self.max_samples is not None:

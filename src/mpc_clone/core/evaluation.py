@@ -20,6 +20,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import pickle
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -445,6 +446,13 @@ def evaluate(
             if on_progress:
                 on_progress(len(results), len(indices))
     else:
+        try:
+            pickle.dumps(make_controller)
+        except Exception as exc:
+            raise ValueError(
+                f"workers={cfg.workers} needs a picklable controller factory (a module-level function or a"
+                f" functools.partial of one), got {make_controller!r}: {exc}"
+            ) from exc
         with worker_context().Pool(cfg.workers, _worker_init, (robot.xml, robot.site_name, make_controller)) as pool:
             for res, w in pool.imap(_worker_run, [(cfg, c) for c in chunks]):
                 results += res
