@@ -7,7 +7,7 @@ current state every step, so the labels are feasible for the actuators.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -88,7 +88,6 @@ class Trajectory:
     reached: bool  # ever inside the stop tolerance (2 cm by default)
     unstable: bool
     ik: IKResult
-    extra: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.states)
