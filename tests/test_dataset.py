@@ -188,3 +188,11 @@ def test_check_good_file_prints_summary(one_worker_file, capsys):
 def test_check_missing_path(tmp_path, capsys):
     assert main(["check", str(tmp_path / "nope.h5")]) == 2
     assert "dataset not found" in capsys.readouterr().out
+
+
+def test_unreachable_target_region_fails_before_any_file(tmp_path, two_link_path, capsys):
+    out = tmp_path / "never.h5"
+    args = ["generate", "--out", str(out), "--episodes", "2", "--seed", "0", "--robot", str(two_link_path)]
+    assert main(args + ["--site", "tip", "--sampler", "cylindrical"]) == 2
+    assert "joint-space sampler" in capsys.readouterr().out
+    assert not out.exists()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from mpc_clone import __version__
 from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
-from mpc_clone.core.episodes import make_episode
+from mpc_clone.core.episodes import episode_rng, make_episode
 from mpc_clone.core.evaluation import worker_context
 from mpc_clone.core.expert import Expert, run_expert_episode
 from mpc_clone.core.mpc_reference import ReferenceMPC
@@ -209,6 +209,8 @@ def generate(
     indices = shard_range(episodes, shard)
     # the header describes the expert exactly; build one to read its parameters
     probe = EpisodeMaker(robot.xml, robot.site_name, seed, prof, actuation, "fast")
+    if len(indices):  # pre-flight: a target region this arm cannot reach fails before any file exists
+        probe.sampler.sample(episode_rng(seed, indices[0]))
     header = {
         "schema_version": SCHEMA_VERSION,
         "robot_mjcf": robot.xml,
