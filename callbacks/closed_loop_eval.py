@@ -16,7 +16,7 @@ from functools import partial
 from typing import Any
 
 import lightning.pytorch as L
-from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
@@ -101,6 +101,17 @@ class ClosedLoopEvalCallback(Callback):
         return robot, cfg
 
     # ------------------------------------------------------------------ periodic
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        """A ModelCheckpoint monitoring ``eval/...`` can only decide on epochs that evaluate."""
+        for cb in trainer.checkpoint_callbacks:
+            if isinstance(cb, ModelCheckpoint) and str(cb.monitor or "").startswith("eval/"):
+                if not self.every_n_epochs:
+                    raise ValueError(
+                        f"ModelCheckpoint monitors {cb.monitor!r} but ClosedLoopEvalCallback.every_n_epochs is not"
+                        " set: set --trainer.callbacks.every_n_epochs (or monitor val/loss)"
+                    )
+                cb._every_n_epochs = self.every_n_epochs
+
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not self.every_n_epochs or trainer.sanity_checking or trainer.fast_dev_run:
             return
@@ -109,12 +120,13 @@ class ClosedLoopEvalCallback(Callback):
         value = None
         if trainer.is_global_zero:
             robot, cfg = self._robot_and_config(trainer, self.periodic_episodes)
-            was_training = pl_module.training
+            was_training, device = pl_module.training, pl_module.device
             cfg.workers = 1  # the module in memory: in this process
             try:
                 policy = ModulePolicy(pl_module, name=type(pl_module).__name__)
                 res = evaluate(robot, lambda _r: policy, cfg, name=policy.name, latency_decisions=0)
-            finally:
+            finally:  # ModulePolicy moved it to the CPU in eval mode: put it back for training
+                pl_module.to(device)
                 pl_module.train(was_training)
             value = eval_metrics(res.summary)
         value = trainer.strategy.broadcast(value)
@@ -130,7 +142,7 @@ class ClosedLoopEvalCallback(Callback):
             rank_zero_info("ClosedLoopEvalCallback: fast_dev_run, no closed-loop evaluation")
             return
         best = getattr(trainer.checkpoint_callback, "best_model_path", "") if trainer.checkpoint_callback else ""
-        was_training = pl_module.training
+        was_training, device = pl_module.training, pl_module.device
         robot, cfg = self._robot_and_config(trainer, self.episodes)
         name = type(pl_module).__name__
         if best:  # workers load the best checkpoint themselves
@@ -142,6 +154,7 @@ class ClosedLoopEvalCallback(Callback):
         try:
             self.result = evaluate(robot, factory, cfg, name, self.latency_decisions)
         finally:
+            pl_module.to(device)
             pl_module.train(was_training)
         self.expert = expert_reference(robot, cfg, self.latency_decisions)
         summary = self.result.summary

@@ -80,6 +80,6 @@ def load_module(path: str | Path) -> BCPolicy:
 
 
 def load_checkpoint_policy(path: str | Path, robot: Robot | None = None, name: str | None = None) -> ModulePolicy:
-    """Factory for the evaluator (module-level, so ``functools.partial`` of it pickles)."""
-    torch.set_num_threads(1)
+    """Factory for the evaluator (module-level, so ``functools.partial`` of it pickles). Thread
+    counts are the caller's business (workers run on one thread, latency is timed on one)."""
     return ModulePolicy(load_module(path), name=name or Path(path).stem)

@@ -19,9 +19,9 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
         + ["--trainer.max_epochs", "2", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1"]
         + ["--trainer.logger.init_args.tracking_uri", uri, "--checkpoint.root", str(tmp_path / "ckpt")]
         + ["--trainer.callbacks.episodes", "4", "--trainer.callbacks.workers", "1"]
-        + ["--trainer.callbacks.latency_decisions", "50", "--trainer.callbacks.every_n_epochs", "1"]
+        + ["--trainer.callbacks.latency_decisions", "50", "--trainer.callbacks.every_n_epochs", "2"]
         + ["--trainer.callbacks.periodic_episodes", "2"]
-        # the periodic evaluation is what ModelCheckpoint selects on
+        # the periodic evaluation (every 2nd epoch) is what ModelCheckpoint selects on
         + ["--checkpoint.monitor", "eval/success@0.02", "--checkpoint.mode", "max"]
     )
     callback = next(c for c in cli.trainer.callbacks if isinstance(c, ClosedLoopEvalCallback))
@@ -42,7 +42,7 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
     ):
         assert key in metrics, key
     assert metrics["expert/success0.02"] == callback.expert["success_rate"]["0.02"]
-    assert len(client.get_metric_history(run.info.run_id, "eval/success0.02")) >= 3  # 2 periodic + final
+    assert len(client.get_metric_history(run.info.run_id, "eval/success0.02")) >= 2  # periodic + final
     files = {f.path for f in client.list_artifacts(run.info.run_id, "eval")}
     for name in (
         "success_by_tolerance.png",
@@ -56,3 +56,13 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
     local = Path(client.download_artifacts(run.info.run_id, "eval/policy.json", str(tmp_path)))
     data = json.loads(local.read_text())
     assert data["episodes"] == 4 and len(data["per_episode"]) == 4 and data["observation"] == "cartesian"
+
+
+def test_monitoring_eval_metrics_needs_a_periodic_evaluation(tiny_dataset, tmp_path):
+    import pytest
+
+    args = ["fit", "--config", str(CONFIG), "--data.path", str(tiny_dataset), "--trainer.max_epochs", "1"]
+    args += ["--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp_path}/m.db"]
+    args += ["--trainer.callbacks.every_n_epochs", "null", "--checkpoint.monitor", "eval/success@0.02"]
+    with pytest.raises(ValueError, match="every_n_epochs is not set"):
+        cli_main(args)

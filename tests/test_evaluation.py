@@ -102,6 +102,12 @@ def test_nan_policy_fails_its_episodes_without_crashing(paper_robot):
     assert np.isfinite(s["mean_final_error_m"])  # over the episodes that ran
     assert all(np.isinf(e.final_error) for e in res.episodes if e.failed)
 
+    def no_nan(token):
+        raise AssertionError(f"non-standard JSON constant {token}")
+
+    data = json.loads(res.to_json(), parse_constant=no_nan)  # strict JSON: failed episodes are null
+    assert data["per_episode"][0]["final_error"] is None
+
 
 def test_window_observations_stack_states_and_reset_per_batch(paper_robot):
     probe = WindowProbe()

@@ -77,3 +77,18 @@ def test_no_motor_at_all(tmp_path):
 def test_hash_is_of_the_mjcf_text(paper_robot):
     again = Robot(xml=paper_robot.xml)
     assert again.sha256 == paper_robot.sha256 and len(again.sha256) == 64
+
+
+def test_included_files_travel_with_the_text(tmp_path, paper_robot):
+    import numpy as np
+
+    src = paper_robot.xml
+    start, end = src.index("<actuator>"), src.index("</actuator>") + len("</actuator>")
+    (tmp_path / "actuators.xml").write_text("<mujoco>" + src[start:end] + "</mujoco>")
+    (tmp_path / "arm.xml").write_text(src[:start] + '<include file="actuators.xml"/>' + src[end:])
+    robot = Robot(tmp_path / "arm.xml")
+    again = Robot(xml=robot.xml)  # what a worker, a dataset or a checkpoint rebuilds
+    assert again.n == 3 and "<include" not in robot.xml
+    q = np.array([0.3, 0.5, -0.4])
+    np.testing.assert_allclose(again.fk(q), paper_robot.fk(q), atol=1e-9)
+    np.testing.assert_allclose(again.torque_limit, paper_robot.torque_limit)

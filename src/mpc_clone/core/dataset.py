@@ -130,7 +130,7 @@ class DatasetWriter:
 
     def _check_resume_header(self, header: dict) -> None:
         keys = ("schema_version", "robot_sha256", "seed", "profile", "profile_params", "actuation", "shard")
-        keys += ("episodes_planned", "expert_params")
+        keys += ("episodes_planned", "expert_params", "control_period", "site")
         for key in keys:
             have = self._f.attrs.get(key)
             want = header.get(key)

@@ -31,6 +31,7 @@ import numpy as np
 
 from mpc_clone.core.episodes import EVAL_STREAM, EpisodeSpec, make_episode
 from mpc_clone.core.expert import Expert
+from mpc_clone.core.mpc import MPCParams
 from mpc_clone.core.observation import build_observations, goal_features, obs_dim
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION, ArmSim
@@ -60,10 +61,18 @@ class ExpertController:
         self.robot = robot
         self._experts: list[Expert] = []
 
-    def start(self, targets: Sequence[np.ndarray], q_targets: Sequence[np.ndarray]) -> None:
-        """New batch of episodes: one expert (MPC with its warm start) per episode, IK done."""
+    def start(self, targets: Sequence[np.ndarray], q_targets: Sequence[np.ndarray], dt: float = 0.05) -> None:
+        """New batch of episodes: one expert (MPC with its warm start) per episode, IK done.
+
+        Args:
+            targets: Cartesian targets.
+            q_targets: their IK joint targets.
+            dt: control period, which is also the MPC's model step.
+        """
+        if self._experts and self._experts[0].mpc_params.dt != dt:
+            self._experts.clear()
         while len(self._experts) < len(targets):
-            self._experts.append(Expert(self.robot))
+            self._experts.append(Expert(self.robot, mpc_params=MPCParams(dt=dt)))
         for expert, q_des in zip(self._experts, q_targets, strict=False):
             expert.set_joint_target(q_des)
 
@@ -131,14 +140,26 @@ class EvalResult:
     episodes: list[EpisodeResult] = field(repr=False)
 
     def to_json(self, path: str | Path | None = None, with_episodes: bool = True) -> str:
+        """Strict JSON: non-finite numbers (a failed episode's final error) become ``null``."""
         payload = dict(self.summary)
         if with_episodes:
             payload["per_episode"] = [{k: v for k, v in asdict(e).items() if k != "qpos"} for e in self.episodes]
-        text = json.dumps(payload, indent=2)
+        text = json.dumps(finite_or_null(payload), indent=2, allow_nan=False)
         if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
             Path(path).write_text(text)
         return text
+
+
+def finite_or_null(obj: Any) -> Any:
+    """Replace NaN/inf floats by None, recursively (RFC 8259 JSON has no NaN or Infinity)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v) for v in obj]
+    return obj
 
 
 # ---------------------------------------------------------------------- episodes
@@ -164,7 +185,7 @@ def _run_batch(
     q_targets = np.array([s.target.ik.q for s in specs])
     is_expert = isinstance(controller, ExpertController)
     if is_expert:
-        controller.start(list(targets), list(q_targets))
+        controller.start(list(targets), list(q_targets), cfg.control_period)
     elif hasattr(controller, "reset"):
         controller.reset(batch)
     window = int(getattr(controller, "window", 1) or 1)
@@ -297,7 +318,7 @@ def measure_latency(
     try:
         episodes = math.ceil((decisions + warmup) / cfg.steps)
         specs, _ = episode_specs(robot, cfg, range(episodes))
-        expert = Expert(robot)
+        expert = Expert(robot, mpc_params=MPCParams(dt=cfg.control_period))
         sim = ArmSim(robot, cfg.actuation, cfg.control_period)
         is_expert = isinstance(controller, ExpertController)
         times: list[float] = []
@@ -313,7 +334,7 @@ def measure_latency(
                 sim.step(expert.act(sim).u)
             states_a, ee_a = np.array(states), np.array(ee)
             if is_expert:
-                probe = Expert(robot)
+                probe = Expert(robot, mpc_params=MPCParams(dt=cfg.control_period))
                 probe.set_joint_target(spec.target.ik.q)
                 replay = ArmSim(robot, cfg.actuation, cfg.control_period)
                 for x in states_a:
@@ -433,7 +454,7 @@ def evaluate(
     """
     t0 = time.perf_counter()
     indices = list(range(cfg.episodes))
-    chunks = _chunks(indices, max(cfg.workers, 1), cfg.batch_per_worker)
+    chunks = _chunks(indices, cfg.batch_per_worker)
     results: list[EpisodeResult] = []
     warnings = 0
     controller = make_controller(robot)
@@ -466,16 +487,29 @@ def evaluate(
     return EvalResult(summarize(name, observation, robot, cfg, results, warnings, latency, wall), results)
 
 
-def _chunks(indices: list[int], workers: int, batch: int) -> list[list[int]]:
-    """Chunks of at most ``batch`` episodes, at least one per worker when there are enough."""
-    size = max(1, min(batch, math.ceil(len(indices) / workers)))
+def _chunks(indices: list[int], batch: int) -> list[list[int]]:
+    """Chunks of ``batch`` episodes. The size does not depend on the worker count, so a policy sees
+    the same batches (bit-identical float results) with any ``workers``."""
+    size = max(1, batch)
     return [indices[i : i + size] for i in range(0, len(indices), size)]
 
 
 # ---------------------------------------------------------------------- expert cache
 def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
-    key = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker")}
+    """Everything the expert's result depends on: episodes, robot, the expert's parameters, version."""
+    from mpc_clone import __version__
+    from mpc_clone.core.ik import IKParams
+
+    key = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker", "record_qpos")}
     key["robot"] = robot.sha256
+    sim = ArmSim(robot, cfg.actuation, cfg.control_period)
+    key["expert"] = {
+        "ik": IKParams().to_dict(),
+        "mpc": MPCParams(dt=cfg.control_period).to_dict(),
+        "friction_compensation": sim.friction_compensation,
+        "torque_margin": sim.torque_margin,
+        "version": __version__,
+    }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
 
 

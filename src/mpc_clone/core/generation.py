@@ -18,6 +18,7 @@ from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord,
 from mpc_clone.core.episodes import episode_rng, make_episode
 from mpc_clone.core.evaluation import worker_context
 from mpc_clone.core.expert import Expert, run_expert_episode
+from mpc_clone.core.mpc import MPCParams
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION, ArmSim
@@ -76,10 +77,14 @@ def shard_range(episodes: int, shard: tuple[int, int]) -> range:
 class EpisodeMaker:
     """Builds the expert and simulation once; makes episode ``i`` on demand."""
 
-    def __init__(self, robot_xml: str, site: str, seed: int, profile: Profile, actuation: str, mpc: str):
+    def __init__(
+        self, robot_xml: str, site: str, seed: int, profile: Profile, actuation: str, mpc: str, control_period: float
+    ):
         self.robot = Robot(xml=robot_xml, site=site)
-        self.expert = Expert(self.robot, mpc=ReferenceMPC(self.robot.n) if mpc == "reference" else None)
-        self.sim = ArmSim(self.robot, actuation)
+        params = MPCParams(dt=control_period)  # the MPC's model step is the control period
+        reference = ReferenceMPC(self.robot.n, params) if mpc == "reference" else None
+        self.expert = Expert(self.robot, mpc_params=params, mpc=reference)
+        self.sim = ArmSim(self.robot, actuation, control_period)
         self.sampler = make_sampler(profile.sampler, self.expert.ik)
         self.seed, self.profile = seed, profile
 
@@ -208,7 +213,7 @@ def generate(
     prof = PROFILES[profile] if isinstance(profile, str) else profile
     indices = shard_range(episodes, shard)
     # the header describes the expert exactly; build one to read its parameters
-    probe = EpisodeMaker(robot.xml, robot.site_name, seed, prof, actuation, "fast")
+    probe = EpisodeMaker(robot.xml, robot.site_name, seed, prof, actuation, "fast", control_period)
     if len(indices):  # pre-flight: a target region this arm cannot reach fails before any file exists
         probe.sampler.sample(episode_rng(seed, indices[0]))
     header = {
@@ -249,7 +254,7 @@ def generate(
                 n_done = written + skipped
                 on_progress(Progress(n_done, len(todo), samples, failures, time.perf_counter() - t0))
 
-        args = (robot.xml, robot.site_name, seed, prof, actuation, mpc)
+        args = (robot.xml, robot.site_name, seed, prof, actuation, mpc, control_period)
         if workers <= 1 or len(todo) <= 1:
             maker = probe if mpc == "fast" else EpisodeMaker(*args)
             for i in todo:

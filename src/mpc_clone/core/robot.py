@@ -21,6 +21,25 @@ class RobotModelError(ValueError):
     """The MJCF cannot be used as an arm (does not parse, no site, unactuated hinge, ...)."""
 
 
+def _self_contained_xml(model: mujoco.MjModel, path: Path) -> str:
+    """The model as one MJCF text (``<include>`` files merged), so that workers, datasets and
+    checkpoints can rebuild it from text alone; its sha256 then covers the included files too."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "model.xml"
+        mujoco.mj_saveLastXML(str(out), model)
+        xml = out.read_text()
+    try:
+        mujoco.MjModel.from_xml_string(xml)
+    except Exception as exc:
+        raise RobotModelError(
+            f"MJCF {path} uses files (meshes, textures) that cannot travel as text: {exc}; "
+            "inline them or use primitive geoms"
+        ) from exc
+    return xml
+
+
 def paper_arm_path() -> Path:
     """Path of the paper's 3-DOF arm MJCF shipped inside the package."""
     return Path(str(resources.files("mpc_clone.core") / "assets" / "arm3dof.xml"))
@@ -57,12 +76,14 @@ class Robot:
             path = Path(path) if path is not None else paper_arm_path()
             if not path.is_file():
                 raise RobotModelError(f"robot MJCF not found: {path}")
-            xml = path.read_text()
             source = str(path)
             try:
                 model = mujoco.MjModel.from_xml_path(str(path))
             except Exception as exc:  # mujoco raises ValueError with the parser's message
                 raise RobotModelError(f"cannot parse MJCF {path}: {exc}") from exc
+            xml = path.read_text()
+            if "<include" in xml:
+                xml = _self_contained_xml(model, path)
         else:
             source = "<xml string>"
             try:

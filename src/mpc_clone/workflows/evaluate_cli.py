@@ -109,13 +109,16 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
     for col in ("mean final error", "mean tracking error", "latency p50 / p99 µs", "failed"):
         table.add_column(col, justify="right")
 
+    def cm(v: float | None) -> str:
+        return "—" if v is None or v != v or v == float("inf") else f"{100 * v:.2f} cm"
+
     def row(label: str, s: dict[str, Any]) -> None:
         lat = s.get("latency_us") or {}
         table.add_row(
             label,
             *(f"{100 * s['success_rate'][t]:.1f} %" if t in s["success_rate"] else "—" for t in tols),
-            f"{100 * s['mean_final_error_m']:.2f} cm",
-            f"{100 * s['mean_tracking_error_m']:.2f} cm",
+            cm(s["mean_final_error_m"]),
+            cm(s["mean_tracking_error_m"]),
             f"{lat['p50']:.0f} / {lat['p99']:.0f}" if lat else "—",
             str(s.get("failed_episodes", 0)),
         )
