@@ -296,7 +296,7 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
             if first is None:
                 first = head
             else:
-                for key in ("robot_sha256", "n_joints", "actuation", "control_period", "profile"):
+                for key in ("robot_sha256", "site", "n_joints", "actuation", "control_period", "profile"):
                     if str(head[key]) != str(first[key]):
                         raise DatasetError(f"{p}: {key} {head[key]!r} differs from {paths[0]}'s {first[key]!r}")
             complete &= bool(head.get("complete", False))
