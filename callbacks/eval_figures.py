@@ -10,10 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mpc_clone import paper  # noqa: E402
 from mpc_clone.core.evaluation import EvalResult  # noqa: E402
-
-PAPER_EXPERT = {"0.02": 0.903, "0.03": 0.945, "0.05": 0.995}
-PAPER_MLP_DEEP = {"0.02": 0.6416, "0.03": 0.7048, "0.05": 0.8498}
 
 
 def success_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure:
@@ -24,8 +22,8 @@ def success_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure
     rows = [
         (policy["controller"], [policy["success_rate"][t] for t in tols]),
         ("expert (same targets)", [expert["success_rate"].get(t, np.nan) for t in tols]),
-        ("paper MLP_Deep", [PAPER_MLP_DEEP.get(t, np.nan) for t in tols]),
-        ("paper expert", [PAPER_EXPERT.get(t, np.nan) for t in tols]),
+        ("paper MLP_Deep", [paper.MLP_DEEP.success.get(t, np.nan) for t in tols]),
+        ("paper expert", [paper.EXPERT.success.get(t, np.nan) for t in tols]),
     ]
     width = 0.8 / len(rows)
     for i, (label, vals) in enumerate(rows):

@@ -131,7 +131,8 @@ class MPCDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self._data:
             return
-        episodes = {rec.index: rec for rec in iter_episodes(self.path)}
+        # validated in __init__: read without checking every episode a second time
+        episodes = {rec.index: rec for rec in iter_episodes(self.path, check=False)}
         splits = split_episodes(list(episodes), self.val_fraction, self.test_fraction, self.split_seed)
         if self.max_samples is not None:
             splits["train"] = self._subset(splits["train"], episodes)

@@ -318,15 +318,21 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
     return DatasetInfo(paths, first, episodes, samples, valid, skipped, reached, complete)
 
 
-def iter_episodes(path: str | Path | Iterable[str | Path]) -> Iterator[EpisodeRecord]:
-    """Every kept episode of a file, list or shard directory, in episode-index order per file."""
+def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -> Iterator[EpisodeRecord]:
+    """Every kept episode of a file, list or shard directory, in episode-index order per file.
+
+    Args:
+        path: file, list of files or shard directory.
+        check: validate each episode while reading (skip only for data :func:`validate` just passed).
+    """
     for p in resolve_paths(path):
         with _open(p) as f:
             head = _header(f, p)
             n = int(head["n_joints"])
             for name in sorted(f[EPISODES]):
                 g = f[EPISODES][name]
-                _check_episode(g, n, f"{p}:/{EPISODES}/{name}")
+                if check:
+                    _check_episode(g, n, f"{p}:/{EPISODES}/{name}")
                 data = {key: g[key][()] for key in STEP_FIELDS}
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
                 yield EpisodeRecord(index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpc_clone import paper
 from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, ExpertController, episode_specs, evaluate
 from mpc_clone.core.expert import Expert, run_expert_episode
 from mpc_clone.core.mpc import LinearMPC
@@ -124,7 +125,7 @@ def render_expert_benchmark(b: ExpertBenchmark, console) -> None:
         ("paper-style Opti('conic')", b.reference_us),
     ):
         lat.add_row(name, *(f"{s[k]:.0f}" for k in ("p50", "p95", "p99", "mean")))
-    lat.add_row("paper's reported MPC", "", "", "", "3160")
+    lat.add_row("paper's reported MPC", "", "", "", f"{paper.EXPERT.latency_mean_us:.0f}")
     console.print(lat)
     console.print(
         f"speed-up at p50: [bold]{b.ratio_p50:.1f}x[/bold]  (max |u_fast - u_ref| = {b.max_control_diff:.2e})"
@@ -144,5 +145,13 @@ def render_expert_benchmark(b: ExpertBenchmark, console) -> None:
             str(s["failed_episodes"]),
             str(s["episodes"]),
         )
-    succ.add_row("paper's expert", "—", "90.3 %", "94.5 %", "99.5 %", "2.08 cm", "—", "—", "1000")
+    ref = paper.EXPERT
+    succ.add_row(
+        ref.label,
+        *(f"{100 * ref.success[str(t)]:.1f} %" if str(t) in ref.success else "—" for t in TOLERANCES),
+        f"{100 * ref.mean_final_error_m:.2f} cm",
+        "—",
+        "—",
+        "1000",
+    )
     console.print(succ)

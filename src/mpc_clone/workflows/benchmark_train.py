@@ -48,8 +48,6 @@ from rich.table import Table
 from mpc_clone.datamodules.mpc_datamodule import MPCDataModule
 from mpc_clone.lightning_modules.policies import MLPPolicy
 
-PAPER_STATE_NOISE = 0.01
-PAPER_ACTION_NOISE = 0.005
 _STAT_KEYS = ("obs_mean", "obs_std", "act_mean", "act_std")
 
 
@@ -258,8 +256,6 @@ def bench_train(
             data_path,
             view="flat",
             batch_size=batch_size,
-            state_noise_std=PAPER_STATE_NOISE,
-            action_noise_std=PAPER_ACTION_NOISE,
         )
         dm.setup("fit")
         samples = len(dm.split_tensors("train")["obs"])

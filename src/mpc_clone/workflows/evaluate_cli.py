@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from mpc_clone import paper
 from mpc_clone.core.evaluation import (
     EvalConfig,
     EvalResult,
@@ -20,13 +21,6 @@ from mpc_clone.core.evaluation import (
 )
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION
-
-# SPEC section 4: the paper's closed-loop numbers (1000 episodes, 150 steps)
-PAPER_ROWS = [
-    ("paper: MPC expert", {"0.02": 0.903, "0.03": 0.945, "0.05": 0.995}, 0.0208, {"mean": 3160.0}),
-    ("paper: MLP_Deep (5 runs)", {"0.02": 0.6416, "0.03": 0.7048, "0.05": 0.8498}, 0.0306, {"mean": 1100.0}),
-    ("paper: sklearn MLPRegressor", {"0.02": 0.228, "0.03": 0.331, "0.05": 0.574}, 0.091, {"mean": 180.0}),
-]
 
 
 def resolve_controller(policy: str, robot_path: str | None, site: str, actuation: str | None):
@@ -127,13 +121,13 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
     row(f"[bold]{label}[/bold]", policy)
     if policy["controller"] != "expert":
         row("expert (same episodes)", expert)
-    for label, success, final, lat in PAPER_ROWS:
+    for ref in paper.CLOSED_LOOP:
         table.add_row(
-            f"[dim]{label}[/dim]",
-            *(f"{100 * success[t]:.1f} %" if t in success else "—" for t in tols),
-            f"{100 * final:.2f} cm",
+            f"[dim]{ref.label}[/dim]",
+            *(f"{100 * ref.success[t]:.1f} %" if t in ref.success else "—" for t in tols),
+            cm(ref.mean_final_error_m),
             "—",
-            f"mean {lat['mean']:.0f}",
+            f"mean {ref.latency_mean_us:.0f}",
             "—",
         )
     console.print(table)
