@@ -216,7 +216,7 @@ def _run_batch(
                 state_part = history.reshape(batch, -1)
             else:
                 state_part = states
-            obs = np.concatenate([state_part, goal_features(mode, targets, ee, q_targets)], axis=1)
+            obs = np.concatenate([state_part, goal_features(mode, states, targets, ee, q_targets)], axis=1)
             with np.errstate(all="ignore"):
                 actions = np.asarray(controller(obs), dtype=float).reshape(batch, n)
         for b, sim in enumerate(sims):
