@@ -1,38 +1,56 @@
 """Closed-loop MuJoCo evaluation of the policy being trained, through the shared core evaluator.
 
 At the end of ``fit`` the best checkpoint is evaluated on seeded episodes of the data's robot and
-actuation mode, next to the expert on the same episodes (cached), and the run gets
-``eval/success@<eps>``, errors, latencies, the per-episode JSON and four figures. With
-``every_n_epochs`` a smaller evaluation also runs during training and is logged from
-``on_validation_epoch_end``, so ``ModelCheckpoint(monitor="eval/success@0.02", mode="max")`` can
-select on it.
+plant, next to the expert on the same episodes (cached), and the run gets ``eval/success@<eps>``,
+errors, the cost ratio, latencies, the per-episode JSON and four figures.
+
+With ``every_n_epochs`` a smaller evaluation also runs during training, on the *validation seed*
+(never the final one, so that selection does not see the reported episodes), logged as
+``val/success@<eps>`` and ``val/mean_final_error_m`` from ``on_validation_epoch_end``:
+``--checkpoint.monitor val/success@0.01 --checkpoint.mode max`` selects the checkpoint by closed
+loop. Between evaluations the last values are carried in the callback metrics (not logged again),
+so a checkpoint monitor sees a value every epoch and saves only when an evaluation improved.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import warnings
+from dataclasses import replace
 from functools import partial
 from typing import Any
 
 import lightning.pytorch as L
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
-from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, EvalResult, evaluate, expert_reference
+from mpc_clone.core.evaluation import (
+    TOLERANCES,
+    VALIDATION_SEED,
+    EvalConfig,
+    EvalResult,
+    cost_ratio,
+    evaluate,
+    expert_reference,
+)
+from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.closed_loop import ModulePolicy, load_checkpoint_policy
 
-# MLflow forbids "@" in metric names; Lightning stores eval/success@0.02 as eval/success0.02 and
-# warns on every call. The rename is documented (README, "MLflow"), the warning is noise.
-warnings.filterwarnings("ignore", message=".*special characters in metric name.*")
+PERIODIC_PREFIX = "val/"
 
 
 def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, float]:
     """Flat scalar metrics of an evaluation summary (``eval/success@0.02``, ...)."""
     out = {f"{prefix}success@{k}": v for k, v in summary["success_rate"].items()}
+    out.update({f"{prefix}success_lower95@{k}": v for k, v in (summary.get("success_lower95") or {}).items()})
     out.update({f"{prefix}first_passage@{k}": v for k, v in summary["first_passage_rate"].items()})
+    ratio = summary.get("cost_ratio")
+    if ratio:
+        out[f"{prefix}cost_ratio_median"] = ratio["median"]
+        out[f"{prefix}cost_ratio_p95"] = ratio["p95"]
     out[f"{prefix}mean_final_error_m"] = summary["mean_final_error_m"]
     out[f"{prefix}mean_tracking_error_m"] = summary["mean_tracking_error_m"]
     out[f"{prefix}failed_episodes"] = float(summary["failed_episodes"])
@@ -47,11 +65,13 @@ class ClosedLoopEvalCallback(Callback):
     Args:
         episodes: episodes of the final evaluation.
         steps: control steps per episode.
-        seed: evaluation seed (targets and starts; the same for the expert).
+        seed: seed of the final evaluation (targets and starts; the same for the expert).
         protocol: ``paper`` (q = 0 start) or ``random-start``.
         tolerances: success tolerances in m.
         every_n_epochs: also evaluate every this many epochs (``None``: only at the end).
         periodic_episodes: episodes of each periodic evaluation.
+        validation_seed: seed of the periodic evaluations (model selection); must differ from
+            ``seed``.
         workers: evaluation worker processes.
         latency_decisions: batch-1 decisions timed at the end of fit (0 to skip).
         figures: log the figures to the run.
@@ -67,72 +87,91 @@ class ClosedLoopEvalCallback(Callback):
         tolerances: list[float] = list(TOLERANCES),  # noqa: B006 (copied)
         every_n_epochs: int | None = None,
         periodic_episodes: int = 50,
+        validation_seed: int = VALIDATION_SEED,
         workers: int = 2,
         latency_decisions: int = 2000,
         figures: bool = True,
         render: int = 0,
     ) -> None:
         super().__init__()
+        if every_n_epochs and validation_seed == seed:
+            raise ValueError(
+                f"validation_seed ({validation_seed}) equals the final evaluation's seed: model selection would see"
+                " the reported episodes; choose another validation_seed"
+            )
         self.episodes, self.steps, self.seed, self.protocol = episodes, steps, seed, protocol
+        self.validation_seed = validation_seed
         self.tolerances = [float(t) for t in tolerances]
         self.every_n_epochs, self.periodic_episodes = every_n_epochs, periodic_episodes
         self.workers, self.latency_decisions = workers, latency_decisions
         self.figures, self.render = figures, render
         self.result: EvalResult | None = None
         self.expert: dict[str, Any] | None = None
+        self._last: dict[str, float] | None = None  # the latest periodic evaluation
 
     # ------------------------------------------------------------------ helpers
-    def _robot_and_config(self, trainer: L.Trainer, episodes: int) -> tuple[Robot, EvalConfig]:
+    def _robot_and_config(self, trainer: L.Trainer, episodes: int, seed: int) -> tuple[Robot, EvalConfig]:
         header = getattr(trainer.datamodule, "header", None)
         if not header:
-            raise RuntimeError("ClosedLoopEvalCallback needs an MPCDataModule (robot and actuation come from the data)")
+            raise RuntimeError("ClosedLoopEvalCallback needs an MPCDataModule (robot and plant come from the data)")
         robot = Robot(xml=str(header["robot_mjcf"]), site=str(header["site"]))
         cfg = EvalConfig(
             episodes=episodes,
             steps=self.steps,
-            seed=self.seed,
+            seed=seed,
             protocol=self.protocol,
-            actuation=str(header["actuation"]),
-            control_period=float(header["control_period"]),
+            expert=ExpertSpec.from_header(header),
             tolerances=tuple(self.tolerances),
             workers=self.workers,
             record_qpos=self.render,
         )
         return robot, cfg
 
+    def _periodic_keys(self) -> list[str]:
+        return [f"{PERIODIC_PREFIX}success@{t}" for t in self.tolerances] + [f"{PERIODIC_PREFIX}mean_final_error_m"]
+
     # ------------------------------------------------------------------ periodic
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        """A ModelCheckpoint monitoring ``eval/...`` can only decide on epochs that evaluate."""
+        """A checkpoint monitor on the periodic evaluation needs one."""
         for cb in trainer.checkpoint_callbacks:
-            if isinstance(cb, ModelCheckpoint) and str(cb.monitor or "").startswith("eval/"):
-                if not self.every_n_epochs:
-                    raise ValueError(
-                        f"ModelCheckpoint monitors {cb.monitor!r} but ClosedLoopEvalCallback.every_n_epochs is not"
-                        " set: set --trainer.callbacks.every_n_epochs (or monitor val/loss)"
-                    )
-                cb._every_n_epochs = self.every_n_epochs
+            monitor = str(getattr(cb, "monitor", None) or "")
+            if monitor in self._periodic_keys() and not self.every_n_epochs:
+                raise ValueError(
+                    f"the checkpoint monitors {monitor!r} but ClosedLoopEvalCallback.every_n_epochs is not set:"
+                    " set --trainer.callbacks.every_n_epochs (or monitor val/loss)"
+                )
+            if monitor.startswith("eval/"):
+                raise ValueError(
+                    f"the checkpoint monitors {monitor!r}, a metric of the final evaluation (report seed): select on"
+                    f" the periodic evaluation's {PERIODIC_PREFIX}success@... (validation seed) instead"
+                )
 
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not self.every_n_epochs or trainer.sanity_checking or trainer.fast_dev_run:
             return
-        if (trainer.current_epoch + 1) % self.every_n_epochs:
-            return
-        value = None
-        if trainer.is_global_zero:
-            robot, cfg = self._robot_and_config(trainer, self.periodic_episodes)
-            was_training, device = pl_module.training, pl_module.device
-            cfg.workers = 1  # the module in memory: in this process
-            try:
-                policy = ModulePolicy(pl_module, name=type(pl_module).__name__)
-                res = evaluate(robot, lambda _r: policy, cfg, name=policy.name, latency_decisions=0)
-            finally:  # ModulePolicy moved it to the CPU in eval mode: put it back for training
-                pl_module.to(device)
-                pl_module.train(was_training)
-            value = eval_metrics(res.summary)
-        value = trainer.strategy.broadcast(value)
-        for key in (f"eval/success@{t}" for t in self.tolerances):
-            pl_module.log(key, value[key], on_epoch=True, sync_dist=False)
-        pl_module.log("eval/mean_final_error_m", value["eval/mean_final_error_m"], on_epoch=True)
+        fresh = (trainer.current_epoch + 1) % self.every_n_epochs == 0
+        if fresh:
+            value = None
+            if trainer.is_global_zero:
+                robot, cfg = self._robot_and_config(trainer, self.periodic_episodes, self.validation_seed)
+                cfg = replace(cfg, workers=1, record_qpos=0)  # the module in memory: in this process
+                was_training, device = pl_module.training, pl_module.device
+                try:
+                    policy = ModulePolicy(pl_module, name=type(pl_module).__name__)
+                    res = evaluate(robot, lambda _r: policy, cfg, name=policy.name, latency_decisions=0)
+                finally:  # ModulePolicy moved it to the CPU in eval mode: put it back for training
+                    pl_module.to(device)
+                    pl_module.train(was_training)
+                value = {
+                    k: v for k, v in eval_metrics(res.summary, PERIODIC_PREFIX).items() if k in self._periodic_keys()
+                }
+            self._last = trainer.strategy.broadcast(value)
+        if self._last is None:  # before the first evaluation: the worst values, never sent to the logger
+            last = {k: (math.inf if k.endswith("_m") else -math.inf) for k in self._periodic_keys()}
+        else:
+            last = self._last
+        for key, v in last.items():
+            pl_module.log(key, v, on_epoch=True, sync_dist=False, logger=fresh and self._last is not None)
 
     # ------------------------------------------------------------------ end of fit
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -143,12 +182,12 @@ class ClosedLoopEvalCallback(Callback):
             return
         best = getattr(trainer.checkpoint_callback, "best_model_path", "") if trainer.checkpoint_callback else ""
         was_training, device = pl_module.training, pl_module.device
-        robot, cfg = self._robot_and_config(trainer, self.episodes)
+        robot, cfg = self._robot_and_config(trainer, self.episodes, self.seed)
         name = type(pl_module).__name__
         if best:  # workers load the best checkpoint themselves
             factory = partial(load_checkpoint_policy, best, name=name)
         else:  # no checkpoint: the module in memory, in this process
-            cfg.workers = 1
+            cfg = replace(cfg, workers=1)
             policy = ModulePolicy(pl_module, name=name)
             factory = lambda _r: policy  # noqa: E731
         try:
@@ -158,6 +197,7 @@ class ClosedLoopEvalCallback(Callback):
             pl_module.train(was_training)
         self.expert = expert_reference(robot, cfg, self.latency_decisions)
         summary = self.result.summary
+        summary["cost_ratio"] = cost_ratio(self.result.episodes, self.expert)
         metrics = eval_metrics(summary)
         metrics.update({f"expert/success@{k}": v for k, v in self.expert["success_rate"].items()})
         rank_zero_info(
@@ -168,7 +208,11 @@ class ClosedLoopEvalCallback(Callback):
         logger = trainer.logger
         if logger is None:
             return
-        logger.log_metrics(metrics, step=trainer.global_step)
+        with warnings.catch_warnings():
+            # MLflow forbids "@" in metric names; Lightning stores eval/success@0.02 as
+            # eval/success0.02 (documented in the README) and warns on every call
+            warnings.filterwarnings("ignore", message=".*special characters in metric name.*")
+            logger.log_metrics(metrics, step=trainer.global_step)
         if isinstance(logger, MLFlowLogger):
             self._log_artifacts(logger, robot)
 
@@ -179,13 +223,10 @@ class ClosedLoopEvalCallback(Callback):
         expert_summary = {k: v for k, v in self.expert.items() if k != "per_episode"}
         client.log_text(run_id, json.dumps(expert_summary, indent=2), "eval/expert.json")
         if self.figures:
-            import matplotlib.pyplot as plt
-
             from mpc_clone.callbacks.eval_figures import evaluation_figures
 
             for name, fig in evaluation_figures(self.result, self.expert).items():
                 client.log_figure(run_id, fig, f"eval/{name}")
-                plt.close(fig)
         if self.render:
             self._log_render(client, run_id, robot)
 

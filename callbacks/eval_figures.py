@@ -1,24 +1,31 @@
-"""Figures of a closed-loop evaluation (matplotlib, Agg backend: no display needed)."""
+"""Figures of a closed-loop evaluation.
+
+Built as ``matplotlib.figure.Figure`` objects, not through pyplot: no backend is chosen and no
+display is needed (saving renders with Agg), and nothing global changes when this is imported.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
-import matplotlib
+import matplotlib as mpl
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from mpc_clone import paper  # noqa: E402
-from mpc_clone.core.evaluation import EvalResult  # noqa: E402
+from mpc_clone import paper
+from mpc_clone.core.evaluation import EvalResult
 
 
-def success_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure:
+def _figure() -> tuple[Figure, Any]:
+    fig = Figure(figsize=(6, 3.5))
+    return fig, fig.subplots()
+
+
+def success_figure(policy: dict[str, Any], expert: dict[str, Any]) -> Figure:
     """Success rate by tolerance: this policy, the expert, and the paper's numbers."""
     tols = list(policy["success_rate"])
     x = np.arange(len(tols))
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = _figure()
     rows = [
         (policy["controller"], [policy["success_rate"][t] for t in tols]),
         ("expert (same targets)", [expert["success_rate"].get(t, np.nan) for t in tols]),
@@ -37,8 +44,8 @@ def success_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure
     return fig
 
 
-def error_cdf_figure(policy: EvalResult, expert_finals: list[float]) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+def error_cdf_figure(policy: EvalResult, expert_finals: list[float]) -> Figure:
+    fig, ax = _figure()
     for label, finals in (
         (policy.summary["controller"], [e.final_error for e in policy.episodes]),
         ("expert", expert_finals),
@@ -56,8 +63,8 @@ def error_cdf_figure(policy: EvalResult, expert_finals: list[float]) -> plt.Figu
     return fig
 
 
-def latency_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+def latency_figure(policy: dict[str, Any], expert: dict[str, Any]) -> Figure:
+    fig, ax = _figure()
     names = [policy["controller"], "expert"]
     stats = [policy.get("latency_us") or {}, expert.get("latency_us") or {}]
     keys = ["p50", "p95", "p99", "mean"]
@@ -73,9 +80,9 @@ def latency_figure(policy: dict[str, Any], expert: dict[str, Any]) -> plt.Figure
     return fig
 
 
-def error_over_time_figure(policy: EvalResult, expert_episodes: list[dict], count: int = 5) -> plt.Figure:
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+def error_over_time_figure(policy: EvalResult, expert_episodes: list[dict], count: int = 5) -> Figure:
+    fig, ax = _figure()
+    colors = mpl.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, ep in enumerate(policy.episodes[:count]):
         c = colors[i % len(colors)]
         ax.plot(np.asarray(ep.errors) * 100, color=c, label=f"episode {ep.index}")
@@ -90,7 +97,7 @@ def error_over_time_figure(policy: EvalResult, expert_episodes: list[dict], coun
     return fig
 
 
-def evaluation_figures(policy: EvalResult, expert: dict[str, Any]) -> dict[str, plt.Figure]:
+def evaluation_figures(policy: EvalResult, expert: dict[str, Any]) -> dict[str, Figure]:
     """All four figures, keyed by artifact file name."""
     expert_eps = expert.get("per_episode", [])
     return {

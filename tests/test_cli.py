@@ -1,14 +1,25 @@
 import subprocess
 import sys
+from pathlib import Path
 
+from mpc_clone.workflows.benchmark_expert import FAST_BOX_ROW, FAST_ROW, PAPER_ROW, STRICT_ROW, bench_expert
 from mpc_clone.workflows.cli import main
 
 
 def test_benchmark_expert_prints_ratio_and_success(capsys):
     assert main(["benchmark", "expert", "--episodes", "2", "--latency-episodes", "1"]) == 0
     out = capsys.readouterr().out
-    assert "speed-up at p50" in out and "paper-style Opti" in out
+    assert "the paper's MPC as it ran / ours at p50" in out and "OSQP defaults" in out
     assert "computed_torque" in out and "bias" in out
+
+
+def test_benchmark_expert_compares_like_with_like(paper_robot):
+    b = bench_expert(paper_robot, episodes=1, latency_episodes=1)
+    assert set(b.latency_us) == {FAST_ROW, FAST_BOX_ROW, PAPER_ROW, STRICT_ROW}
+    assert b.solves == 150 and b.ratio_p50 == b.latency_us[PAPER_ROW]["p50"] / b.latency_us[FAST_ROW]["p50"]
+    assert b.max_control_diff < 1e-3  # the same QP to tight tolerances: the same first control
+    # the paper's settings stop at OSQP's 1e-3 tolerance: close to, but not exactly, the optimum
+    assert 0 < b.paper_control_diff < 1.0
 
 
 def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
@@ -30,5 +41,8 @@ def test_bad_robot_is_one_clear_error(tmp_path, capsys):
 
 
 def test_console_script_is_installed():
-    res = subprocess.run([sys.executable, "-m", "mpc_clone.workflows.cli", "--help"], capture_output=True, text=True)
-    assert res.returncode == 0 and "benchmark" in res.stdout and "demo" in res.stdout
+    script = Path(sys.executable).parent / "mpc-clone"  # the entry point pip wrote into the venv
+    res = subprocess.run([str(script), "--help"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    for command in ("generate", "check", "fit", "test", "evaluate", "benchmark", "demo"):
+        assert command in res.stdout, command

@@ -1,6 +1,7 @@
 """The shared closed-loop evaluator: batching, workers, observations, failures, JSON, cache, CLI."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,11 +10,20 @@ from mpc_clone.core.episodes import DATA_STREAM, EVAL_STREAM, make_episode
 from mpc_clone.core.evaluation import (
     EvalConfig,
     ExpertController,
-    episode_specs,
+    MixtureController,
+    PolicyController,
+    as_controller,
+    cost_ratio,
     evaluate,
     evaluate_expert_cached,
+    expert_cache_key,
+    expert_factory,
+    specs_for,
+    wilson_lower,
 )
+from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.observation import build_observations
 from mpc_clone.core.targets import make_sampler
 from mpc_clone.workflows.cli import main
 
@@ -60,15 +70,15 @@ class WindowProbe:
 
 def test_same_seed_same_episodes_and_eval_stream_differs_from_data(paper_robot):
     cfg = EvalConfig(episodes=4, seed=3)
-    a, _ = episode_specs(paper_robot, cfg, range(4))
-    b, _ = episode_specs(paper_robot, cfg, range(4))
+    a, _ = specs_for(paper_robot, cfg, range(4))
+    b, _ = specs_for(paper_robot, cfg, range(4))
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x.target.position, y.target.position)
     sampler = make_sampler("auto", IKSolver(paper_robot))
     data = make_episode(paper_robot, sampler, 3, 0, stream=DATA_STREAM)
     ev = make_episode(paper_robot, sampler, 3, 0, stream=EVAL_STREAM)
     assert not np.array_equal(data.target.position, ev.target.position)
-    other, _ = episode_specs(paper_robot, EvalConfig(episodes=1, seed=4), range(1))
+    other, _ = specs_for(paper_robot, EvalConfig(episodes=1, seed=4), range(1))
     assert not np.array_equal(other[0].target.position, a[0].target.position)
 
 
@@ -83,8 +93,7 @@ def test_a_plain_policy_reaches_and_batching_changes_nothing(paper_robot):
 def test_workers_give_the_same_result(two_link_robot):
     cfg = EvalConfig(episodes=4, steps=40, batch_per_worker=2)
     a = evaluate(two_link_robot, JointPD, cfg, latency_decisions=0)
-    cfg.workers = 2
-    b = evaluate(two_link_robot, JointPD, cfg, latency_decisions=0)
+    b = evaluate(two_link_robot, JointPD, replace(cfg, workers=2), latency_decisions=0)
     assert [e.final_error for e in a.episodes] == [e.final_error for e in b.episodes]
     assert a.summary["success_rate"]["0.02"] == 1.0  # the evaluator drives a 2-link arm too
 
@@ -92,6 +101,111 @@ def test_workers_give_the_same_result(two_link_robot):
 def test_expert_reaches_on_the_two_link_arm(two_link_robot):
     res = evaluate(two_link_robot, ExpertController, EvalConfig(episodes=3, steps=80), "expert", latency_decisions=0)
     assert res.summary["success_rate"]["0.02"] == 1.0
+    ratio = cost_ratio(res.episodes, json.loads(res.to_json()))
+    assert ratio == {"median": 1.0, "p95": 1.0, "episodes": 3}  # the expert against itself
+
+
+def test_a_worse_controller_costs_more_than_the_expert(paper_robot, tmp_path, monkeypatch):
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path))
+    cfg = EvalConfig(episodes=3, steps=60)
+    expert = evaluate_expert_cached(paper_robot, cfg)
+    slow = evaluate(paper_robot, lambda _r: JointPD(kp=2.0, kd=3.0), cfg, latency_decisions=0)
+    ratio = cost_ratio(slow.episodes, expert)
+    assert ratio["median"] > 1.1  # a sluggish PD stays far from the target longer than the MPC
+    assert all(np.isfinite(e.cost) and e.cost > 0 for e in slow.episodes)
+
+
+def test_wilson_lower_bound_matches_hand_values():
+    assert wilson_lower(0, 10) == 0.0
+    assert wilson_lower(100, 100) == pytest.approx(0.9736, abs=1e-4)  # z = 1.645: n / (n + z^2)
+    assert wilson_lower(50, 100) == pytest.approx(0.4189, abs=1e-4)
+    assert wilson_lower(50, 100) < 0.5 < wilson_lower(900, 1000)
+
+
+def test_random_start_protocol_starts_inside_the_limits_and_differs(paper_robot):
+    paper, _ = specs_for(paper_robot, EvalConfig(episodes=3), range(3))
+    random, _ = specs_for(paper_robot, EvalConfig(episodes=3, protocol="random-start"), range(3))
+    assert all(np.array_equal(s.q0, np.zeros(3)) for s in paper)
+    assert all(paper_robot.within_limits(s.q0) and np.abs(s.q0).max() > 0.05 for s in random)
+    res = evaluate(paper_robot, JointPD, EvalConfig(episodes=3, steps=80, protocol="random-start"), latency_decisions=0)
+    assert res.summary["protocol"] == "random-start" and res.summary["success_rate"]["0.02"] == 1.0
+    assert [e.q0 for e in res.episodes] == [s.q0.tolist() for s in random]
+
+
+def test_closed_loop_observations_equal_the_training_views(paper_robot):
+    """The observation a policy gets at step t is row t of what the datamodule builds from the episode."""
+
+    class Recorder(JointPD):
+        def __init__(self, observation, window):
+            super().__init__()
+            self.observation, self.window, self.seen = observation, window, []
+
+        def __call__(self, obs):
+            self.seen.append(obs.copy())
+            n = 3
+            return np.zeros((len(obs), n))
+
+    cfg = EvalConfig(episodes=2, steps=6, record_trajectories=True)
+    for mode, window in (("joint_error", 1), ("cartesian_error", 1), ("joint_target", 4), ("cartesian", 3)):
+        rec = Recorder(mode, window)
+        res = evaluate(paper_robot, lambda _r, rec=rec: rec, cfg, latency_decisions=0)
+        for b, ep in enumerate(res.episodes):
+            ee = np.array([paper_robot.fk(x[:3]) for x in ep.states[:-1]])
+            targets = np.tile(ep.target, (cfg.steps, 1))
+            train = build_observations(mode, ep.states[:-1], targets, ee, ep.q_target, window)
+            live = np.array([step[b] for step in rec.seen])
+            np.testing.assert_allclose(live, train, rtol=0, atol=1e-12, err_msg=f"{mode} window {window}")
+
+
+def test_mixture_is_the_expert_at_beta_one_and_the_policy_at_zero(paper_robot):
+    cfg = EvalConfig(episodes=2, steps=30)
+
+    def mix(beta):
+        return lambda r: MixtureController(ExpertController(r), PolicyController(JointPD(), r), beta, seed=5)
+
+    expert = evaluate(paper_robot, ExpertController, cfg, latency_decisions=0)
+    policy = evaluate(paper_robot, JointPD, cfg, latency_decisions=0)
+    assert [e.errors for e in evaluate(paper_robot, mix(1.0), cfg, latency_decisions=0).episodes] == [
+        e.errors for e in expert.episodes
+    ]
+    assert [e.errors for e in evaluate(paper_robot, mix(0.0), cfg, latency_decisions=0).episodes] == [
+        e.errors for e in policy.episodes
+    ]
+    half_a = evaluate(paper_robot, mix(0.5), cfg, latency_decisions=0)
+    half_b = evaluate(paper_robot, mix(0.5), cfg, latency_decisions=0)
+    assert [e.errors for e in half_a.episodes] == [e.errors for e in half_b.episodes]  # seeded draws
+    assert half_a.episodes[0].errors not in ([e.errors for e in expert.episodes] + [e.errors for e in policy.episodes])
+
+
+def test_recorded_trajectories_hold_states_and_applied_actions(paper_robot):
+    res = evaluate(paper_robot, JointPD, EvalConfig(episodes=2, steps=5, record_trajectories=True), latency_decisions=0)
+    ep = res.episodes[0]
+    assert ep.states.shape == (6, 6) and ep.actions.shape == (5, 3)
+    q, qd = ep.states[0, :3], ep.states[0, 3:]
+    np.testing.assert_allclose(ep.actions[0], 30.0 * (ep.q_target - q) - 10.0 * qd)
+    assert "states" not in json.loads(res.to_json())["per_episode"][0]
+
+
+def test_as_controller_passes_controllers_through(paper_robot):
+    expert = ExpertController(paper_robot)
+    assert as_controller(expert, paper_robot) is expert
+    assert isinstance(as_controller(JointPD(), paper_robot), PolicyController)
+    assert expert_factory(ExpertSpec(actuation="bias"))(paper_robot).spec.actuation == "bias"
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"episodes": 0}, "episodes must be >= 1"),
+        ({"episodes": -2}, "episodes must be >= 1"),
+        ({"steps": 0}, "steps must be >= 1"),
+        ({"workers": 0}, "workers must be >= 1"),
+        ({"protocol": "other"}, "protocol must be one of"),
+    ],
+)
+def test_bad_evaluation_settings_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        EvalConfig(**kwargs)
 
 
 def test_nan_policy_fails_its_episodes_without_crashing(paper_robot):
@@ -147,7 +261,8 @@ def test_summary_json_has_the_contract_keys(paper_robot, tmp_path):
         "cpu_percent",
     ):
         assert key in data, key
-    assert set(data["success_rate"]) >= {"0.01", "0.02", "0.03", "0.05"}
+    assert set(data["success_rate"]) >= {"0.005", "0.01", "0.02", "0.03", "0.05"}
+    assert set(data["success_lower95"]) == set(data["success_rate"])
     assert set(data["latency_us"]) == {"p50", "p95", "p99", "mean"}
     assert data["latency_decisions"] == 100 and data["observation"] == "joint_target"
     assert len(data["per_episode"]) == 2
@@ -155,11 +270,28 @@ def test_summary_json_has_the_contract_keys(paper_robot, tmp_path):
 
 def test_expert_is_cached(paper_robot, tmp_path, monkeypatch):
     cfg = EvalConfig(episodes=2, steps=20)
-    first = evaluate_expert_cached(paper_robot, cfg, tmp_path, latency_decisions=0)
-    import mpc_clone.core.evaluation as ev
+    first = evaluate_expert_cached(paper_robot, cfg, tmp_path)
+    import mpc_clone.core.evaluation.cache as cache
 
-    monkeypatch.setattr(ev, "evaluate", lambda *a, **k: pytest.fail("the cache was not used"))
-    assert evaluate_expert_cached(paper_robot, cfg, tmp_path, latency_decisions=0) == first
+    monkeypatch.setattr(cache, "evaluate", lambda *a, **k: pytest.fail("the cache was not used"))
+    assert evaluate_expert_cached(paper_robot, replace(cfg, workers=2, batch_per_worker=1), tmp_path) == first
+
+
+def test_expert_cache_key_follows_what_the_expert_depends_on(paper_robot, two_link_robot):
+    cfg = EvalConfig(episodes=2, steps=20)
+    key = expert_cache_key(paper_robot, cfg)
+    assert expert_cache_key(paper_robot, replace(cfg, workers=2, record_qpos=1)) == key  # how, not what
+    changed = [
+        replace(cfg, seed=1),
+        replace(cfg, protocol="random-start"),
+        replace(cfg, steps=21),
+        replace(cfg, expert=ExpertSpec(actuation="bias")),
+        replace(cfg, expert=ExpertSpec(torque_margin=0.2)),
+        replace(cfg, expert=ExpertSpec(control_period=0.04)),
+        replace(cfg, expert=ExpertSpec(torque_constraint=False)),
+    ]
+    keys = {expert_cache_key(paper_robot, c) for c in changed} | {expert_cache_key(two_link_robot, cfg)}
+    assert key not in keys and len(keys) == len(changed) + 1
 
 
 def test_evaluate_cli_writes_json_and_refuses_missing_checkpoints(tmp_path, monkeypatch, capsys):

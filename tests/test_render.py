@@ -27,15 +27,14 @@ def _green(frame: np.ndarray) -> np.ndarray:
     return (f[..., 1] > 120) & (f[..., 0] < 60) & (f[..., 2] < 60)
 
 
-def test_no_backend_returns_none_and_says_so_once(paper_robot, tmp_path, monkeypatch, capsys):
+def test_no_backend_returns_none_and_says_so_once(paper_robot, tmp_path, monkeypatch, caplog, capsys):
     monkeypatch.setattr(render, "available_backend", lambda: None)
     monkeypatch.setattr(render, "_warned", False)
-    assert render.render_episodes(paper_robot, _episodes(), tmp_path / "a.gif") is None
-    assert render.render_episodes(paper_robot, _episodes(), tmp_path / "b.gif") is None
-    captured = capsys.readouterr()
-    out = captured.out + captured.err
-    assert out.count(render.NO_BACKEND_MESSAGE) == 1
-    assert len(out.strip().splitlines()) == 1
+    with caplog.at_level("WARNING", logger="mpc_clone.core.render"):
+        assert render.render_episodes(paper_robot, _episodes(), tmp_path / "a.gif") is None
+        assert render.render_episodes(paper_robot, _episodes(), tmp_path / "b.gif") is None
+    assert [r.getMessage() for r in caplog.records] == [render.NO_BACKEND_MESSAGE]
+    assert capsys.readouterr().out == ""  # library code logs; it never prints
     assert not list(tmp_path.iterdir())
 
 

@@ -36,6 +36,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from mpc_clone.core.errors import InputError
+
 SCHEMA_VERSION = 1
 EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
 STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
@@ -67,7 +69,7 @@ FILE_ATTRS = (
 )
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """A dataset file is missing, malformed or inconsistent; the message names the problem."""
 
 
@@ -336,13 +338,6 @@ def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -
                 data = {key: g[key][()] for key in STEP_FIELDS}
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
                 yield EpisodeRecord(index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data)
-
-
-def read_header(path: str | Path | Iterable[str | Path]) -> dict:
-    """File attributes of the first file (cheap: no episode is read)."""
-    p = resolve_paths(path)[0]
-    with _open(p) as f:
-        return _header(f, p)
 
 
 def header_json(obj: dict) -> str:

@@ -9,6 +9,8 @@ was made with does not replay the training targets.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +19,8 @@ from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import CylindricalSampler, JointSpaceSampler, Target
 
 INITIAL_MODES = ("zero", "random")
-DATA_STREAM, EVAL_STREAM = 0, 1
+# generation, evaluation, and the random choices of mixture controllers (DAgger's beta)
+DATA_STREAM, EVAL_STREAM, MIXTURE_STREAM = 0, 1, 2
 
 
 def episode_rng(seed: int, index: int, stream: int = DATA_STREAM) -> np.random.Generator:
@@ -67,3 +70,32 @@ def make_episode(
         q0 = rng.uniform(robot.lower + init_margin * span, robot.upper - init_margin * span)
         qd0 = rng.uniform(-init_velocity, init_velocity, robot.n) if init_velocity > 0 else np.zeros(robot.n)
     return EpisodeSpec(index=index, seed=seed, target=target, q0=q0, qd0=qd0)
+
+
+# evaluation protocols: how an evaluation episode starts
+PROTOCOLS = {"paper": "zero", "random-start": "random"}
+
+
+def episode_specs(
+    robot: Robot,
+    sampler: CylindricalSampler | JointSpaceSampler,
+    seed: int,
+    indices: Sequence[int],
+    initial: str = "zero",
+    stream: int = EVAL_STREAM,
+    **start: float,
+) -> tuple[list[EpisodeSpec], float]:
+    """Specs of the given episodes and the mean IK time per target in s (IK once per target).
+
+    Args:
+        robot: the arm.
+        sampler: target sampler.
+        seed: run seed.
+        indices: episode numbers.
+        initial: ``zero`` or ``random`` (see :func:`make_episode`).
+        stream: random stream (evaluation by default).
+        **start: ``init_margin`` / ``init_velocity`` of random starts.
+    """
+    t0 = time.perf_counter()
+    specs = [make_episode(robot, sampler, seed, i, initial, stream=stream, **start) for i in indices]
+    return specs, (time.perf_counter() - t0) / max(len(specs), 1)

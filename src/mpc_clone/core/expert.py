@@ -7,14 +7,109 @@ current state every step, so the labels are feasible for the actuators.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
+from mpc_clone.core.errors import InputError
 from mpc_clone.core.ik import IKParams, IKResult, IKSolver
 from mpc_clone.core.mpc import LinearMPC, MPCParams
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.sim import ArmSim
+from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION, ArmSim
+
+# fast: the condensed QP; reference: the paper's Opti formulation with our constraints, strict
+# OSQP settings; paper: the paper's Opti formulation, constraint set and OSQP settings
+MPC_KINDS = ("fast", "reference", "paper")
+
+
+@dataclass(frozen=True)
+class ExpertSpec:
+    """Everything an expert's decisions depend on, and the plant it was designed for.
+
+    One object names the expert for the dataset header, the expert cache, the evaluator and every
+    runner: :meth:`make_expert` and :meth:`make_sim` are the only places an expert or a simulation
+    for a control period is built, and :meth:`fingerprint` is the one key for caches.
+
+    Args:
+        actuation: simulation actuation mode (``bias`` is the paper's, ``computed_torque`` ours).
+        control_period: seconds a control is held; also the MPC's model step.
+        ik: IK settings.
+        mpc: MPC weights, horizon and solver settings (its ``dt`` is set to ``control_period``).
+        friction_compensation: the simulation's dry-friction feed-forward (``computed_torque``).
+        torque_margin: fraction of each torque limit the MPC leaves unused.
+        torque_constraint: keep the applied torque inside the actuator limits in the MPC (ours);
+            ``False`` is the paper's constraint set, ``|u| <= u_max`` only, whose labels may ask
+            for more than the actuators give.
+        mpc_impl: ``fast`` (condensed QP), ``reference`` (the paper's ``Opti("conic")``, our
+            constraints, strict settings) or ``paper`` (``Opti`` as the paper ran it).
+    """
+
+    actuation: str = DEFAULT_ACTUATION
+    control_period: float = 0.05
+    ik: IKParams = field(default_factory=IKParams)
+    mpc: MPCParams = field(default_factory=MPCParams)
+    friction_compensation: bool = True
+    torque_margin: float = 0.1
+    torque_constraint: bool = True
+    mpc_impl: str = "fast"
+
+    def __post_init__(self) -> None:
+        if self.actuation not in ACTUATION_MODES:
+            raise InputError(f"actuation must be one of {ACTUATION_MODES}, got {self.actuation!r}")
+        if self.mpc_impl not in MPC_KINDS:
+            raise InputError(f"mpc must be one of {MPC_KINDS}, got {self.mpc_impl!r}")
+        if not self.control_period > 0:
+            raise InputError(f"control period must be > 0 s, got {self.control_period}")
+        if self.mpc.dt != self.control_period:
+            object.__setattr__(self, "mpc", replace(self.mpc, dt=float(self.control_period)))
+
+    def make_sim(self, robot: Robot) -> ArmSim:
+        return ArmSim(
+            robot,
+            self.actuation,
+            self.control_period,
+            friction_compensation=self.friction_compensation,
+            torque_margin=self.torque_margin,
+        )
+
+    def make_expert(self, robot: Robot) -> Expert:
+        mpc = None
+        if self.mpc_impl != "fast":
+            from mpc_clone.core.mpc_reference import ReferenceMPC
+
+            mpc = ReferenceMPC(robot.n, self.mpc, settings="strict" if self.mpc_impl == "reference" else "paper")
+        return Expert(robot, self.ik, self.mpc, mpc=mpc, torque_constraint=self.torque_constraint)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ExpertSpec:
+        """Inverse of :meth:`to_dict`; keys a file written by an older version lacks take defaults."""
+        d = dict(d)
+        if "mpc_implementation" in d:  # schema-1 headers before the spec existed
+            d["mpc_impl"] = d.pop("mpc_implementation")
+        ik = IKParams(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.pop("ik", {}).items()})
+        mpc = MPCParams(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.pop("mpc", {}).items()})
+        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        return cls(ik=ik, mpc=mpc, **known)
+
+    @classmethod
+    def from_header(cls, header: dict[str, Any]) -> ExpertSpec:
+        """The expert a dataset (or a checkpoint's copy of its header) was made with."""
+        params = json.loads(str(header.get("expert_params") or "{}"))
+        params.update(actuation=str(header["actuation"]), control_period=float(header["control_period"]))
+        return cls.from_dict(params)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def fingerprint(self) -> str:
+        """Short hash of every parameter (the package version is added by callers that cache)."""
+        return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -27,13 +122,16 @@ class Decision:
 class Expert:
     """IK + MPC controller for one arm.
 
+    Build it through :meth:`ExpertSpec.make_expert` (the spec names everything it depends on).
+
     Args:
         robot: the arm.
-        actuation: the simulation's actuation mode (decides the MPC's torque constraint).
         ik_params: IK settings (paper values by default).
         mpc_params: MPC settings (paper values by default).
         mpc: an MPC object with the :class:`LinearMPC` ``solve``/``reset`` interface, e.g. the
             paper-style :class:`~mpc_clone.core.mpc_reference.ReferenceMPC`.
+        torque_constraint: pass the simulation's torque bounds (``sim.torque_bounds()``) to the MPC
+            so that labels are feasible for the actuators; ``False``: the paper's ``|u| <= u_max``.
     """
 
     def __init__(
@@ -42,8 +140,10 @@ class Expert:
         ik_params: IKParams | None = None,
         mpc_params: MPCParams | None = None,
         mpc: object | None = None,
+        torque_constraint: bool = True,
     ):
         self.robot = robot
+        self.torque_constraint = torque_constraint
         self.ik = IKSolver(robot, ik_params)
         self.mpc_params = mpc_params or MPCParams()
         self.mpc = mpc if mpc is not None else LinearMPC(robot.n, self.mpc_params)
@@ -65,8 +165,11 @@ class Expert:
             raise RuntimeError("Expert.act called before set_target")
         x0 = sim.state()
         x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
-        tmap, lo, hi = sim.torque_bounds()
-        sol = self.mpc.solve(x0, x_ref, tmap, lo, hi)
+        if self.torque_constraint:
+            tmap, lo, hi = sim.torque_bounds()
+            sol = self.mpc.solve(x0, x_ref, tmap, lo, hi)
+        else:
+            sol = self.mpc.solve(x0, x_ref)
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
         return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s)
 
@@ -168,3 +271,27 @@ def run_expert_episode(
         unstable=unstable,
         ik=ik,
     )
+
+
+def label_states(
+    expert: Expert, sim: ArmSim, q_target: np.ndarray, states: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The expert's action at each of ``states (T, 2n)`` of one episode aiming at ``q_target``.
+
+    Used wherever a state the expert did not visit needs a label: DAgger (states the policy
+    visited), DART and relabelled noise (perturbed states). The MPC is reset once, then the
+    states are labelled in order (warm starts from the previous state's plan change iterations,
+    not the optimum), so the labels are a function of the episode alone.
+
+    Returns:
+        ``(actions (T, n), solved (T,) bool)``; an unsolved step has action 0 and ``solved=False``.
+    """
+    n = expert.robot.n
+    expert.set_joint_target(q_target)
+    actions = np.zeros((len(states), n))
+    solved = np.zeros(len(states), dtype=bool)
+    for t, x in enumerate(np.asarray(states, dtype=float)):
+        sim.reset(x[:n], x[n:])
+        dec = expert.act(sim)
+        actions[t], solved[t] = dec.u, dec.solved
+    return actions, solved

@@ -16,15 +16,11 @@ from pathlib import Path
 from mpc_clone import __version__
 from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
 from mpc_clone.core.episodes import episode_rng, make_episode
-from mpc_clone.core.evaluation import worker_context
-from mpc_clone.core.expert import Expert, run_expert_episode
-from mpc_clone.core.mpc import MPCParams
-from mpc_clone.core.mpc_reference import ReferenceMPC
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.expert import ExpertSpec, run_expert_episode
+from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.sim import DEFAULT_ACTUATION, ArmSim
 from mpc_clone.core.targets import make_sampler
-
-MPC_KINDS = ("fast", "reference")
 
 
 @dataclass(frozen=True)
@@ -63,13 +59,19 @@ PROFILES = {
     "coverage": Profile("coverage"),
 }
 DEFAULT_PROFILE = "coverage"
+# the plant and expert each profile implies unless overridden: the paper profile is complete, so
+# `--profile paper` alone reproduces the paper's data (bias actuation, |u| <= 50 labels only)
+PROFILE_EXPERTS = {
+    "paper": ExpertSpec(actuation="bias", torque_constraint=False),
+    "coverage": ExpertSpec(),
+}
 
 
 def shard_range(episodes: int, shard: tuple[int, int]) -> range:
     """Contiguous block of episode indices of shard ``I`` of ``N``."""
     i, n = shard
     if not (n >= 1 and 0 <= i < n):
-        raise ValueError(f"--shard must be I/N with 0 <= I < N, got {i}/{n}")
+        raise InputError(f"--shard must be I/N with 0 <= I < N, got {i}/{n}")
     return range(i * episodes // n, (i + 1) * episodes // n)
 
 
@@ -77,14 +79,10 @@ def shard_range(episodes: int, shard: tuple[int, int]) -> range:
 class EpisodeMaker:
     """Builds the expert and simulation once; makes episode ``i`` on demand."""
 
-    def __init__(
-        self, robot_xml: str, site: str, seed: int, profile: Profile, actuation: str, mpc: str, control_period: float
-    ):
-        self.robot = Robot(xml=robot_xml, site=site)
-        params = MPCParams(dt=control_period)  # the MPC's model step is the control period
-        reference = ReferenceMPC(self.robot.n, params) if mpc == "reference" else None
-        self.expert = Expert(self.robot, mpc_params=params, mpc=reference)
-        self.sim = ArmSim(self.robot, actuation, control_period)
+    def __init__(self, robot: Robot, seed: int, profile: Profile, expert: ExpertSpec):
+        self.robot = robot
+        self.expert = expert.make_expert(robot)
+        self.sim = expert.make_sim(robot)
         self.sampler = make_sampler(profile.sampler, self.expert.ik)
         self.seed, self.profile = seed, profile
 
@@ -166,18 +164,6 @@ class GenerateResult:
         return self.samples / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
 
-def expert_params(robot: Robot, sim: ArmSim, expert: Expert, mpc: str) -> str:
-    return header_json(
-        {
-            "ik": expert.ik.params.to_dict(),
-            "mpc": expert.mpc_params.to_dict(),
-            "mpc_implementation": mpc,
-            "friction_compensation": sim.friction_compensation,
-            "torque_margin": sim.torque_margin,
-        }
-    )
-
-
 def generate(
     out: str | Path,
     episodes: int,
@@ -187,9 +173,7 @@ def generate(
     shard: tuple[int, int] = (0, 1),
     resume: bool = False,
     profile: Profile | str = DEFAULT_PROFILE,
-    actuation: str = DEFAULT_ACTUATION,
-    mpc: str = "fast",
-    control_period: float = 0.05,
+    expert: ExpertSpec | None = None,
     on_progress: Callable[[Progress], None] | None = None,
 ) -> GenerateResult:
     """Generate (or complete, with ``resume``) a dataset file.
@@ -203,17 +187,20 @@ def generate(
         shard: ``(I, N)``: this file holds the I-th of N contiguous blocks of episode indices.
         resume: complete an existing file (its header must match this run).
         profile: episode profile or its name (``"paper"``, ``"coverage"``).
-        actuation: simulation actuation mode.
-        mpc: ``"fast"`` or ``"reference"`` (paper-style; for benchmarks).
-        control_period: seconds per control step.
+        expert: the plant and the expert (actuation, control period, MPC implementation, ...);
+            the profile's (:data:`PROFILE_EXPERTS`) when ``None``.
         on_progress: called after every episode.
     """
-    if mpc not in MPC_KINDS:
-        raise ValueError(f"mpc must be one of {MPC_KINDS}, got {mpc!r}")
     prof = PROFILES[profile] if isinstance(profile, str) else profile
+    spec = expert or PROFILE_EXPERTS.get(prof.name, ExpertSpec())
+    if episodes < 1:
+        raise InputError(f"--episodes must be >= 1, got {episodes}")
+    if prof.steps < 1:
+        raise InputError(f"--steps must be >= 1, got {prof.steps}")
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
     indices = shard_range(episodes, shard)
-    # the header describes the expert exactly; build one to read its parameters
-    probe = EpisodeMaker(robot.xml, robot.site_name, seed, prof, actuation, "fast", control_period)
+    probe = EpisodeMaker(robot, seed, prof, spec)
     if len(indices):  # pre-flight: a target region this arm cannot reach fails before any file exists
         probe.sampler.sample(episode_rng(seed, indices[0]))
     header = {
@@ -222,9 +209,9 @@ def generate(
         "robot_sha256": robot.sha256,
         "site": robot.site_name,
         "n_joints": robot.n,
-        "actuation": actuation,
-        "control_period": control_period,
-        "expert_params": expert_params(robot, probe.sim, probe.expert, mpc),
+        "actuation": spec.actuation,
+        "control_period": spec.control_period,
+        "expert_params": spec.to_json(),
         "seed": seed,
         "profile": prof.name,
         "profile_params": prof.to_json(),
@@ -254,13 +241,11 @@ def generate(
                 n_done = written + skipped
                 on_progress(Progress(n_done, len(todo), samples, failures, time.perf_counter() - t0))
 
-        args = (robot.xml, robot.site_name, seed, prof, actuation, mpc, control_period)
         if workers <= 1 or len(todo) <= 1:
-            maker = probe if mpc == "fast" else EpisodeMaker(*args)
             for i in todo:
-                consume(*maker.make(i))
+                consume(*probe.make(i))
         else:
-            with worker_context().Pool(workers, initializer=_init_worker, initargs=args) as pool:
+            with make_pool(workers, _init_worker, (robot, seed, prof, spec)) as pool:
                 for result in pool.imap(_make_in_worker, todo, chunksize=1):
                     consume(*result)
         writer.finish()
@@ -279,6 +264,6 @@ def parse_shard(text: str) -> tuple[int, int]:
     try:
         i, n = (int(v) for v in text.split("/"))
     except ValueError as exc:
-        raise ValueError(f"--shard must look like I/N (e.g. 0/4), got {text!r}") from exc
+        raise InputError(f"--shard must look like I/N (e.g. 0/4), got {text!r}") from exc
     shard_range(1, (i, n))
     return i, n

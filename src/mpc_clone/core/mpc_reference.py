@@ -15,16 +15,31 @@ import numpy as np
 
 from mpc_clone.core.mpc import MPCParams, MPCSolution, cost_weights, double_integrator
 
+# OSQP settings of the two variants. "paper": what the original code ran (CasADi's OSQP plugin
+# with OSQP's own defaults: eps_abs = eps_rel = 1e-3, no polishing, at most 4000 iterations) on
+# box bounds only. "strict": tight tolerances and polishing, for checking the fast MPC's optimum.
+SETTINGS = {
+    "paper": {"verbose": False},
+    "strict": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True},
+}
+
 
 class ReferenceMPC:
-    """Paper-style Opti MPC with the same constraints as :class:`LinearMPC`.
+    """Paper-style Opti MPC.
 
     Args:
         n: number of joints.
         params: shared with the fast MPC.
+        settings: ``strict`` (default: the same constraints as :class:`LinearMPC`, torque rows
+            included, OSQP to 1e-9 with polishing) or ``paper`` (the original formulation and
+            settings: ``|u| <= u_max`` only, OSQP defaults; torque arguments are ignored).
     """
 
-    def __init__(self, n: int, params: MPCParams | None = None):
+    def __init__(self, n: int, params: MPCParams | None = None, settings: str = "strict"):
+        if settings not in SETTINGS:
+            raise ValueError(f"settings must be one of {tuple(SETTINGS)}, got {settings!r}")
+        self.settings = settings
+        self.torque_rows = settings == "strict"
         self.n = n
         self.params = p = params or MPCParams()
         a, b = double_integrator(n, p.dt)
@@ -43,16 +58,13 @@ class ReferenceMPC:
             cost += ca.mtimes([dx.T, qm, dx]) + ca.mtimes([u[:, k].T, rm, u[:, k]])
             opti.subject_to(x[:, k + 1] == ca.mtimes(a, x[:, k]) + ca.mtimes(b, u[:, k]))
             opti.subject_to(opti.bounded(-p.u_max, u[:, k], p.u_max))
-            opti.subject_to(opti.bounded(self._lo, ca.mtimes(self._tmap, u[:, k]), self._hi))
+            if self.torque_rows:
+                opti.subject_to(opti.bounded(self._lo, ca.mtimes(self._tmap, u[:, k]), self._hi))
         dx = x[:, p.horizon] - self._xref
         cost += ca.mtimes([dx.T, qn, dx])
         opti.subject_to(x[:, 0] == self._x0)
         opti.minimize(cost)
-        opti.solver(
-            "osqp",
-            {"error_on_fail": False, "print_time": False},
-            {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True},
-        )
+        opti.solver("osqp", {"error_on_fail": False, "print_time": False}, dict(SETTINGS[settings]))
         self._opti = opti
         self._u = u
 

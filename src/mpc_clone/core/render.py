@@ -9,6 +9,7 @@ that works. Without any backend, rendering is skipped with a single message per 
 from __future__ import annotations
 
 import importlib
+import logging
 import os
 import subprocess
 import sys
@@ -42,6 +43,7 @@ with mujoco.Renderer(m, 8, 8) as r:
 """
 
 _warned = False
+log = logging.getLogger(__name__)
 
 
 def _probe(backend: str, timeout: float = 60.0) -> bool:
@@ -188,7 +190,7 @@ def _write(frames: list[np.ndarray], path: Path, fps: float) -> Path:
             import imageio_ffmpeg  # optional, never required
         except ImportError:
             path = path.with_suffix(".gif")
-            print(f"imageio-ffmpeg is not installed: writing {path} instead of an mp4", file=sys.stderr)
+            log.warning("imageio-ffmpeg is not installed: writing %s instead of an mp4", path)
         else:
             h, w = frames[0].shape[:2]
             writer = imageio_ffmpeg.write_frames(str(path), (w, h), fps=fps, macro_block_size=1)
@@ -204,11 +206,12 @@ def _write(frames: list[np.ndarray], path: Path, fps: float) -> Path:
 
 
 def _warn_once(message: str) -> None:
-    """Prints ``message`` to stderr unless a rendering message was already printed by this process."""
+    """Log ``message`` (a warning: stderr unless the application configures logging) unless a
+    rendering message was already logged by this process."""
     global _warned
     if not _warned:
         _warned = True
-        print(message, file=sys.stderr)
+        log.warning(message)
 
 
 def render_episodes(

@@ -14,10 +14,12 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from mpc_clone.core.errors import InputError
+
 DEFAULT_SITE = "ee_site"
 
 
-class RobotModelError(ValueError):
+class RobotModelError(InputError):
     """The MJCF cannot be used as an arm (does not parse, no site, unactuated hinge, ...)."""
 
 
@@ -112,6 +114,10 @@ class Robot:
         self.timestep = float(model.opt.timestep)
         self.sha256 = hashlib.sha256(xml.encode()).hexdigest()
         self._scratch = mujoco.MjData(model)
+
+    def __reduce__(self):
+        """Pickle as the model text (workers rebuild the same model; MjModel/MjData stay local)."""
+        return (Robot, (None, self.site_name, self.xml))
 
     # ------------------------------------------------------------------ discovery
     def _discover_joints(self) -> list[ArmJoint]:

@@ -81,7 +81,6 @@ class ArmSim:
         self._damping = robot.damping
         self.friction_compensation = friction_compensation and actuation == "computed_torque"
         self._friction = robot.frictionloss if self.friction_compensation else np.zeros(self.n)
-        self._friction_eps = friction_eps
         self._inv_friction_eps = 1.0 / friction_eps
         self._act_view = _as_view(self._aidx)
         # plain-float copies for the substep loop

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpc_clone.core.errors import MpcCloneError
 from mpc_clone.core.ik import IKResult, IKSolver
 from mpc_clone.core.robot import paper_arm_path
 
@@ -19,7 +20,7 @@ from mpc_clone.core.robot import paper_arm_path
 REACH_TOL = 1e-4
 
 
-class UnreachableTargetError(RuntimeError):
+class UnreachableTargetError(MpcCloneError, RuntimeError):
     """No reachable target was found (or a given target cannot be reached)."""
 
 

@@ -1,9 +1,12 @@
 """`mpc-clone benchmark expert`: MPC solve latency (fast vs paper-style) and expert success.
 
 Everything runs in one process on one thread. The latency part replays the exact QPs met in real
-closed-loop episodes through both MPC implementations, side by side, so the ratio compares equal
-work. The success part runs the paper protocol (q = 0 start, 150 control steps, final error after
-the last step) for each actuation mode on the same seeded targets.
+closed-loop episodes through every MPC implementation, side by side: ours (torque rows, OSQP
+1e-7), ours on box bounds only, the paper's formulation as it ran (box bounds only, OSQP's
+default tolerances 1e-3) and a strict reference (torque rows, 1e-9, polishing). The headline
+ratio is the paper's MPC as it ran over ours. The success part runs the paper protocol (q = 0
+start, 150 control steps, final error after the last step) for each actuation mode on the same
+seeded targets.
 """
 
 from __future__ import annotations
@@ -14,12 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpc_clone import paper
-from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, ExpertController, episode_specs, evaluate
-from mpc_clone.core.expert import Expert, run_expert_episode
+from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, evaluate, expert_factory, specs_for
+from mpc_clone.core.expert import Expert, ExpertSpec, run_expert_episode
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION, ArmSim
+from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
 
 
 class _RecordingMPC:
@@ -38,14 +41,21 @@ class _RecordingMPC:
         return self.inner.solve(*args)
 
 
-def record_problems(robot: Robot, episodes: int, seed: int, actuation: str) -> list[tuple | None]:
-    rec = _RecordingMPC(LinearMPC(robot.n))
-    expert = Expert(robot, mpc=rec)
-    sim = ArmSim(robot, actuation)
-    specs, _ = episode_specs(robot, EvalConfig(episodes=episodes, seed=seed, actuation=actuation), range(episodes))
-    for spec in specs:
-        run_expert_episode(expert, sim, spec.target.position, spec.q0, spec.qd0, 150, ik=spec.target.ik)
+def record_problems(robot: Robot, episodes: int, seed: int, spec: ExpertSpec) -> list[tuple | None]:
+    """Every QP the expert meets in ``episodes`` paper-protocol episodes (None between episodes)."""
+    rec = _RecordingMPC(LinearMPC(robot.n, spec.mpc))
+    expert = Expert(robot, spec.ik, spec.mpc, mpc=rec, torque_constraint=spec.torque_constraint)
+    sim = spec.make_sim(robot)
+    cfg = EvalConfig(episodes=episodes, seed=seed, expert=spec)
+    specs, _ = specs_for(robot, cfg, range(episodes))
+    for ep in specs:
+        run_expert_episode(expert, sim, ep.target.position, ep.q0, ep.qd0, cfg.steps, ik=ep.target.ik)
     return rec.problems
+
+
+def box_only(problems: list[tuple | None]) -> list[tuple | None]:
+    """The same states and references without the torque rows: the paper's constraint set."""
+    return [None if p is None else p[:2] for p in problems]
 
 
 def replay(mpc, problems: list[tuple | None]) -> tuple[np.ndarray, np.ndarray]:
@@ -73,15 +83,22 @@ def percentiles_us(times_s: np.ndarray) -> dict[str, float]:
 
 @dataclass
 class ExpertBenchmark:
-    fast_us: dict[str, float]
-    reference_us: dict[str, float]
+    latency_us: dict[str, dict[str, float]]  # row label -> percentiles
     solves: int
-    max_control_diff: float
+    max_control_diff: float  # fast vs strict reference, same problems
+    paper_control_diff: float  # fast box-only vs the paper's settings, same problems
     success: dict[str, dict]  # actuation mode -> evaluator summary
 
     @property
     def ratio_p50(self) -> float:
-        return self.reference_us["p50"] / self.fast_us["p50"]
+        """The paper's MPC as it ran (formulation and settings) over ours, at p50."""
+        return self.latency_us[PAPER_ROW]["p50"] / self.latency_us[FAST_ROW]["p50"]
+
+
+FAST_ROW = "fast: condensed QP, torque rows, OSQP 1e-7, warm start (ours)"
+FAST_BOX_ROW = "fast, box bounds only (the paper's constraint set)"
+PAPER_ROW = "paper: Opti('conic'), box bounds only, OSQP defaults (1e-3)"
+STRICT_ROW = "reference: Opti('conic'), torque rows, OSQP 1e-9 + polish"
 
 
 def bench_expert(
@@ -91,25 +108,32 @@ def bench_expert(
     seed: int = 0,
     actuation: str = DEFAULT_ACTUATION,
 ) -> ExpertBenchmark:
-    problems = record_problems(robot, latency_episodes, seed, actuation)
-    # warm-up both, then measure side by side on the same problems
-    warm = [p for p in problems[:20]]
-    replay(LinearMPC(robot.n), warm)
-    replay(ReferenceMPC(robot.n), warm)
-    fast_t, fast_u = replay(LinearMPC(robot.n), problems)
-    ref_t, ref_u = replay(ReferenceMPC(robot.n), problems)
+    spec = ExpertSpec(actuation=actuation)
+    problems = record_problems(robot, latency_episodes, seed, spec)
+    boxed = box_only(problems)
+    runs = {
+        FAST_ROW: (lambda: LinearMPC(robot.n, spec.mpc), problems),
+        FAST_BOX_ROW: (lambda: LinearMPC(robot.n, spec.mpc), boxed),
+        PAPER_ROW: (lambda: ReferenceMPC(robot.n, spec.mpc, settings="paper"), boxed),
+        STRICT_ROW: (lambda: ReferenceMPC(robot.n, spec.mpc, settings="strict"), problems),
+    }
+    for make, probs in runs.values():  # warm-up every implementation before timing any
+        replay(make(), probs[:20])
+    times, firsts = {}, {}
+    for label, (make, probs) in runs.items():  # side by side, same process, same problems
+        times[label], firsts[label] = replay(make(), probs)
     success = {}
     for mode in ACTUATION_MODES:  # one process: the shared evaluator, in this process
-        cfg = EvalConfig(episodes=episodes, seed=seed, actuation=mode, workers=1)
-        summary = evaluate(robot, ExpertController, cfg, "expert", latency_decisions=0).summary
+        cfg = EvalConfig(episodes=episodes, seed=seed, expert=ExpertSpec(actuation=mode), workers=1)
+        summary = evaluate(robot, expert_factory(cfg.expert), cfg, "expert", latency_decisions=0).summary
         substeps = max(1, round(cfg.control_period / robot.timestep))
         summary["clamped_fraction"] = summary["saturated_substeps"] / (episodes * cfg.steps * substeps * robot.n)
         success[mode] = summary
     return ExpertBenchmark(
-        fast_us=percentiles_us(fast_t),
-        reference_us=percentiles_us(ref_t),
-        solves=len(fast_t),
-        max_control_diff=float(np.abs(fast_u - ref_u).max()),
+        latency_us={label: percentiles_us(t) for label, t in times.items()},
+        solves=len(times[FAST_ROW]),
+        max_control_diff=float(np.abs(firsts[FAST_ROW] - firsts[STRICT_ROW]).max()),
+        paper_control_diff=float(np.abs(firsts[FAST_BOX_ROW] - firsts[PAPER_ROW]).max()),
         success=success,
     )
 
@@ -118,22 +142,24 @@ def render_expert_benchmark(b: ExpertBenchmark, console) -> None:
     from rich.table import Table
 
     lat = Table(title=f"MPC solve latency per control step ({b.solves} QPs from real episodes, 1 thread)")
-    for col in ("MPC", "p50 µs", "p95 µs", "p99 µs", "mean µs"):
+    for col in ("MPC", "p50 µs", "p95 µs", "p99 µs", "mean µs", "p50 / ours"):
         lat.add_column(col, justify="right" if col != "MPC" else "left")
-    for name, s in (
-        ("fast (CasADi-built QP, OSQP warm start)", b.fast_us),
-        ("paper-style Opti('conic')", b.reference_us),
-    ):
-        lat.add_row(name, *(f"{s[k]:.0f}" for k in ("p50", "p95", "p99", "mean")))
-    lat.add_row("paper's reported MPC", "", "", "", f"{paper.EXPERT.latency_mean_us:.0f}")
+    ours = b.latency_us[FAST_ROW]["p50"]
+    for name, s in b.latency_us.items():
+        lat.add_row(name, *(f"{s[k]:.0f}" for k in ("p50", "p95", "p99", "mean")), f"{s['p50'] / ours:.2f}x")
+    lat.add_row(
+        "paper's reported MPC (time.time(), its machine)", "", "", "", f"{paper.EXPERT.latency_mean_us:.0f}", ""
+    )
     console.print(lat)
     console.print(
-        f"speed-up at p50: [bold]{b.ratio_p50:.1f}x[/bold]  (max |u_fast - u_ref| = {b.max_control_diff:.2e})"
+        f"the paper's MPC as it ran / ours at p50: [bold]{b.ratio_p50:.1f}x[/bold]; max |u| difference:"
+        f" ours vs strict reference {b.max_control_diff:.1e}, box-only fast vs the paper's settings"
+        f" {b.paper_control_diff:.1e} (OSQP's default 1e-3 tolerance)"
     )
     succ = Table(title="Expert closed-loop success, paper protocol (q=0 start, 150 steps, final error)")
     succ.add_column("actuation")
     for t in TOLERANCES:
-        succ.add_column(f"{t * 100:.0f} cm", justify="right")
+        succ.add_column(f"{t * 100:g} cm", justify="right")
     for col in ("mean final error", "clamped substeps", "failed", "episodes"):
         succ.add_column(col, justify="right")
     for mode, s in b.success.items():

@@ -6,17 +6,17 @@ import argparse
 import os
 import sys
 
-# one thread for BLAS/OpenMP before numpy and friends load: latencies are per-thread figures
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from rich.console import Console
 
-from rich.console import Console  # noqa: E402
+from mpc_clone.core.errors import MpcCloneError
+from mpc_clone.core.expert import MPC_KINDS, ExpertSpec
+from mpc_clone.core.generation import DEFAULT_PROFILE, PROFILE_EXPERTS, PROFILES, parse_shard
+from mpc_clone.core.observation import OBS_MODES
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
 
-from mpc_clone.core.dataset import DatasetError  # noqa: E402
-from mpc_clone.core.generation import DEFAULT_PROFILE, MPC_KINDS, PROFILES, parse_shard  # noqa: E402
-from mpc_clone.core.robot import Robot, RobotModelError  # noqa: E402
-from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION  # noqa: E402
-from mpc_clone.core.targets import UnreachableTargetError  # noqa: E402
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+CONSTRAINTS = ("actuator", "paper")  # the MPC's constraint set: ours, or the paper's |u| <= 50 only
 
 
 def make_console() -> Console:
@@ -74,8 +74,24 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--workers", type=int, default=1)
     gen.add_argument("--shard", default="0/1", help="I/N: write the I-th of N blocks of episodes")
     gen.add_argument("--resume", action="store_true", help="complete an interrupted file")
-    gen.add_argument("--profile", choices=sorted(PROFILES), default=DEFAULT_PROFILE)
-    gen.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
+    gen.add_argument(
+        "--profile",
+        choices=sorted(PROFILES),
+        default=DEFAULT_PROFILE,
+        help="episodes and expert: 'paper' = q=0 starts, stop at 2 cm, reached only, bias actuation, the paper's"
+        " |u|<=50 constraints (complete: reproduces the paper's data); 'coverage' = random starts, full 150 steps,"
+        " every episode, computed_torque, labels inside the actuator limits",
+    )
+    gen.add_argument(
+        "--actuation", choices=ACTUATION_MODES, default=None, help="override the profile's actuation mode"
+    )
+    gen.add_argument(
+        "--constraints",
+        choices=CONSTRAINTS,
+        default=None,
+        help="MPC constraint set: 'actuator' (applied torque within the limits) or 'paper' (|u|<=50 only);"
+        " default: the profile's",
+    )
     gen.add_argument("--steps", type=int, default=None, help="control steps per episode (profile default 150)")
     gen.add_argument("--init-margin", type=float, default=None, help="random starts: fraction of range kept free")
     gen.add_argument("--init-velocity", type=float, default=None, help="random starts: |qd0| bound, rad/s")
@@ -94,44 +110,50 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--max-epochs", type=int, default=15)
     demo.add_argument("--eval-episodes", type=int, default=200)
     demo.add_argument(
-        "--observation",
-        choices=("cartesian", "cartesian_error", "joint_target"),
-        default="joint_target",
-        help="policy input; cartesian is the paper's",
+        "--observation", choices=OBS_MODES, default="joint_target", help="policy input; cartesian is the paper's"
     )
     demo.add_argument("--experiment", default="demo", help="MLflow experiment")
     demo.add_argument("--tracking-uri", default=None, help="MLflow store (default sqlite:///mlruns/mlflow.db)")
+    for name in LIGHTNING_COMMANDS:  # listed in --help; main() hands them to LightningCLI unparsed
+        sub.add_parser(name, help=f"LightningCLI {name} (see `mpc-clone {name} --help`)", add_help=False)
     return parser
 
 
-LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """The error types that mean bad input (one message, exit 2); anything else is a bug."""
+    from mpc_clone.lightning_modules.closed_loop import CheckpointError
+
+    return (MpcCloneError, CheckpointError)
 
 
 def _lightning(argv: list[str], console: Console, from_command_line: bool) -> int:
     """fit/validate/test/predict go to LightningCLI unchanged (its own --help, --print_config)."""
-    from mpc_clone.lightning_modules.closed_loop import CheckpointError
     from mpc_clone.workflows.train_cli import cli_main
 
     try:
         # LightningCLI reads sys.argv itself when run from the shell; args= is for Python callers
         cli_main(None if from_command_line else argv)
-    except (CheckpointError, DatasetError) as exc:
+    except _user_errors() as exc:
         console.print(f"[bold red]error:[/bold red] {exc}")
         return 2
     return 0
+
+
+def _one_blas_thread() -> None:
+    """One BLAS/OpenMP thread for the processes this command starts (latencies are per-thread
+    figures, and workers must not oversubscribe the machine). Set at call time, not at import."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
 
 
 def main(argv: list[str] | None = None) -> int:
     from_command_line = argv is None
     argv = sys.argv[1:] if argv is None else argv
     console = make_console()
+    _one_blas_thread()
     if argv and argv[0] in LIGHTNING_COMMANDS:
         return _lightning(argv, console, from_command_line)
-    parser = build_parser()
-    sub = parser._subparsers._group_actions[0]  # document the Lightning commands in --help
-    for name in LIGHTNING_COMMANDS:
-        sub.add_parser(name, help=f"LightningCLI {name} (see `mpc-clone {name} --help`)", add_help=False)
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
         robot = Robot(args.robot, site=args.site) if hasattr(args, "robot") and args.command != "evaluate" else None
         if args.command == "benchmark" and args.what == "expert":
@@ -154,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
 
             cfg = EvalConfig(
                 episodes=args.episodes, steps=args.steps, seed=args.seed, protocol=args.protocol, workers=args.workers
-            )
+            )  # the plant (actuation, control period) comes from the policy in run_evaluate
             run_evaluate(
                 console, args.policy, cfg, args.robot, args.site, args.out, args.actuation,
                 args.latency_decisions, args.render,
@@ -184,8 +206,7 @@ def main(argv: list[str] | None = None) -> int:
                 shard=parse_shard(args.shard),
                 resume=args.resume,
                 profile=replace(PROFILES[args.profile], **overrides),
-                actuation=args.actuation,
-                mpc=args.mpc,
+                expert=_expert_spec(args),
             )
         elif args.command == "check":
             from mpc_clone.core.dataset import validate
@@ -202,10 +223,23 @@ def main(argv: list[str] | None = None) -> int:
                 tracking_uri=args.tracking_uri,
             )  # fmt: skip
             run_demo(console, robot, settings)
-    except (RobotModelError, DatasetError, UnreachableTargetError, ValueError, FileNotFoundError) as exc:
+    except _user_errors() as exc:
         console.print(f"[bold red]error:[/bold red] {exc}")
         return 2
     return 0
+
+
+def _expert_spec(args: argparse.Namespace) -> ExpertSpec:
+    """The profile's plant and expert with the command line's overrides."""
+    base = PROFILE_EXPERTS[args.profile]
+    changes: dict = {"mpc_impl": args.mpc}
+    if args.actuation is not None:
+        changes["actuation"] = args.actuation
+    if args.constraints is not None:
+        changes["torque_constraint"] = args.constraints == "actuator"
+    from dataclasses import replace
+
+    return replace(base, **changes)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from rich.progress import (
 from rich.table import Table
 
 from mpc_clone.core.dataset import DatasetInfo
+from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.generation import GenerateResult, generate
 from mpc_clone.core.robot import Robot
 
@@ -77,24 +78,25 @@ def render_check(info: DatasetInfo, console: Console) -> None:
 
 
 def bench_generate(console: Console, robot: Robot, episodes: int, seed: int) -> dict[str, float]:
-    """Labelled samples/s, simulation and HDF5 writing included, fast vs paper-style MPC."""
+    """Labelled samples/s, simulation and HDF5 writing included: our pipeline vs the same pipeline
+    with the paper's MPC as it ran (``Opti("conic")``, box bounds, OSQP defaults)."""
     rates: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for mpc in ("fast", "reference"):
+        for mpc in ("fast", "paper"):
             for workers in (1, 2):
                 out = Path(tmp) / f"{mpc}-{workers}.h5"
-                res = generate(out, episodes, seed, robot, workers=workers, mpc=mpc)
+                res = generate(out, episodes, seed, robot, workers=workers, expert=ExpertSpec(mpc_impl=mpc))
                 rates[f"{mpc}/{workers}"] = res.samples_per_s
     table = Table(title=f"Labelled samples/s, simulation included ({episodes} coverage episodes per run)")
     table.add_column("pipeline")
     table.add_column("1 worker", justify="right")
     table.add_column("2 workers", justify="right")
     table.add_row("fast MPC (CasADi-built QP + OSQP)", f"{rates['fast/1']:.0f}", f"{rates['fast/2']:.0f}")
-    table.add_row("paper-style Opti('conic') MPC", f"{rates['reference/1']:.0f}", f"{rates['reference/2']:.0f}")
+    table.add_row("the paper's MPC: Opti('conic'), OSQP defaults", f"{rates['paper/1']:.0f}", f"{rates['paper/2']:.0f}")
     table.add_row(
-        "ratio fast / paper-style",
-        f"{rates['fast/1'] / rates['reference/1']:.2f}x",
-        f"{rates['fast/2'] / rates['reference/2']:.2f}x",
+        "ratio ours / paper's",
+        f"{rates['fast/1'] / rates['paper/1']:.2f}x",
+        f"{rates['fast/2'] / rates['paper/2']:.2f}x",
     )
     console.print(table)
     paper_size = 1715 * 150 / rates["fast/2"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -12,21 +13,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from mpc_clone import paper
-from mpc_clone.core.evaluation import (
-    EvalConfig,
-    EvalResult,
-    ExpertController,
-    evaluate,
-    expert_reference,
-)
+from mpc_clone.core.evaluation import EvalConfig, EvalResult, cost_ratio, evaluate, expert_factory, expert_reference
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION
 
 
 def resolve_controller(policy: str, robot_path: str | None, site: str, actuation: str | None):
-    """(robot, factory, name, actuation) for ``expert`` or a checkpoint path."""
+    """(robot, factory, name, actuation, control period) for ``expert`` or a checkpoint path."""
     if policy == "expert":
-        return Robot(robot_path, site=site), ExpertController, "expert", actuation or DEFAULT_ACTUATION
+        return Robot(robot_path, site=site), None, "expert", actuation or DEFAULT_ACTUATION, None
     path = Path(policy)
     if path.suffix == ".ckpt" or path.is_file():
         from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
@@ -43,6 +38,7 @@ def resolve_controller(policy: str, robot_path: str | None, site: str, actuation
             partial(load_checkpoint_policy, str(path)),
             path.stem,
             actuation or meta.get("actuation", DEFAULT_ACTUATION),
+            meta.get("control_period"),
         )
     raise FileNotFoundError(f"--policy must be 'expert' or a checkpoint file (.ckpt); not found: {policy}")
 
@@ -58,8 +54,11 @@ def run_evaluate(
     latency_decisions: int = 2000,
     render: int = 0,
 ) -> tuple[EvalResult, dict[str, Any]]:
-    robot, factory, name, cfg.actuation = resolve_controller(policy, robot_path, site, actuation)
-    cfg.record_qpos = render
+    robot, factory, name, mode, period = resolve_controller(policy, robot_path, site, actuation)
+    plant = {"actuation": mode} | ({"control_period": float(period)} if period else {})
+    cfg = replace(cfg, expert=replace(cfg.expert, **plant), record_qpos=render)
+    if factory is None:  # the expert, on the plant being evaluated
+        factory = expert_factory(cfg.expert)
     with Progress(
         TextColumn(f"[bold]evaluate {name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
     ) as bar:
@@ -72,6 +71,7 @@ def run_evaluate(
     else:
         with console.status("expert on the same episodes (cached after the first run)"):
             expert = expert_reference(robot, cfg, latency_decisions)
+        result.summary["cost_ratio"] = cost_ratio(result.episodes, expert)
     render_table(console, result.summary, expert)
     if out:
         payload = json.loads(result.to_json())
@@ -92,30 +92,48 @@ def run_evaluate(
 
 
 def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any]) -> None:
+    """Our rows (final-error success with its 95 % lower bound, first passage, cost ratio) beside
+    the expert on the same episodes and the paper's rows under the paper's own definition."""
     tols = list(policy["success_rate"])
+    passage = [t for t in ("0.02", "0.03", "0.05") if t in policy["first_passage_rate"]]
     table = Table(
         title=f"closed loop: {policy['episodes']} episodes x {policy['steps']} steps, {policy['protocol']} protocol,"
-        f" seed {policy['seed']}, {policy['actuation']} actuation"
+        f" seed {policy['seed']}, {policy['actuation']} actuation",
+        caption="success at ε: error after the last step < ε (with its one-sided 95 % Wilson bound); first passage:"
+        " error < ε at some step. The paper's rows are its own definition (2 cm: first passage with early stop;"
+        " 3/5 cm: the error when the episode stopped), so they sit under first passage. Cost ratio: the episode's"
+        " cost on the MPC's objective over the expert's, median. Mean final error over the episodes that did not fail.",
     )
-    table.add_column("controller")
+    table.add_column("controller", no_wrap=True)
     for t in tols:
-        table.add_column(f"{float(t) * 100:.0f} cm", justify="right")
-    for col in ("mean final error", "mean tracking error", "latency p50 / p99 µs", "failed"):
-        table.add_column(col, justify="right")
+        table.add_column(f"{float(t) * 100:g} cm %", justify="right", no_wrap=True)
+    table.add_column(
+        "first passage " + " / ".join(f"{float(t) * 100:g}" for t in passage) + " cm %", justify="right", no_wrap=True
+    )
+    for col in ("mean final error", "failed", "cost ratio", "latency p50 / p99 µs"):
+        table.add_column(col, justify="right", no_wrap=True)
 
     def cm(v: float | None) -> str:
         return "—" if v is None or v != v or v == float("inf") else f"{100 * v:.2f} cm"
 
+    def pct(v: float | None) -> str:
+        return "—" if v is None else f"{100 * v:.1f}"
+
     def row(label: str, s: dict[str, Any]) -> None:
         lat = s.get("latency_us") or {}
+        ratio = s.get("cost_ratio")
         table.add_row(
             label,
-            *(f"{100 * s['success_rate'][t]:.1f} %" if t in s["success_rate"] else "—" for t in tols),
+            *(pct(s["success_rate"].get(t)) for t in tols),
+            " / ".join(pct(s["first_passage_rate"].get(t)) for t in passage),
             cm(s["mean_final_error_m"]),
-            cm(s["mean_tracking_error_m"]),
-            f"{lat['p50']:.0f} / {lat['p99']:.0f}" if lat else "—",
             str(s.get("failed_episodes", 0)),
+            f"{ratio['median']:.3f}" if ratio else "—",
+            f"{lat['p50']:.0f} / {lat['p99']:.0f}" if lat else "—",
         )
+        lower = s.get("success_lower95")
+        if lower:
+            table.add_row("[dim]  lower 95 % bound[/dim]", *(f"[dim]{pct(lower.get(t))}[/dim]" for t in tols))
 
     label = policy["controller"] + (f" ({policy['observation']})" if policy.get("observation") else "")
     row(f"[bold]{label}[/bold]", policy)
@@ -124,10 +142,11 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
     for ref in paper.CLOSED_LOOP:
         table.add_row(
             f"[dim]{ref.label}[/dim]",
-            *(f"{100 * ref.success[t]:.1f} %" if t in ref.success else "—" for t in tols),
+            *("—" for _ in tols),
+            " / ".join(pct(ref.success.get(t)) for t in passage),
             cm(ref.mean_final_error_m),
             "—",
-            f"mean {ref.latency_mean_us:.0f}",
             "—",
+            f"mean {ref.latency_mean_us:.0f}",
         )
     console.print(table)

@@ -1,0 +1,53 @@
+"""The closed-loop evaluator: one harness for the expert, checkpoints, exported policies, baselines.
+
+* :mod:`.config` what to run on (:class:`EvalConfig`, frozen);
+* :mod:`.controllers` the :class:`Controller` protocol, the expert, policies, DAgger's mixture;
+* :mod:`.rollout` lockstep batches over worker processes, :func:`evaluate`;
+* :mod:`.latency` batch-1 decision latency on replayed expert states;
+* :mod:`.results` per-episode results, the summary JSON, cost ratios, Wilson bounds;
+* :mod:`.cache` the expert's result for the same episodes, cached.
+
+Episode ``i`` of a seed has the same target and start for every controller (evaluation stream of
+:mod:`mpc_clone.core.episodes`). Success at eps = end-effector error after the last step below
+eps; first passage = ever below.
+"""
+
+from mpc_clone.core.evaluation.cache import evaluate_expert_cached, expert_cache_key, expert_reference
+from mpc_clone.core.evaluation.config import TOLERANCES, VALIDATION_SEED, EvalConfig
+from mpc_clone.core.evaluation.controllers import (
+    Controller,
+    ExpertController,
+    MixtureController,
+    PolicyController,
+    StepBatch,
+    as_controller,
+    expert_factory,
+)
+from mpc_clone.core.evaluation.latency import measure_latency
+from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, cost_ratio, finite_or_null, wilson_lower
+from mpc_clone.core.evaluation.rollout import evaluate, rollout, specs_for
+
+__all__ = [
+    "TOLERANCES",
+    "VALIDATION_SEED",
+    "Controller",
+    "EpisodeResult",
+    "EvalConfig",
+    "EvalResult",
+    "ExpertController",
+    "MixtureController",
+    "PolicyController",
+    "StepBatch",
+    "as_controller",
+    "cost_ratio",
+    "evaluate",
+    "evaluate_expert_cached",
+    "expert_cache_key",
+    "expert_factory",
+    "expert_reference",
+    "finite_or_null",
+    "measure_latency",
+    "rollout",
+    "specs_for",
+    "wilson_lower",
+]

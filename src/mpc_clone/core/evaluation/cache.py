@@ -1,0 +1,59 @@
+"""The expert's evaluation, computed once per (robot, episodes, expert) and cached on disk."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+from mpc_clone.core.evaluation.config import EvalConfig
+from mpc_clone.core.evaluation.controllers import ExpertController, expert_factory
+from mpc_clone.core.evaluation.latency import measure_latency
+from mpc_clone.core.evaluation.rollout import evaluate
+from mpc_clone.core.robot import Robot
+
+
+def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
+    """Everything the expert's result depends on: episodes, robot, the expert's spec, version."""
+    from mpc_clone import __version__
+
+    key = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker", "record_qpos", "expert")}
+    key.pop("record_trajectories", None)
+    key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__)
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("MPC_CLONE_CACHE", Path.home() / ".cache" / "mpc-clone"))
+
+
+def evaluate_expert_cached(robot: Robot, cfg: EvalConfig, cache_dir: str | Path | None = None) -> dict[str, Any]:
+    """The expert's evaluation JSON (with ``per_episode``) for these episodes, computed once."""
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache / f"expert-{expert_cache_key(robot, cfg)}.json"
+    if path.is_file():
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError:
+            path.unlink()  # a torn write: recompute
+    cfg = replace(cfg, record_qpos=0, record_trajectories=False)
+    result = evaluate(robot, expert_factory(cfg.expert), cfg, name="expert", latency_decisions=0)
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(result.to_json(with_episodes=True))
+    tmp.replace(path)
+    return json.loads(path.read_text())
+
+
+def expert_reference(robot: Robot, cfg: EvalConfig, latency_decisions: int = 2000) -> dict[str, Any]:
+    """The expert on the same episodes (cached), with its latency measured now, in this process, so
+    that policy and expert latencies always come from one process and one machine state."""
+    expert = evaluate_expert_cached(robot, cfg)
+    if latency_decisions > 0:
+        lat = measure_latency(robot, ExpertController(robot, cfg.expert), cfg, latency_decisions)
+        expert["latency_us"] = {k: lat[k] for k in ("p50", "p95", "p99", "mean")}
+        expert["cpu_percent"] = lat["cpu_percent"]
+    return expert

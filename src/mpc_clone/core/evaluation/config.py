@@ -1,0 +1,73 @@
+"""What an evaluation runs on: episodes, protocol, plant and expert, workers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from mpc_clone.core.episodes import PROTOCOLS
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.expert import ExpertSpec
+
+# success tolerances in m; 0.5 cm shows what 1 cm hides once a policy is as precise as its expert
+TOLERANCES = (0.005, 0.01, 0.02, 0.03, 0.05)
+SETTLE_STEPS = 10  # "settled at eps": inside eps for the last SETTLE_STEPS steps
+# model selection (periodic evaluation, checkpoint monitors, DAgger's stopping rule) evaluates on
+# this seed; reported figures use another one (0 by default), so selection never sees them
+VALIDATION_SEED = 1000
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate on. Frozen: derive variants with ``dataclasses.replace``.
+
+    Args:
+        episodes: number of episodes (indices 0..episodes-1 of the evaluation stream of ``seed``).
+        steps: control steps per episode.
+        seed: target/start seed.
+        protocol: ``paper`` (start at q = 0) or ``random-start`` (random in-limit start).
+        expert: the plant (actuation, control period) and the expert that runs on it.
+        tolerances: success tolerances in m.
+        sampler: target sampler (``auto``: the paper's region on the paper's arm).
+        workers: worker processes (1: in this process).
+        batch_per_worker: episodes run in lockstep per batch (results do not depend on it).
+        record_qpos: keep the full ``qpos`` per step of the first this-many episodes (videos).
+        record_trajectories: keep every episode's states and applied actions (DAgger).
+    """
+
+    episodes: int = 1000
+    steps: int = 150
+    seed: int = 0
+    protocol: str = "paper"
+    expert: ExpertSpec = field(default_factory=ExpertSpec)
+    tolerances: tuple[float, ...] = TOLERANCES
+    sampler: str = "auto"
+    workers: int = 1
+    batch_per_worker: int = 100
+    record_qpos: int = 0
+    record_trajectories: bool = False
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise InputError(f"protocol must be one of {tuple(PROTOCOLS)}, got {self.protocol!r}")
+        if self.episodes < 1:
+            raise InputError(f"episodes must be >= 1, got {self.episodes}")
+        if self.steps < 1:
+            raise InputError(f"steps must be >= 1, got {self.steps}")
+        if self.workers < 1:
+            raise InputError(f"workers must be >= 1, got {self.workers}")
+        tols = tuple(sorted(float(t) for t in self.tolerances))
+        if not tols or tols[0] <= 0:
+            raise InputError(f"tolerances must be positive, got {self.tolerances}")
+        object.__setattr__(self, "tolerances", tols)
+
+    @property
+    def actuation(self) -> str:
+        return self.expert.actuation
+
+    @property
+    def control_period(self) -> float:
+        return self.expert.control_period
+
+    @property
+    def initial(self) -> str:
+        return PROTOCOLS[self.protocol]

@@ -1,0 +1,83 @@
+"""Per-decision latency at batch 1 on one thread, the same way for every controller.
+
+The states come from expert rollouts of the evaluation episodes (the same states for every
+controller). Each decision is ``controller.act`` on one replayed state, timed with
+``perf_counter``: for a policy that is building its observation and the forward pass, for the
+expert the torque bounds and the MPC solve. Episodes are replayed in order, so stateful policies
+(a GRU's hidden state, a window's history) see the sequence they would see in closed loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mpc_clone.core.evaluation.controllers import Controller, StepBatch
+from mpc_clone.core.robot import Robot
+
+if TYPE_CHECKING:
+    from mpc_clone.core.evaluation.config import EvalConfig
+
+
+def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[object, np.ndarray, np.ndarray]]:
+    """``(spec, states (T, 2n), ee (T, 3))`` of enough expert episodes for ``decisions`` states."""
+    from mpc_clone.core.evaluation.rollout import specs_for
+
+    episodes = math.ceil(decisions / cfg.steps)
+    specs, _ = specs_for(robot, cfg, range(episodes))
+    expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)
+    out = []
+    for spec in specs:
+        expert.set_joint_target(spec.target.ik.q)
+        sim.reset(spec.q0, spec.qd0)
+        states, ee = [], []
+        for _ in range(cfg.steps):
+            states.append(sim.state())
+            ee.append(sim.ee_pos())
+            sim.step(expert.act(sim).u)
+        out.append((spec, np.array(states), np.array(ee)))
+    return out
+
+
+def measure_latency(
+    robot: Robot, controller: Controller, cfg: EvalConfig, decisions: int = 2000, warmup: int = 200
+) -> dict[str, float]:
+    """p50/p95/p99/mean in microseconds, the decision count, and the CPU share of the timed section."""
+    try:
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        torch, threads = None, None
+    try:
+        replay = cfg.expert.make_sim(robot)
+        active = np.ones(1, dtype=bool)
+        times: list[float] = []
+        cpu = wall = 0.0
+        for spec, states, ee in expert_states(robot, cfg, decisions + warmup):
+            controller.reset([spec])
+            for x, p in zip(states, ee, strict=True):
+                replay.reset(x[: robot.n], x[robot.n :])
+                step = StepBatch(x[None], p[None], [replay], active)
+                c0, w0 = time.process_time(), time.perf_counter()
+                controller.act(step)
+                w1 = time.perf_counter()
+                cpu += time.process_time() - c0
+                wall += w1 - w0
+                times.append(w1 - w0)
+        t = np.array(times[warmup : warmup + decisions])
+        return {
+            "p50": float(np.percentile(t, 50) * 1e6),
+            "p95": float(np.percentile(t, 95) * 1e6),
+            "p99": float(np.percentile(t, 99) * 1e6),
+            "mean": float(t.mean() * 1e6),
+            "decisions": int(len(t)),
+            "cpu_percent": float(100.0 * cpu / wall) if wall > 0 else 0.0,
+        }
+    finally:
+        if torch is not None and threads is not None:
+            torch.set_num_threads(threads)

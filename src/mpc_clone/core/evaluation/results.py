@@ -1,0 +1,174 @@
+"""Per-episode results, the summary JSON (SPEC section 6 and beyond), and comparisons."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_clone.core.evaluation.config import SETTLE_STEPS, EvalConfig
+from mpc_clone.core.robot import Robot
+
+# one-sided 95 % normal quantile for the Wilson lower confidence bound
+Z_95_ONE_SIDED = 1.6448536269514722
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    target: list[float]
+    q0: list[float]
+    final_error: float
+    errors: list[float]  # error before each step and after the last (steps + 1 values)
+    steps_to_first_entry: dict[str, int | None]  # per tolerance: first step inside, None if never
+    failed: str | None  # reason when the episode broke (non-finite action, unstable simulation)
+    saturated: int
+    ik_time_s: float
+    # closed-loop cost on the MPC's own objective: sum of |x - x_ref|_Q^2 + |u|_R^2 over the
+    # steps plus |x_T - x_ref|_QN^2, x_ref = [q_des, 0], u the applied action; inf when failed
+    cost: float = math.nan
+    qpos: list[list[float]] | None = None  # (steps + 1, nq) when recorded
+    states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 2n) when recorded
+    actions: np.ndarray | None = field(default=None, repr=False)  # (steps, n) applied, when recorded
+    q_target: np.ndarray | None = field(default=None, repr=False)  # (n,) when trajectories are recorded
+
+
+_NOT_IN_JSON = ("qpos", "states", "actions", "q_target")
+
+
+@dataclass
+class EvalResult:
+    summary: dict[str, Any]
+    episodes: list[EpisodeResult] = field(repr=False)
+
+    def to_json(self, path: str | Path | None = None, with_episodes: bool = True) -> str:
+        """Strict JSON: non-finite numbers (a failed episode's final error) become ``null``."""
+        payload = dict(self.summary)
+        if with_episodes:
+            payload["per_episode"] = [
+                {k: v for k, v in asdict(e).items() if k not in _NOT_IN_JSON} for e in self.episodes
+            ]
+        text = json.dumps(finite_or_null(payload), indent=2, allow_nan=False)
+        if path is not None:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            Path(path).write_text(text)
+        return text
+
+
+def finite_or_null(obj: Any) -> Any:
+    """Replace NaN/inf floats by None, recursively (RFC 8259 JSON has no NaN or Infinity)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return finite_or_null(obj.item())
+    return obj
+
+
+def wilson_lower(successes: int, n: int, z: float = Z_95_ONE_SIDED) -> float:
+    """One-sided lower confidence bound (Wilson score) of a success rate; 95 % by default."""
+    if n <= 0:
+        return 0.0
+    p = successes / n
+    centre = p + z * z / (2 * n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, (centre - half) / (1 + z * z / n))
+
+
+def summarize(
+    name: str,
+    observation: str | None,
+    robot: Robot,
+    cfg: EvalConfig,
+    results: list[EpisodeResult],
+    warnings: int,
+    latency: dict[str, float] | None,
+    wall_time_s: float,
+) -> dict[str, Any]:
+    finals = np.array([r.final_error for r in results])
+    errors = [np.array(r.errors) for r in results]
+    tracking = np.array([np.nanmean(e) for e in errors])
+    ok = np.isfinite(finals)
+    n = len(results)
+    tol_keys = [str(t) for t in cfg.tolerances]
+
+    def settled(e: np.ndarray, tol: float) -> bool:
+        tail = e[-SETTLE_STEPS:]
+        return bool(np.all(np.isfinite(tail)) and np.all(tail < tol))
+
+    first_steps = {
+        k: [r.steps_to_first_entry[k] for r in results if r.steps_to_first_entry[k] is not None] for k in tol_keys
+    }
+    reasons: dict[str, int] = {}
+    for r in results:
+        if r.failed:
+            key = r.failed.split(" at step")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+    successes = {k: int(np.sum(finals < float(k))) for k in tol_keys}
+    costs = np.array([r.cost for r in results])
+    return {
+        "controller": name,
+        "observation": observation,
+        "protocol": cfg.protocol,
+        "actuation": cfg.actuation,
+        "episodes": n,
+        "steps": cfg.steps,
+        "seed": cfg.seed,
+        "robot_sha256": robot.sha256,
+        "expert_fingerprint": cfg.expert.fingerprint(),
+        # success at eps: the end-effector error after the last step is below eps
+        "success_rate": {k: successes[k] / n for k in tol_keys},
+        "success_lower95": {k: wilson_lower(successes[k], n) for k in tol_keys},
+        # first passage at eps: the error was below eps at some step (the paper's 2 cm "success")
+        "first_passage_rate": {
+            k: float(np.mean([r.steps_to_first_entry[k] is not None for r in results])) for k in tol_keys
+        },
+        "settled_rate": {k: float(np.mean([settled(e, float(k)) for e in errors])) for k in tol_keys},
+        "mean_steps_to_first_entry": {k: (float(np.mean(v)) if v else None) for k, v in first_steps.items()},
+        # over the episodes that did not fail; failed_episodes says how many are left out
+        "mean_final_error_m": float(finals[ok].mean()) if ok.any() else math.inf,
+        "median_final_error_m": float(np.median(finals[ok])) if ok.any() else math.inf,
+        "mean_tracking_error_m": float(np.nanmean(tracking)),
+        "failed_episodes": int((~ok).sum()),
+        "failure_reasons": reasons,
+        "median_cost": float(np.median(costs)) if n else math.nan,
+        "mujoco_warnings": int(warnings),
+        "saturated_substeps": int(sum(r.saturated for r in results)),
+        "ik_time_us_per_target": float(results[0].ik_time_s * 1e6) if results else 0.0,
+        "latency_us": {k: latency[k] for k in ("p50", "p95", "p99", "mean")} if latency else None,
+        "latency_decisions": latency.get("decisions") if latency else None,
+        # process CPU time over wall time of the timed decisions (one thread: ~100 % unless the
+        # process was descheduled); the paper's "CPU %" had no stated definition
+        "cpu_percent": latency.get("cpu_percent") if latency else None,
+        "wall_time_s": wall_time_s,
+    }
+
+
+def cost_ratio(episodes: list[EpisodeResult], expert: dict[str, Any]) -> dict[str, float] | None:
+    """Per-episode closed-loop cost over the expert's on the same episode: median and p95.
+
+    Args:
+        episodes: the controller's episode results.
+        expert: the expert's evaluation JSON (with ``per_episode``) on the same episodes.
+
+    Returns:
+        ``{"median", "p95", "episodes"}``; ``None`` when the expert's episodes do not match.
+    """
+    theirs = {e["index"]: e.get("cost") for e in expert.get("per_episode") or []}
+    ratios = []
+    for e in episodes:
+        ref = theirs.get(e.index)
+        if ref is None or not ref > 0:
+            return None
+        ratios.append(e.cost / ref if math.isfinite(e.cost) else math.inf)
+    if not ratios:
+        return None
+    r = np.array(ratios)
+    return {"median": float(np.median(r)), "p95": float(np.percentile(r, 95)), "episodes": len(r)}

@@ -1,0 +1,188 @@
+"""Rollouts in lockstep batches, spread over worker processes; the evaluator's entry point.
+
+Episodes of a batch run in lockstep: one ``controller.act`` per control step for the whole
+batch. Batches are cut the same way whatever the worker count, so a policy sees the same
+batches (bit-identical float results) with any ``workers``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from mpc_clone.core.episodes import EpisodeSpec, episode_specs
+from mpc_clone.core.evaluation.config import EvalConfig
+from mpc_clone.core.evaluation.controllers import Controller, StepBatch, as_controller
+from mpc_clone.core.evaluation.latency import measure_latency
+from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, summarize
+from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.mpc import cost_weights
+from mpc_clone.core.parallel import check_picklable, make_pool
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.targets import make_sampler
+
+ControllerFactory = Callable[[Robot], Any]
+
+
+def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:
+    """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s)."""
+    sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
+    return episode_specs(robot, sampler, cfg.seed, indices, cfg.initial)
+
+
+def run_batch(
+    robot: Robot, controller: Controller, specs: list[EpisodeSpec], cfg: EvalConfig, ik_time: float
+) -> tuple[list[EpisodeResult], int]:
+    """Run the episodes of ``specs`` in lockstep; returns their results and MuJoCo's warning count."""
+    n, steps, batch = robot.n, cfg.steps, len(specs)
+    sims = [cfg.expert.make_sim(robot) for _ in specs]
+    for sim, spec in zip(sims, specs, strict=True):
+        sim.reset(spec.q0, spec.qd0)
+    targets = np.array([s.target.position for s in specs])
+    x_ref = np.array([np.concatenate([s.target.ik.q, np.zeros(n)]) for s in specs])
+    w_q, w_r, w_qn = (np.diag(m) for m in cost_weights(n, cfg.expert.mpc))
+    controller.reset(specs)
+    errors = np.full((batch, steps + 1), np.nan)
+    cost = np.zeros(batch)
+    failed: list[str | None] = [None] * batch
+    active = np.ones(batch, dtype=bool)
+    saturated = np.zeros(batch, dtype=np.int64)
+    record = [b for b, spec in enumerate(specs) if spec.index < cfg.record_qpos]
+    qpos: dict[int, list[list[float]]] = {b: [] for b in record}
+    traj_states = np.full((batch, steps + 1, 2 * n), np.nan) if cfg.record_trajectories else None
+    traj_actions = np.full((batch, steps, n), np.nan) if cfg.record_trajectories else None
+    for t in range(steps + 1):
+        states = np.array([sim.state() for sim in sims])
+        ee = np.array([sim.ee_pos() for sim in sims])
+        errors[active, t] = np.linalg.norm(targets - ee, axis=1)[active]
+        dx = states - x_ref
+        if traj_states is not None:
+            traj_states[active, t] = states[active]
+        for b in record:
+            if active[b]:
+                qpos[b].append(sims[b].data.qpos.tolist())
+        if t == steps or not active.any():
+            cost[active] += (dx[active] ** 2) @ w_qn
+            break
+        actions = controller.act(StepBatch(states, ee, sims, active.copy()))
+        for b, sim in enumerate(sims):
+            if not active[b]:
+                continue
+            if not np.all(np.isfinite(actions[b])):
+                failed[b], active[b] = f"non-finite action at step {t}", False
+                continue
+            cost[b] += float(dx[b] ** 2 @ w_q + actions[b] ** 2 @ w_r)
+            if traj_actions is not None:
+                traj_actions[b, t] = actions[b]
+            info = sim.step(actions[b])
+            saturated[b] += info.saturated
+            if info.unstable:
+                failed[b], active[b] = f"unstable simulation at step {t}", False
+    warnings = sum(int(w.number) for sim in sims for w in sim.data.warning)
+    results = []
+    for b, spec in enumerate(specs):
+        e = errors[b]
+        first = {}
+        for tol in cfg.tolerances:
+            inside = np.nonzero(e < tol)[0]
+            first[str(tol)] = int(inside[0]) if len(inside) else None
+        ok = failed[b] is None
+        results.append(
+            EpisodeResult(
+                index=spec.index,
+                target=spec.target.position.tolist(),
+                q0=spec.q0.tolist(),
+                final_error=float(e[-1]) if ok else math.inf,
+                errors=[float(v) for v in e],
+                steps_to_first_entry=first,
+                failed=failed[b],
+                saturated=int(saturated[b]),
+                ik_time_s=ik_time,
+                cost=float(cost[b]) if ok else math.inf,
+                qpos=qpos.get(b),
+                states=traj_states[b] if traj_states is not None else None,
+                actions=traj_actions[b] if traj_actions is not None else None,
+                q_target=spec.target.ik.q.copy() if traj_states is not None else None,
+            )
+        )
+    return results, warnings
+
+
+def rollout(robot: Robot, controller: Controller, cfg: EvalConfig, indices: Sequence[int]):
+    """Results of episodes ``indices`` (run in batches of ``cfg.batch_per_worker``)."""
+    specs, ik_time = specs_for(robot, cfg, indices)
+    results, warnings = [], 0
+    for start in range(0, len(specs), cfg.batch_per_worker):
+        res, w = run_batch(robot, controller, specs[start : start + cfg.batch_per_worker], cfg, ik_time)
+        results += res
+        warnings += w
+    return results, warnings
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(robot: Robot, factory: ControllerFactory) -> None:
+    _WORKER.update(robot=robot, controller=as_controller(factory(robot), robot))
+
+
+def _worker_run(args: tuple[EvalConfig, list[int]]) -> tuple[list[EpisodeResult], int]:
+    cfg, indices = args
+    return rollout(_WORKER["robot"], _WORKER["controller"], cfg, indices)
+
+
+def chunks(indices: list[int], batch: int) -> list[list[int]]:
+    """Chunks of ``batch`` episodes; the size does not depend on the worker count."""
+    size = max(1, batch)
+    return [indices[i : i + size] for i in range(0, len(indices), size)]
+
+
+def evaluate(
+    robot: Robot,
+    make_controller: ControllerFactory,
+    cfg: EvalConfig,
+    name: str = "policy",
+    latency_decisions: int = 2000,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> EvalResult:
+    """Evaluate the controller ``make_controller(robot)`` (a factory, so workers build their own).
+
+    Args:
+        robot: the arm.
+        make_controller: picklable factory ``robot -> controller or policy`` (``functools.partial``
+            of a module-level function for ``workers > 1``); see :func:`as_controller`.
+        cfg: episodes, protocol, plant and expert, workers.
+        name: controller name in the summary.
+        latency_decisions: batch-1 decisions timed for the latency figures (0 to skip).
+        on_progress: ``(episodes done, total)`` after every finished chunk.
+    """
+    t0 = time.perf_counter()
+    indices = list(range(cfg.episodes))
+    parts = chunks(indices, cfg.batch_per_worker)
+    results: list[EpisodeResult] = []
+    warnings = 0
+    controller = as_controller(make_controller(robot), robot)
+    if cfg.workers <= 1:
+        outputs = (rollout(robot, controller, cfg, part) for part in parts)
+        for res, w in outputs:
+            results += res
+            warnings += w
+            if on_progress:
+                on_progress(len(results), len(indices))
+    else:
+        check_picklable(make_controller, f"workers={cfg.workers}")
+        with make_pool(cfg.workers, _worker_init, (robot, make_controller)) as pool:
+            for res, w in pool.imap(_worker_run, [(cfg, part) for part in parts]):
+                results += res
+                warnings += w
+                if on_progress:
+                    on_progress(len(results), len(indices))
+    results.sort(key=lambda r: r.index)
+    wall = time.perf_counter() - t0
+    latency = measure_latency(robot, controller, cfg, latency_decisions) if latency_decisions > 0 else None
+    summary = summarize(name, controller.observation, robot, cfg, results, warnings, latency, wall)
+    return EvalResult(summary, results)
