@@ -70,7 +70,7 @@ def test_schema_contents(one_worker_file, paper_robot):
 
 
 def test_paper_profile_stops_at_2cm_and_records_dropped_episodes(tmp_path, paper_robot):
-    prof = replace(PROFILES["paper"], steps=25)  # too short for some targets: those are dropped
+    prof = replace(PROFILES["paper"], steps=50)  # too short for some targets: those are dropped
     path = tmp_path / "paper.h5"
     res = generate(path, 6, seed=2, robot=paper_robot, profile=prof)
     info = validate(path)
@@ -156,6 +156,15 @@ def _break(kind, path):
                 f.attrs["schema_version"] = 99
             elif kind == "robot_hash":
                 f.attrs["robot_mjcf"] = "<mujoco/>"
+            elif kind == "zero_steps":
+                for key in list(g):
+                    if key != "q_target":
+                        data = g[key][()]
+                        del g[key]
+                        g.create_dataset(key, data=data[:0])
+            elif kind == "no_episodes":
+                for name in list(f["episodes"]):
+                    del f["episodes"][name]
 
 
 @pytest.mark.parametrize(
@@ -168,6 +177,8 @@ def _break(kind, path):
         ("nan", "000002/states: 1 NaN/inf values"),
         ("schema_version", "unknown schema version 99"),
         ("robot_hash", "robot_sha256 does not match"),
+        ("zero_steps", "000002: an episode of 0 steps"),
+        ("no_episodes", "the dataset holds no episodes"),
     ],
 )
 def test_check_broken_files(kind, message, one_worker_file, tmp_path, capsys):
@@ -181,8 +192,9 @@ def test_check_broken_files(kind, message, one_worker_file, tmp_path, capsys):
 
 def test_check_good_file_prints_summary(one_worker_file, capsys):
     assert main(["check", str(one_worker_file)]) == 0
-    out = capsys.readouterr().out
-    assert "dataset ok" in out and "180" in out and "coverage" in out
+    out = " ".join(capsys.readouterr().out.split())
+    assert "dataset ok" in out and "180 (180 valid for training)" in out and "coverage" in out
+    assert "expert: 6" in out
 
 
 def test_check_missing_path(tmp_path, capsys):
@@ -196,3 +208,72 @@ def test_unreachable_target_region_fails_before_any_file(tmp_path, two_link_path
     assert main(args + ["--site", "tip", "--sampler", "cylindrical"]) == 2
     assert "joint-space sampler" in capsys.readouterr().out
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--episodes", "0"], "--episodes must be >= 1, got 0"),
+        (["--episodes", "-1"], "--episodes must be >= 1, got -1"),
+        (["--steps", "0"], "--steps must be >= 1, got 0"),
+        (["--steps", "-5"], "--steps must be >= 1, got -5"),
+        (["--workers", "0"], "--workers must be >= 1, got 0"),
+        (["--workers", "-3"], "--workers must be >= 1, got -3"),
+        (["--dart-noise", "-1"], "--dart-noise must be >= 0"),
+    ],
+)
+def test_bad_generate_counts_exit_2_and_leave_no_file(flags, message, tmp_path, capsys):
+    out = tmp_path / "bad.h5"
+    base = {"--episodes": "2", "--seed": "0"}
+    for flag, value in zip(flags[::2], flags[1::2], strict=True):
+        base[flag] = value
+    args = ["generate", "--out", str(out)] + [x for kv in base.items() for x in kv]
+    assert main(args) == 2
+    text = capsys.readouterr().out
+    assert message in text and "Traceback" not in text
+    assert not out.exists()
+
+
+def test_dart_labels_are_the_clean_mpc_action_at_the_visited_state(tmp_path, paper_robot):
+    from mpc_clone.core.expert import ExpertSpec, label_states
+
+    prof = replace(SHORT, dart_noise=2.0)
+    path = tmp_path / "dart.h5"
+    generate(path, 2, seed=3, robot=paper_robot, profile=prof)
+    generate(tmp_path / "clean.h5", 2, seed=3, robot=paper_robot, profile=SHORT)
+    clean = _arrays(tmp_path / "clean.h5")
+    spec = ExpertSpec()
+    expert, sim = spec.make_expert(paper_robot), spec.make_sim(paper_robot)
+    for rec in iter_episodes(path):
+        assert rec.attrs["origin"] == "dart"
+        labels, solved = label_states(expert, sim, rec.q_target, rec.states.astype(float))
+        assert solved.all()
+        # the recorded label is the expert's action at that (float32-stored) state
+        np.testing.assert_allclose(rec.actions, labels, atol=2e-3)
+        # and the executed action was not the label: the trajectory left the clean one
+        assert np.abs(rec.states[5:] - clean[rec.index].states[5:]).max() > 1e-3
+    with h5py.File(path) as f:
+        assert f.attrs["origin"] == "dart" and '"dart_noise": 2.0' in f.attrs["profile_params"]
+
+
+def test_files_of_different_seeds_and_origins_are_read_together(one_worker_file, tmp_path, paper_robot):
+    other = tmp_path / "seed6.h5"
+    generate(other, 3, seed=6, robot=paper_robot, profile=SHORT)  # indices 0..2 again, another seed
+    dart = tmp_path / "dart5.h5"
+    generate(dart, 2, seed=5, robot=paper_robot, profile=replace(SHORT, dart_noise=1.0))  # same seed, DART
+    info = validate([one_worker_file, other, dart])
+    assert info.episodes == 11 and info.origins == {"expert": 9, "dart": 2}
+    keys = [r.key for r in iter_episodes([one_worker_file, other, dart])]
+    assert len(set(keys)) == 11 and ("expert", 0, 6, 0) in keys and ("dart", 0, 5, 0) in keys
+    # the same file twice is refused: the same episode would count double
+    with pytest.raises(DatasetError, match="expert seed 5 episode 0 also in"):
+        validate([one_worker_file, _copy(one_worker_file, tmp_path / "copy.h5")])
+
+
+def test_files_from_different_experts_are_not_mixed(one_worker_file, tmp_path, paper_robot):
+    from mpc_clone.core.expert import ExpertSpec
+
+    other = tmp_path / "margin.h5"
+    generate(other, 2, seed=9, robot=paper_robot, profile=SHORT, expert=ExpertSpec(torque_margin=0.2))
+    with pytest.raises(DatasetError, match="expert_params"):
+        validate([one_worker_file, other])

@@ -40,6 +40,10 @@ from mpc_clone.core.errors import InputError
 
 SCHEMA_VERSION = 1
 EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
+# where the episodes of a file come from: the expert's own rollouts, rollouts with DART noise on
+# the executed action, or states a policy visited (DAgger round r), all labelled by the expert
+ORIGINS = ("expert", "dart", "dagger")
+OPTIONAL_FILE_ATTRS = {"origin": "expert", "round": 0}
 STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
     "states": ("float32", lambda n: (2 * n,)),
     "targets": ("float32", lambda n: (3,)),
@@ -77,9 +81,17 @@ def episode_name(index: int) -> str:
     return f"{index:06d}"
 
 
+EpisodeKey = tuple[str, int, int, int]  # (origin, round, seed, index): unique across files
+
+
 @dataclass
 class EpisodeRecord:
-    """One episode as written to / read from the file."""
+    """One episode as written to / read from the file.
+
+    ``attrs`` of a record read from a file always hold ``origin``, ``round`` and ``seed`` (taken
+    from the file's header where the episode does not carry them), so :attr:`key` names it
+    uniquely among files of different origins, rounds and seeds.
+    """
 
     index: int
     states: np.ndarray
@@ -95,6 +107,22 @@ class EpisodeRecord:
 
     def __len__(self) -> int:
         return len(self.states)
+
+    @property
+    def key(self) -> EpisodeKey:
+        a = self.attrs
+        return (str(a.get("origin", "expert")), int(a.get("round", 0)), int(a.get("seed", 0)), int(self.index))
+
+
+def _key(head: dict, g: h5py.Group) -> EpisodeKey:
+    origin = str(g.attrs.get("origin", head.get("origin", "expert")))
+    rnd = int(g.attrs.get("round", head.get("round", 0)))
+    return origin, rnd, int(g.attrs.get("seed", head["seed"])), int(g.attrs.get("index", -1))
+
+
+def describe_key(key: EpisodeKey) -> str:
+    origin, rnd, seed, index = key
+    return f"{origin}{f' round {rnd}' if origin == 'dagger' else ''} seed {seed} episode {index}"
 
 
 # ---------------------------------------------------------------------- writing
@@ -132,10 +160,10 @@ class DatasetWriter:
 
     def _check_resume_header(self, header: dict) -> None:
         keys = ("schema_version", "robot_sha256", "seed", "profile", "profile_params", "actuation", "shard")
-        keys += ("episodes_planned", "expert_params", "control_period", "site")
+        keys += ("episodes_planned", "expert_params", "control_period", "site", "origin", "round")
         for key in keys:
-            have = self._f.attrs.get(key)
-            want = header.get(key)
+            have = self._f.attrs.get(key, OPTIONAL_FILE_ATTRS.get(key))
+            want = header.get(key, OPTIONAL_FILE_ATTRS.get(key))
             if have is None or str(have) != str(want):
                 self._f.close()
                 raise DatasetError(f"cannot resume {self.path}: its {key} is {have} but this run asks for {want}")
@@ -226,6 +254,10 @@ def _header(f: h5py.File, path: Path) -> dict:
         raise DatasetError(f"{path}: no /{EPISODES} group")
     head = {k: f.attrs[k] for k in f.attrs}
     head = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in head.items()}
+    for k, default in OPTIONAL_FILE_ATTRS.items():
+        head.setdefault(k, default)
+    if head["origin"] not in ORIGINS:
+        raise DatasetError(f"{path}: unknown origin {head['origin']!r} (known: {ORIGINS})")
     return head
 
 
@@ -239,6 +271,8 @@ class DatasetInfo:
     skipped: int
     reached: int
     complete: bool
+    origins: dict[str, int] = field(default_factory=dict)  # "expert", "dart", "dagger round 2" -> episodes
+    keys_digest: str = ""  # sha256 over the sorted (key, steps) of every episode
 
     @property
     def n_joints(self) -> int:
@@ -246,11 +280,11 @@ class DatasetInfo:
 
     @property
     def fingerprint(self) -> str:
-        """Short hash naming this data (robot, seed, profile, episode set) for run tags."""
+        """Short hash naming this data (robot, expert, the exact episode set) for run tags."""
         h = hashlib.sha256()
         for key in ("robot_sha256", "seed", "profile", "profile_params", "actuation", "expert_params"):
             h.update(str(self.header.get(key)).encode())
-        h.update(f"{self.episodes}:{self.samples}".encode())
+        h.update(f"{self.episodes}:{self.samples}:{self.keys_digest}".encode())
         return h.hexdigest()[:16]
 
 
@@ -267,6 +301,8 @@ def _check_episode(g: h5py.Group, n: int, where: str) -> int:
             raise DatasetError(f"{where}/{key}: dtype {ds.dtype}, expected {dtype}")
         if t is None:
             t = ds.shape[0]
+            if t == 0:
+                raise DatasetError(f"{where}: an episode of 0 steps")
         elif ds.shape[0] != t:
             raise DatasetError(f"{where}/{key}: {ds.shape[0]} steps, other datasets have {t}")
         if ds.dtype.kind == "f":
@@ -281,13 +317,21 @@ def _check_episode(g: h5py.Group, n: int, where: str) -> int:
     return int(t)
 
 
+# files read together must agree on these: one arm, one plant, labels from one expert
+AGREE_ACROSS_FILES = ("robot_sha256", "site", "n_joints", "actuation", "control_period", "expert_params")
+
+
 def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
-    """Check schema version, attributes, shapes, dtypes, NaN/inf, joint count and robot hash."""
+    """Check schema version, attributes, shapes, dtypes, NaN/inf, joint count, robot hash, that
+    files read together agree (:data:`AGREE_ACROSS_FILES`), that no episode appears twice and that
+    there is at least one episode."""
     paths = resolve_paths(path)
     first: dict | None = None
     episodes = samples = valid = skipped = reached = 0
     complete = True
-    seen: dict[int, Path] = {}
+    seen: dict[EpisodeKey, Path] = {}
+    lengths: dict[EpisodeKey, int] = {}
+    origins: dict[str, int] = {}
     for p in paths:
         with _open(p) as f:
             head = _header(f, p)
@@ -298,26 +342,35 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
             if first is None:
                 first = head
             else:
-                for key in ("robot_sha256", "site", "n_joints", "actuation", "control_period", "profile"):
+                for key in AGREE_ACROSS_FILES:
                     if str(head[key]) != str(first[key]):
-                        raise DatasetError(f"{p}: {key} {head[key]!r} differs from {paths[0]}'s {first[key]!r}")
+                        raise DatasetError(
+                            f"{p}: {key} {str(head[key])[:80]!r} differs from {paths[0]}'s {str(first[key])[:80]!r}"
+                        )
             complete &= bool(head.get("complete", False))
             for name, g in f[EPISODES].items():
                 where = f"{p}:/{EPISODES}/{name}"
                 if not isinstance(g, h5py.Group):
                     raise DatasetError(f"{where}: not a group")
                 t = _check_episode(g, n, where)
-                idx = int(g.attrs.get("index", -1))
-                if idx in seen:
-                    raise DatasetError(f"{where}: episode {idx} also in {seen[idx]}")
-                seen[idx] = p
+                key = _key(head, g)
+                if key in seen:
+                    raise DatasetError(f"{where}: {describe_key(key)} also in {seen[key]}")
+                seen[key] = p
+                lengths[key] = t
+                origin = key[0] + (f" round {key[1]}" if key[0] == "dagger" else "")
+                origins[origin] = origins.get(origin, 0) + 1
                 episodes += 1
                 samples += t
                 valid += int(np.count_nonzero(g["valid"][()]))
                 reached += int(bool(g.attrs.get("reached", False)))
             skipped += len(f[SKIPPED]) if SKIPPED in f else 0
     assert first is not None
-    return DatasetInfo(paths, first, episodes, samples, valid, skipped, reached, complete)
+    if episodes == 0:
+        where = paths[0] if len(paths) == 1 else f"{len(paths)} files"
+        raise DatasetError(f"{where}: the dataset holds no episodes")
+    digest = hashlib.sha256(repr(sorted(lengths.items())).encode()).hexdigest()
+    return DatasetInfo(paths, first, episodes, samples, valid, skipped, reached, complete, origins, digest)
 
 
 def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -> Iterator[EpisodeRecord]:
@@ -337,6 +390,7 @@ def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -
                     _check_episode(g, n, f"{p}:/{EPISODES}/{name}")
                 data = {key: g[key][()] for key in STEP_FIELDS}
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
+                attrs["origin"], attrs["round"], attrs["seed"], _ = _key(head, g)
                 yield EpisodeRecord(index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data)
 
 

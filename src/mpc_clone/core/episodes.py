@@ -19,8 +19,9 @@ from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import CylindricalSampler, JointSpaceSampler, Target
 
 INITIAL_MODES = ("zero", "random")
-# generation, evaluation, and the random choices of mixture controllers (DAgger's beta)
-DATA_STREAM, EVAL_STREAM, MIXTURE_STREAM = 0, 1, 2
+# generation, evaluation, the random choices of mixture controllers (DAgger's beta), and the
+# noise DART adds to the executed action
+DATA_STREAM, EVAL_STREAM, MIXTURE_STREAM, DART_STREAM = 0, 1, 2, 3
 
 
 def episode_rng(seed: int, index: int, stream: int = DATA_STREAM) -> np.random.Generator:

@@ -206,6 +206,7 @@ def run_expert_episode(
     stop_tol: float | None = None,
     reach_tol: float = 0.02,
     ik: IKResult | None = None,
+    executed_noise: np.ndarray | None = None,
 ) -> Trajectory:
     """Run the expert from ``(q0, qd0)`` towards ``target``.
 
@@ -220,6 +221,8 @@ def run_expert_episode(
             profile uses 0.02); run the full horizon when ``None``.
         reach_tol: tolerance of the ``reached`` flag.
         ik: an IK answer already computed for ``target`` (the samplers compute one).
+        executed_noise: ``(steps, n)`` added to the action the simulation executes (DART); the
+            recorded action stays the expert's clean action at the visited state.
     """
     n = expert.robot.n
     target = np.asarray(target, dtype=float)
@@ -245,7 +248,7 @@ def run_expert_episode(
             break
         dec = expert.act(sim)
         actions[t], solved[t], solve_time[t] = dec.u, dec.solved, dec.solve_time_s
-        info = sim.step(dec.u)
+        info = sim.step(dec.u if executed_noise is None else dec.u + executed_noise[t])
         torques[t], saturated[t] = info.torque, info.saturated
         if info.unstable:
             unstable = True

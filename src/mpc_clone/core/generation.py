@@ -15,7 +15,7 @@ from pathlib import Path
 
 from mpc_clone import __version__
 from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
-from mpc_clone.core.episodes import episode_rng, make_episode
+from mpc_clone.core.episodes import DART_STREAM, episode_rng, make_episode
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec, run_expert_episode
 from mpc_clone.core.parallel import make_pool
@@ -37,6 +37,9 @@ class Profile:
         init_margin: fraction of each joint range kept free at both ends for random starts.
         init_velocity: bound of random initial joint velocities, rad/s.
         sampler: target sampler, ``"auto"``, ``"cylindrical"`` or ``"joint"``.
+        dart_noise: DART: standard deviation of Gaussian noise added to the *executed* action
+            (in the action's units: rad/s^2 for ``computed_torque``, N*m for ``bias``); the label
+            stays the expert's clean action at the visited state. 0: plain expert rollouts.
     """
 
     name: str
@@ -47,6 +50,11 @@ class Profile:
     init_margin: float = 0.1
     init_velocity: float = 0.5
     sampler: str = "auto"
+    dart_noise: float = 0.0
+
+    @property
+    def origin(self) -> str:
+        return "dart" if self.dart_noise > 0 else "expert"
 
     def to_json(self) -> str:
         return header_json(asdict(self))
@@ -89,6 +97,9 @@ class EpisodeMaker:
     def make(self, index: int) -> tuple[int, EpisodeRecord | None, float]:
         p = self.profile
         spec = make_episode(self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity)
+        noise = None
+        if p.dart_noise > 0:
+            noise = episode_rng(self.seed, index, DART_STREAM).normal(0.0, p.dart_noise, (p.steps, self.robot.n))
         traj = run_expert_episode(
             self.expert,
             self.sim,
@@ -98,6 +109,7 @@ class EpisodeMaker:
             p.steps,
             p.stop_tol,
             ik=spec.target.ik,
+            executed_noise=noise,
         )
         if not traj.reached and not p.keep_failed:
             return index, None, traj.final_error
@@ -199,6 +211,8 @@ def generate(
         raise InputError(f"--steps must be >= 1, got {prof.steps}")
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if not prof.dart_noise >= 0:
+        raise InputError(f"--dart-noise must be >= 0, got {prof.dart_noise}")
     indices = shard_range(episodes, shard)
     probe = EpisodeMaker(robot, seed, prof, spec)
     if len(indices):  # pre-flight: a target region this arm cannot reach fails before any file exists
@@ -213,6 +227,8 @@ def generate(
         "control_period": spec.control_period,
         "expert_params": spec.to_json(),
         "seed": seed,
+        "origin": prof.origin,
+        "round": 0,
         "profile": prof.name,
         "profile_params": prof.to_json(),
         "episodes_planned": episodes,

@@ -96,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--init-margin", type=float, default=None, help="random starts: fraction of range kept free")
     gen.add_argument("--init-velocity", type=float, default=None, help="random starts: |qd0| bound, rad/s")
     gen.add_argument("--sampler", choices=("auto", "cylindrical", "joint"), default=None)
+    gen.add_argument(
+        "--dart-noise",
+        type=float,
+        default=None,
+        help="DART: std of Gaussian noise on the executed action (action units); labels stay the clean MPC action",
+    )
     gen.add_argument("--mpc", choices=MPC_KINDS, default="fast", help=argparse.SUPPRESS)
 
     chk = sub.add_parser("check", help="validate a dataset (file, list of files or shard directory)")
@@ -193,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                     ("init_margin", args.init_margin),
                     ("init_velocity", args.init_velocity),
                     ("sampler", args.sampler),
+                    ("dart_noise", args.dart_noise),
                 )
                 if v is not None
             }

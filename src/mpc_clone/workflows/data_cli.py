@@ -57,6 +57,7 @@ def render_check(info: DatasetInfo, console: Console) -> None:
     rows = [
         ("files", ", ".join(str(p) for p in info.paths)),
         ("episodes", f"{info.episodes} kept, {info.skipped} skipped by the profile"),
+        ("origins", ", ".join(f"{k}: {v}" for k, v in sorted(info.origins.items()))),
         ("samples", f"{info.samples} ({info.valid_samples} valid for training)"),
         (
             "reached 2 cm",
