@@ -159,8 +159,8 @@ class DatasetWriter:
             self._f.flush()
 
     def _check_resume_header(self, header: dict) -> None:
-        keys = ("schema_version", "robot_sha256", "seed", "profile", "profile_params", "actuation", "shard")
-        keys += ("episodes_planned", "expert_params", "control_period", "site", "origin", "round")
+        keys = ("schema_version", "robot_sha256", "seed", "origin", "round", "profile", "profile_params")
+        keys += ("actuation", "shard", "episodes_planned", "expert_params", "control_period", "site")
         for key in keys:
             have = self._f.attrs.get(key, OPTIONAL_FILE_ATTRS.get(key))
             want = header.get(key, OPTIONAL_FILE_ATTRS.get(key))

@@ -32,12 +32,16 @@ class EpisodeResult:
     # steps plus |x_T - x_ref|_QN^2, x_ref = [q_des, 0], u the applied action; inf when failed
     cost: float = math.nan
     qpos: list[list[float]] | None = None  # (steps + 1, nq) when recorded
-    states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 2n) when recorded
-    actions: np.ndarray | None = field(default=None, repr=False)  # (steps, n) applied, when recorded
-    q_target: np.ndarray | None = field(default=None, repr=False)  # (n,) when trajectories are recorded
+    # trajectories (``record_trajectories``): NaN after a failure
+    states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 2n)
+    ee_pos: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 3)
+    actions: np.ndarray | None = field(default=None, repr=False)  # (steps, n) applied
+    torques: np.ndarray | None = field(default=None, repr=False)  # (steps, n) mean applied joint torque
+    saturated_steps: np.ndarray | None = field(default=None, repr=False)  # (steps,) clamped substeps
+    q_target: np.ndarray | None = field(default=None, repr=False)  # (n,)
 
 
-_NOT_IN_JSON = ("qpos", "states", "actions", "q_target")
+_NOT_IN_JSON = ("qpos", "states", "ee_pos", "actions", "torques", "saturated_steps", "q_target")
 
 
 @dataclass

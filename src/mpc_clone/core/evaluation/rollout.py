@@ -53,15 +53,23 @@ def run_batch(
     saturated = np.zeros(batch, dtype=np.int64)
     record = [b for b, spec in enumerate(specs) if spec.index < cfg.record_qpos]
     qpos: dict[int, list[list[float]]] = {b: [] for b in record}
-    traj_states = np.full((batch, steps + 1, 2 * n), np.nan) if cfg.record_trajectories else None
-    traj_actions = np.full((batch, steps, n), np.nan) if cfg.record_trajectories else None
+    traj = None
+    if cfg.record_trajectories:
+        traj = {
+            "states": np.full((batch, steps + 1, 2 * n), np.nan),
+            "ee_pos": np.full((batch, steps + 1, 3), np.nan),
+            "actions": np.full((batch, steps, n), np.nan),
+            "torques": np.full((batch, steps, n), np.nan),
+            "saturated_steps": np.zeros((batch, steps), dtype=np.int32),
+        }
     for t in range(steps + 1):
         states = np.array([sim.state() for sim in sims])
         ee = np.array([sim.ee_pos() for sim in sims])
         errors[active, t] = np.linalg.norm(targets - ee, axis=1)[active]
         dx = states - x_ref
-        if traj_states is not None:
-            traj_states[active, t] = states[active]
+        if traj is not None:
+            traj["states"][active, t] = states[active]
+            traj["ee_pos"][active, t] = ee[active]
         for b in record:
             if active[b]:
                 qpos[b].append(sims[b].data.qpos.tolist())
@@ -76,10 +84,11 @@ def run_batch(
                 failed[b], active[b] = f"non-finite action at step {t}", False
                 continue
             cost[b] += float(dx[b] ** 2 @ w_q + actions[b] ** 2 @ w_r)
-            if traj_actions is not None:
-                traj_actions[b, t] = actions[b]
             info = sim.step(actions[b])
             saturated[b] += info.saturated
+            if traj is not None:
+                traj["actions"][b, t], traj["torques"][b, t] = actions[b], info.torque
+                traj["saturated_steps"][b, t] = info.saturated
             if info.unstable:
                 failed[b], active[b] = f"unstable simulation at step {t}", False
     warnings = sum(int(w.number) for sim in sims for w in sim.data.warning)
@@ -104,9 +113,8 @@ def run_batch(
                 ik_time_s=ik_time,
                 cost=float(cost[b]) if ok else math.inf,
                 qpos=qpos.get(b),
-                states=traj_states[b] if traj_states is not None else None,
-                actions=traj_actions[b] if traj_actions is not None else None,
-                q_target=spec.target.ik.q.copy() if traj_states is not None else None,
+                q_target=spec.target.ik.q.copy() if traj is not None else None,
+                **({k: v[b] for k, v in traj.items()} if traj is not None else {}),
             )
         )
     return results, warnings

@@ -1,0 +1,234 @@
+"""DAgger data collection: roll out a beta-mixture of expert and policy, label every visited state
+with the expert (the MPC is the oracle: the episode's IK target is known), write the labelled
+episodes as a dataset file of origin ``dagger`` and round ``r``.
+
+Episode ``i`` of a round depends only on ``(seed, round, i)`` and the policy: its target and
+start come from the data stream of ``seed`` (never an evaluation stream), the mixture's draws
+from the mixture stream, and the labels from an expert reset per episode. Files are written
+crash-safely by :class:`~mpc_clone.core.dataset.DatasetWriter` and a killed round resumes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_clone import __version__
+from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
+from mpc_clone.core.episodes import DATA_STREAM, PROTOCOLS, episode_specs
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.evaluation.config import EvalConfig
+from mpc_clone.core.evaluation.controllers import ExpertController, MixtureController, as_controller
+from mpc_clone.core.evaluation.rollout import chunks, run_batch
+from mpc_clone.core.expert import ExpertSpec, label_states
+from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.parallel import check_picklable, make_pool
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.targets import make_sampler
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """One DAgger round's rollouts.
+
+    Args:
+        round: round number (1, 2, ...), recorded with every episode.
+        episodes: rollouts of the round.
+        seed: seed of targets, starts and the mixture's draws.
+        beta: probability that the expert's action is executed at a step.
+        protocol: how rollouts start: ``random-start`` (random in-limit states), ``paper`` (q = 0),
+            or ``mixed`` (even episodes from q = 0, odd ones random).
+        steps: control steps per rollout.
+        expert: the plant and the labelling expert (must be the dataset's).
+        sampler: target sampler.
+        init_margin: random starts: fraction of each joint range kept free at both ends.
+        init_velocity: random starts: bound of the initial joint velocities, rad/s.
+        workers: worker processes.
+        batch: rollouts run in lockstep per batch.
+    """
+
+    round: int
+    episodes: int
+    seed: int
+    beta: float
+    protocol: str = "mixed"
+    steps: int = 150
+    expert: ExpertSpec = field(default_factory=ExpertSpec)
+    sampler: str = "auto"
+    init_margin: float = 0.1
+    init_velocity: float = 0.5
+    workers: int = 1
+    batch: int = 50
+
+    def __post_init__(self) -> None:
+        if self.round < 1:
+            raise InputError(f"a DAgger round number is >= 1, got {self.round}")
+        if self.episodes < 1:
+            raise InputError(f"episodes per round must be >= 1, got {self.episodes}")
+        if not 0.0 <= self.beta <= 1.0:
+            raise InputError(f"beta must be in [0, 1], got {self.beta}")
+        if self.protocol not in (*PROTOCOLS, "mixed"):
+            raise InputError(f"protocol must be one of {(*PROTOCOLS, 'mixed')}, got {self.protocol!r}")
+        if self.steps < 1 or self.workers < 1:
+            raise InputError(f"steps and workers must be >= 1, got {self.steps} and {self.workers}")
+
+    def header(self, robot: Robot) -> dict[str, Any]:
+        params = {k: v for k, v in asdict(self).items() if k not in ("expert", "workers", "batch")}
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "robot_mjcf": robot.xml,
+            "robot_sha256": robot.sha256,
+            "site": robot.site_name,
+            "n_joints": robot.n,
+            "actuation": self.expert.actuation,
+            "control_period": self.expert.control_period,
+            "expert_params": self.expert.to_json(),
+            "seed": self.seed,
+            "origin": "dagger",
+            "round": self.round,
+            "profile": "dagger",
+            "profile_params": header_json(params),
+            "episodes_planned": self.episodes,
+            "shard": "0/1",
+            "package_version": __version__,
+            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+
+
+def _specs(robot: Robot, cfg: CollectConfig, indices: list[int]):
+    sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
+    start = {"init_margin": cfg.init_margin, "init_velocity": cfg.init_velocity}
+    out = []
+    for i in indices:
+        initial = ("zero" if i % 2 == 0 else "random") if cfg.protocol == "mixed" else PROTOCOLS[cfg.protocol]
+        specs, _ = episode_specs(robot, sampler, cfg.seed, [i], initial, stream=DATA_STREAM, **start)
+        out += specs
+    return out
+
+
+def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[int]) -> list[EpisodeRecord]:
+    """Roll out and label episodes ``indices`` of the round (``policy`` already built for ``robot``)."""
+    specs = _specs(robot, cfg, indices)
+    mixture = MixtureController(
+        ExpertController(robot, cfg.expert), as_controller(policy, robot), cfg.beta, seed=cfg.seed
+    )
+    eval_cfg = EvalConfig(
+        episodes=len(specs), steps=cfg.steps, seed=cfg.seed, expert=cfg.expert, record_trajectories=True
+    )
+    results, _ = run_batch(robot, mixture, specs, eval_cfg, ik_time=0.0)
+    expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)
+    records = []
+    for spec, res in zip(specs, results, strict=True):
+        steps = int(np.count_nonzero(np.isfinite(res.actions[:, 0])))  # up to a failure, if any
+        if steps == 0:
+            continue
+        states = res.states[:steps]
+        t0 = time.perf_counter()
+        labels, solved = label_states(expert, sim, spec.target.ik.q, states)
+        per_step = (time.perf_counter() - t0) / steps
+        final = res.final_error
+        records.append(
+            EpisodeRecord(
+                index=spec.index,
+                states=states,
+                targets=np.tile(spec.target.position, (steps, 1)),
+                actions=labels,
+                torques=res.torques[:steps],
+                ee_pos=res.ee_pos[:steps],
+                valid=solved,
+                solve_time=np.full(steps, per_step),
+                saturated=res.saturated_steps[:steps],
+                q_target=spec.target.ik.q,
+                attrs={
+                    "seed": cfg.seed,
+                    "origin": "dagger",
+                    "round": cfg.round,
+                    "beta": cfg.beta,
+                    "ik_residual": spec.target.ik.residual,
+                    "ik_converged": spec.target.ik.converged,
+                    "reached": bool(res.steps_to_first_entry.get("0.02") is not None),
+                    "final_error": final if np.isfinite(final) else -1.0,
+                    "unstable": res.failed is not None,
+                    "q0": spec.q0,
+                    "qd0": spec.qd0,
+                },
+            )
+        )
+    return records
+
+
+_W: dict[str, Any] = {}
+
+
+def _init(robot: Robot, policy_factory: Callable[[Robot], Any], cfg: CollectConfig) -> None:
+    _W.update(robot=robot, policy=policy_factory(robot), cfg=cfg)
+
+
+def _run(indices: list[int]) -> tuple[list[int], list[EpisodeRecord]]:
+    return indices, collect_chunk(_W["robot"], _W["policy"], _W["cfg"], indices)
+
+
+@dataclass
+class CollectResult:
+    path: Path
+    written: int
+    labels: int  # expert labels (valid steps) written
+    already_done: int
+    elapsed_s: float
+
+
+def collect_round(
+    robot: Robot,
+    policy_factory: Callable[[Robot], Any],
+    cfg: CollectConfig,
+    out: str | Path,
+    resume: bool = False,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> CollectResult:
+    """Collect one DAgger round into ``out`` (a new file, or the missing episodes with ``resume``).
+
+    Args:
+        robot: the arm.
+        policy_factory: picklable ``robot -> policy`` (for ``workers > 1``).
+        cfg: the round.
+        out: HDF5 file of the round.
+        resume: complete an interrupted file of the same round.
+        on_progress: ``(episodes done, total)``.
+    """
+    t0 = time.perf_counter()
+    written = labels = 0
+    with DatasetWriter(out, cfg.header(robot), resume=resume) as writer:
+        done = writer.done_indices()
+        todo = [i for i in range(cfg.episodes) if i not in done]
+        parts = chunks(todo, cfg.batch)
+
+        def consume(part: list[int], records: list[EpisodeRecord]) -> None:
+            nonlocal written, labels, finished
+            for rec in records:
+                writer.write_episode(rec)
+                written += 1
+                labels += int(np.count_nonzero(rec.valid))
+            for i in sorted(set(part) - {r.index for r in records}):  # the policy failed at step 0
+                writer.write_skipped(i, -1.0, "the rollout failed before its first step")
+            finished += len(part)
+            if on_progress is not None:
+                on_progress(finished, len(todo))
+
+        finished = 0
+        if cfg.workers <= 1 or len(parts) <= 1:
+            policy = policy_factory(robot)
+            for part in parts:
+                consume(part, collect_chunk(robot, policy, cfg, part))
+        else:
+            check_picklable(policy_factory, f"workers={cfg.workers}")
+            with make_pool(cfg.workers, _init, (robot, policy_factory, cfg)) as pool:
+                for part, records in pool.imap(_run, parts):
+                    consume(part, records)
+        writer.finish()
+    return CollectResult(Path(out), written, labels, len(done), time.perf_counter() - t0)

@@ -1,0 +1,84 @@
+"""DAgger collection in the core: mixture rollouts labelled by the expert, written as a round."""
+
+from dataclasses import replace
+from functools import partial
+
+import numpy as np
+import pytest
+
+from mpc_clone.core.dagger import CollectConfig, collect_round
+from mpc_clone.core.dataset import DatasetError, iter_episodes, validate
+from mpc_clone.core.expert import ExpertSpec, label_states
+from mpc_clone.core.generation import PROFILES, generate
+
+
+class Sluggish:
+    """A weak joint-space policy: the visited states differ from the expert's."""
+
+    observation = "joint_error"
+    window = 1
+
+    def __init__(self, robot=None):
+        self.robot = robot
+
+    def __call__(self, obs):
+        n = obs.shape[1] // 3
+        return 3.0 * obs[:, 2 * n :] - 2.0 * obs[:, n : 2 * n]
+
+
+def _factory(robot):
+    return Sluggish(robot)
+
+
+def test_a_round_labels_the_visited_states_with_the_expert(tmp_path, paper_robot):
+    cfg = CollectConfig(round=1, episodes=3, seed=4, beta=0.0, steps=12)
+    res = collect_round(paper_robot, _factory, cfg, tmp_path / "r1.h5")
+    assert res.written == 3 and res.labels == 36
+    spec = ExpertSpec()
+    expert, sim = spec.make_expert(paper_robot), spec.make_sim(paper_robot)
+    recs = list(iter_episodes(tmp_path / "r1.h5"))
+    for rec in recs:
+        assert rec.key == ("dagger", 1, 4, rec.index) and rec.attrs["beta"] == 0.0
+        labels, _ = label_states(expert, sim, rec.q_target, rec.states.astype(float))
+        np.testing.assert_allclose(rec.actions, labels, atol=2e-3)  # the expert's action at the state
+        # beta = 0: the policy drove, so the labels are not what was executed
+        q, qd = rec.states[:, :3], rec.states[:, 3:]
+        executed = 3.0 * (rec.q_target - q) - 2.0 * qd
+        assert np.abs(executed - rec.actions).max() > 1.0
+    assert np.array_equal(recs[0].states[0, :3], np.zeros(3))  # mixed protocol: even episodes from q = 0
+    assert not np.array_equal(recs[1].states[0, :3], np.zeros(3))
+
+
+def test_rounds_are_deterministic_for_any_worker_count_and_resume(tmp_path, paper_robot):
+    cfg = CollectConfig(round=2, episodes=4, seed=1, beta=0.5, steps=8, batch=2)
+    collect_round(paper_robot, _factory, cfg, tmp_path / "a.h5")
+    collect_round(paper_robot, partial(Sluggish), replace(cfg, workers=2), tmp_path / "b.h5")
+    a = {r.index: r for r in iter_episodes(tmp_path / "a.h5")}
+    b = {r.index: r for r in iter_episodes(tmp_path / "b.h5")}
+    assert sorted(a) == sorted(b) == [0, 1, 2, 3]
+    for i in a:
+        np.testing.assert_array_equal(a[i].states, b[i].states)
+        np.testing.assert_array_equal(a[i].actions, b[i].actions)
+    again = collect_round(paper_robot, _factory, cfg, tmp_path / "a.h5", resume=True)
+    assert again.written == 0 and again.already_done == 4
+    with pytest.raises(DatasetError, match="its round is 2 but this run asks for 3"):
+        collect_round(paper_robot, _factory, replace(cfg, round=3), tmp_path / "a.h5", resume=True)
+
+
+def test_rounds_aggregate_with_the_expert_data(tmp_path, paper_robot):
+    base = tmp_path / "base.h5"
+    generate(base, 3, seed=1, robot=paper_robot, profile=replace(PROFILES["coverage"], steps=8))
+    cfg = CollectConfig(round=1, episodes=3, seed=1, beta=0.25, steps=8)
+    collect_round(paper_robot, _factory, cfg, tmp_path / "r1.h5")
+    info = validate([base, tmp_path / "r1.h5"])
+    assert info.episodes == 6 and info.origins == {"expert": 3, "dagger round 1": 3}
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"round": 0}, "round number"), ({"episodes": 0}, "episodes per round"), ({"beta": 1.5}, "beta")],
+)
+def test_bad_round_settings_are_refused(kwargs, message):
+    args = {"round": 1, "episodes": 2, "seed": 0, "beta": 0.5} | kwargs
+    with pytest.raises(ValueError, match=message):
+        CollectConfig(**args)
