@@ -1,4 +1,12 @@
 from .closed_loop_eval import ClosedLoopEvalCallback, eval_metrics
 from .run_checkpoint import RunCheckpoint, run_metadata
+from .tracking import MLflowSaveConfigCallback, MpcMLFlowLogger
 
-__all__ = ["ClosedLoopEvalCallback", "RunCheckpoint", "eval_metrics", "run_metadata"]
+__all__ = [
+    "ClosedLoopEvalCallback",
+    "MLflowSaveConfigCallback",
+    "MpcMLFlowLogger",
+    "RunCheckpoint",
+    "eval_metrics",
+    "run_metadata",
+]

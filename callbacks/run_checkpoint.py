@@ -2,9 +2,9 @@
 
 With an SQLite MLflow store the logger has no ``save_dir``, so checkpoints get an explicit
 directory: ``<root>/<run_id>`` (root ``checkpoints`` by default). Every checkpoint carries a small
-``mpc_clone`` section (MLflow run, observation mode, view, window, dataset fingerprint) so that
-``mpc-clone test --ckpt_path`` logs into the same run as the ``fit`` that made it, and the
-evaluator and exporter know what input the policy expects.
+``mpc_clone`` section (MLflow run, policy and net classes, observation mode, view, window, dataset
+fingerprint) so that ``mpc-clone test --ckpt_path`` logs into the same run as the ``fit`` that
+made it, and the evaluator and exporter know what input the policy expects.
 """
 
 from __future__ import annotations
@@ -17,20 +17,25 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 
 from mpc_clone.lightning_modules.closed_loop import CKPT_KEY
+from mpc_clone.lightning_modules.injected import class_path
 
 
 def run_metadata(trainer: L.Trainer, pl_module: L.LightningModule | None = None) -> dict[str, Any]:
     """Plain-type facts about the run that a checkpoint must carry."""
     meta: dict[str, Any] = {}
     if pl_module is not None:
-        cls = type(pl_module)
-        meta["model_class"] = f"{cls.__module__}.{cls.__qualname__}"
+        meta["model_class"] = class_path(type(pl_module))
+        net = getattr(pl_module, "net", None)
+        if net is not None:
+            meta["net_class"] = class_path(type(net))
     logger = trainer.logger
-    if isinstance(logger, MLFlowLogger):
+    # the logger's experiment (an MlflowClient) exists on rank 0 only; rank 0 writes the file
+    if isinstance(logger, MLFlowLogger) and trainer.is_global_zero:
+        client = logger.experiment
         meta.update(
             mlflow_run_id=logger.run_id,
-            mlflow_tracking_uri=logger._tracking_uri,
-            mlflow_experiment=logger._experiment_name,
+            mlflow_tracking_uri=client.tracking_uri,
+            mlflow_experiment=client.get_experiment(logger.experiment_id).name,
         )
     dm = getattr(trainer, "datamodule", None)
     if dm is not None:

@@ -1,41 +1,19 @@
-# Paper Table III: GRU_Medium (hidden 128 x 2 layers) on the sequence view, MSE loss.
-# Batches are 16 whole episodes (the original took 64: about 1,000 updates in 50 epochs);
-# the hidden state is carried through each episode, in training and in closed loop.
+# Paper Table III: GRU_Medium (hidden 128 x 2 layers) on the sequence view (configs/base.yaml: MSE loss,
+# AdamW, callback, logger). Batches are 16 whole episodes (the original took 64: about 1,000
+# updates in 50 epochs); the hidden state is carried through each episode, in training and in
+# closed loop.
 # mpc-clone fit --config configs/gru_medium.yaml --data.path data/paper.h5
-seed_everything: 0
 trainer:
-  max_epochs: 50
-  accelerator: cpu
-  devices: 1
-  log_every_n_steps: 50
-  callbacks:
-    # closed-loop MuJoCo success at the end of fit (200 episodes beside the expert) and every 10 epochs
-    - class_path: mpc_clone.callbacks.ClosedLoopEvalCallback
-      init_args:
-        episodes: 200
-        steps: 150
-        seed: 0
-        protocol: paper
-        every_n_epochs: 10
-        periodic_episodes: 20
-        workers: 2
   logger:
-    class_path: mpc_clone.workflows.tracking.MpcMLFlowLogger
     init_args:
-      experiment_name: paper-architectures
       run_name: gru_medium
 model:
-  class_path: mpc_clone.lightning_modules.GRUPolicy
   init_args:
-    hidden: 128
-    layers: 2
-    loss: mse
-    lr: 0.001
-    weight_decay: 0.01
+    net:
+      class_path: mpc_clone.lightning_modules.GRUNet
+      init_args:
+        hidden: 128
+        layers: 2
 data:
-  path: data/paper.h5
   view: sequence
-  observation: cartesian
   batch_size: 16
-  state_noise_std: 0.01
-  action_noise_std: 0.005

@@ -14,15 +14,13 @@ Augmentation noise is drawn fresh for every training batch, on a copy.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import lightning.pytorch as L
 import numpy as np
 import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 
 from mpc_clone.core.dataset import EpisodeRecord, iter_episodes, resolve_paths, validate
-from mpc_clone.core.observation import OBS_MODES, build_observations, obs_dim
+from mpc_clone.core.observation import build_observations, check_mode, obs_dim
 
 VIEWS = ("flat", "sequence", "window")
 
@@ -65,9 +63,10 @@ class MPCDataModule(L.LightningDataModule):
     Args:
         path: HDF5 file, list of files, or directory of shard files.
         view: ``flat``, ``sequence`` or ``window``.
-        window: states per window-view sample (paper: 5).
-        observation: goal part of the input: ``cartesian`` (paper), ``cartesian_error`` or
-            ``joint_target``.
+        window: states per window-view sample (paper: 5); the other views have one state per
+            sample, so ``self.window`` (what the CLI links to the model) is 1 for them.
+        observation: goal part of the input, one of ``core.observation.OBS_MODES``: ``cartesian``
+            (paper), ``cartesian_error``, ``joint_target``, ...
         batch_size: samples (flat/window) or episodes (sequence) per batch.
         val_fraction: fraction of episodes held out for validation.
         test_fraction: fraction of episodes held out for testing.
@@ -98,12 +97,12 @@ class MPCDataModule(L.LightningDataModule):
         super().__init__()
         if view not in VIEWS:
             raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
-        if observation not in OBS_MODES:
-            raise ValueError(f"observation must be one of {OBS_MODES}, got {observation!r}")
+        check_mode(observation)
         if view == "window" and window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
         self.save_hyperparameters()
         self.path = path
+        window = window if view == "window" else 1  # one state per sample in the other views
         self.view, self.window, self.observation = view, window, observation
         self.batch_size = batch_size
         self.val_fraction, self.test_fraction, self.split_seed = val_fraction, test_fraction, split_seed
@@ -116,9 +115,9 @@ class MPCDataModule(L.LightningDataModule):
         header = self.info.header
         self.header = header
         self.n_joints = int(header["n_joints"])
-        self.obs_dim = obs_dim(observation, self.n_joints, window if view == "window" else 1)
+        self.obs_dim = obs_dim(observation, self.n_joints, window)
         self.act_dim = self.n_joints
-        self.state_dim = 2 * self.n_joints * (window if view == "window" else 1)
+        self.state_dim = 2 * self.n_joints * window
         self.splits: dict[str, list[int]] | None = None
         self.fingerprint: str = self.info.fingerprint
         self._data: dict[str, dict[str, torch.Tensor]] = {}
@@ -152,8 +151,7 @@ class MPCDataModule(L.LightningDataModule):
         return sorted(chosen)
 
     def _episode_obs(self, rec: EpisodeRecord) -> np.ndarray:
-        window = self.window if self.view == "window" else 1
-        return build_observations(self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, window)
+        return build_observations(self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, self.window)
 
     def _tensors(self, recs: list[EpisodeRecord]) -> dict[str, torch.Tensor]:
         d, n = self.obs_dim, self.act_dim
@@ -249,13 +247,3 @@ class MPCDataModule(L.LightningDataModule):
         if self.action_noise_std > 0:
             out["act"] = batch["act"] + self.action_noise_std * torch.randn_like(batch["act"])
         return out
-
-    def describe(self) -> dict[str, object]:
-        """Plain-type summary for run tags and the README's tables."""
-        return {
-            "path": str(self.path) if isinstance(self.path, (str, Path)) else [str(p) for p in self.path],
-            "view": self.view,
-            "observation": self.observation,
-            "fingerprint": self.fingerprint,
-            "episodes": {k: len(v) for k, v in (self.splits or {}).items()},
-        }

@@ -1,5 +1,6 @@
-"""Lightning wing: behaviour-cloning policies (``LightningModule`` systems), nets and metrics."""
+"""Lightning wing: the behaviour-cloning system (``BCPolicy``), its nets and metrics."""
 
-from .policies import BCPolicy, GRUPolicy, MLPPolicy, WindowMLPPolicy
+from .components import MLP, GRUNet
+from .policies import BCPolicy
 
-__all__ = ["BCPolicy", "MLPPolicy", "WindowMLPPolicy", "GRUPolicy"]
+__all__ = ["BCPolicy", "MLP", "GRUNet"]

@@ -1,4 +1,11 @@
-"""Behaviour-cloning systems (LightningModules) around the plain nets in ``components``.
+"""The behaviour-cloning system (a LightningModule) around an injected net from ``components``.
+
+One class serves every variant; what differs follows from the injected net and ``input_window``:
+
+* a feed-forward net (``MLP``) with ``input_window == 1``: the ``flat`` view, ``obs [B, d] -> act [B, n]``;
+* the same net with ``input_window > 1``: the ``window`` view (``W`` stacked states and the goal);
+* a recurrent net (``net.recurrent = True``, e.g. ``GRUNet``): the ``sequence`` view,
+  ``obs [B, T, d] -> act [B, T, n]``, and a hidden state carried by ``step`` in closed loop.
 
 Every policy takes RAW SI observations and returns RAW actions (the dataset's ``actions`` units):
 the normalisation statistics are buffers of the module, so checkpoints are self-contained. The
@@ -14,71 +21,104 @@ expert flagged as failed).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal
 
 import lightning.pytorch as L
 import torch
 import torch.nn.functional as F
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
-from .components import MLP, GRUNet
+from mpc_clone.core.observation import check_mode
+
+from .injected import describe
 from .metrics import make_metrics
 from .normalizer import Normalizer
 
 LOSSES = ("mse", "mae")
-SCHEDULERS = ("cosine",)
-OBSERVATIONS = ("cartesian", "cartesian_error", "joint_target")
 _STAT_KEYS = ("obs_mean", "obs_std", "act_mean", "act_std")
 
 
 class BCPolicy(L.LightningModule):
-    """Base behaviour-cloning system: normalisation, loss, metrics, optimiser.
+    """Behaviour cloning of the expert with an injected net: normalisation, loss, metrics, optimiser.
 
-    Subclasses set ``self.net`` and may override ``net_forward``. Not meant to be used directly.
+    Attributes (read by the evaluator and the exporter): ``input_dim`` and ``output_dim`` (the
+    net's), ``window`` (``input_window``: 1 unless the window view), ``view`` (``flat``,
+    ``window`` or ``sequence``), ``recurrent``, ``arch`` (the net's class name);
+    ``hparams.observation``.
 
     Args:
-        input_dim: Observation size ``d`` (linked from the datamodule).
-        output_dim: Action size ``n`` (linked from the datamodule).
+        net: The network, normalised observations to normalised actions. It must expose
+            ``input_dim`` and ``output_dim`` (the CLI links them from ``data.obs_dim`` and
+            ``data.act_dim``); ``recurrent = True`` marks a net called as ``net(x, h) -> (y, h)``.
+        optimizer: Optimiser factory, called with the parameters (config: ``class_path`` and
+            ``init_args`` of any ``torch.optim`` optimiser).
+        lr_scheduler: Scheduler factory called with the optimiser, or ``None`` for a constant
+            learning rate; ``ReduceLROnPlateau`` monitors ``val/loss``.
+        lr_interval: Step the scheduler every ``epoch`` or every ``step``.
         loss: ``"mse"`` or ``"mae"``, computed on normalised actions.
-        lr: AdamW learning rate.
-        weight_decay: AdamW weight decay.
-        scheduler: ``"cosine"`` (annealed over ``trainer.max_epochs``) or ``None`` (constant lr).
-        observation: Observation mode the policy expects: ``cartesian``, ``cartesian_error`` or
-            ``joint_target`` (stored in the hyperparameters for the evaluator and the exporter).
+        observation: Observation mode the policy expects (one of ``core.observation.OBS_MODES``);
+            the CLI links it from ``data.observation``.
+        input_window: States stacked in each observation (oldest first, then the goal), 1 for
+            none; the CLI links it from the data (``data.window`` in the window view, 1 otherwise).
+            Named apart from ``data.window``, which stays 5 in the other views: Lightning refuses
+            to start when module and datamodule hparams share a key with different values.
     """
-
-    net: nn.Module
-    expected_view = "flat"
 
     def __init__(
         self,
-        input_dim: int = 9,
-        output_dim: int = 3,
+        net: nn.Module,
+        optimizer: OptimizerCallable = torch.optim.AdamW,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        lr_interval: Literal["epoch", "step"] = "epoch",
         loss: str = "mse",
-        lr: float = 1e-3,
-        weight_decay: float = 1e-2,
-        scheduler: str | None = None,
         observation: str = "cartesian",
+        input_window: int = 1,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-        if scheduler is not None and scheduler not in SCHEDULERS:
-            raise ValueError(f"scheduler must be one of {SCHEDULERS} or None, got {scheduler!r}")
-        if observation not in OBSERVATIONS:
-            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-        # Collects the init args of the whole subclass chain (hidden_dims, window, ...).
+        check_mode(observation)
+        if input_window < 1:
+            raise ValueError(f"input_window must be >= 1, got {input_window}")
+        try:
+            self.input_dim, self.output_dim = int(net.input_dim), int(net.output_dim)
+        except AttributeError as exc:
+            raise TypeError(f"the net ({type(net).__name__}) must expose input_dim and output_dim") from exc
+        self.recurrent = bool(getattr(net, "recurrent", False))
+        if self.recurrent and input_window != 1:
+            raise ValueError(f"a recurrent net takes the sequence view: input_window must be 1, got {input_window}")
+        self.window = int(input_window)
+        self.view = "sequence" if self.recurrent else ("window" if self.window > 1 else "flat")
+        self.net = net
+        self._make_optimizer, self._make_scheduler = optimizer, lr_scheduler
+        # hparams hold plain types. Built by LightningCLI, save_hyperparameters takes the parsed
+        # config (the net as class_path/init_args, which is how a checkpoint rebuilds it); built in
+        # Python, it reads these locals, so the injected objects are replaced by the same records.
+        net, optimizer, lr_scheduler = describe(net), describe(optimizer), describe(lr_scheduler)
+        if isinstance(net, str):
+            rank_zero_warn(
+                f"{type(self.net).__name__} keeps no attribute per constructor argument: a checkpoint of this"
+                " module cannot rebuild its net (load_module will refuse it)"
+            )
         self.save_hyperparameters()
-        self.obs_norm = Normalizer(input_dim)
-        self.act_norm = Normalizer(output_dim)
+        self.obs_norm = Normalizer(self.input_dim)
+        self.act_norm = Normalizer(self.output_dim)
         self.register_buffer("stats_set", torch.tensor(False))
-        self.train_metrics = make_metrics(output_dim, prefix="train/")
-        self.val_metrics = make_metrics(output_dim, prefix="val/")
-        self.test_metrics = make_metrics(output_dim, prefix="test/")
+        self.train_metrics = make_metrics(self.output_dim, prefix="train/")
+        self.val_metrics = make_metrics(self.output_dim, prefix="val/")
+        self.test_metrics = make_metrics(self.output_dim, prefix="test/")
         # epoch loss as a plain (sum, rows) pair: a torchmetrics MeanMetric update costs ~0.2 ms a
         # step inside Lightning's loop, more than the rest of the bookkeeping together
         self._loss_acc: dict[str, list] = {stage: [None, 0] for stage in ("train", "val", "test")}
+        self._h: Tensor | None = None  # closed-loop hidden state of a recurrent net
+        self._batch_size: int | None = None
+
+    @property
+    def arch(self) -> str:
+        """The net's class name (``MLP``, ``GRUNet``): the run tag ``model`` and the default policy name."""
+        return type(self.net).__name__
 
     # ----------------------------------------------------------------- normalisation
     def set_normalization(self, obs_mean: Tensor, obs_std: Tensor, act_mean: Tensor, act_std: Tensor) -> None:
@@ -120,38 +160,56 @@ class BCPolicy(L.LightningModule):
     def _check_data(self, datamodule: Any) -> None:
         """Refuse a datamodule whose view, window or observation this policy cannot consume."""
         view = getattr(datamodule, "view", None)
-        if view is not None and view != self.expected_view:
+        if view is not None and view != self.view:
             raise ValueError(
-                f"{type(self).__name__} trains on the {self.expected_view!r} view but the data has "
-                f"view={view!r}: set --data.view {self.expected_view}"
+                f"{self.arch} (window={self.window}) trains on the {self.view!r} view but the data has"
+                f" view={view!r}: set --data.view {self.view}"
             )
-        window = self.hparams.get("window")
-        if window is not None and getattr(datamodule, "window", window) != window:
-            raise ValueError(f"model window={window} but data window={datamodule.window}: they must match")
+        window = getattr(datamodule, "window", self.window)
+        if window != self.window:
+            raise ValueError(f"model input_window={self.window} but data window={window}: they must match")
         observation = getattr(datamodule, "observation", None)
         if observation is not None and observation != self.hparams.observation:
             raise ValueError(f"model observation={self.hparams.observation!r} but data observation={observation!r}")
 
     # ----------------------------------------------------------------- forward
     def net_forward(self, obs_n: Tensor) -> Tensor:
-        """Map normalised observations to normalised actions (same leading shape)."""
-        return self.net(obs_n)
+        """Normalised observations to normalised actions (same leading shape); a recurrent net
+        runs over whole sequences ``[B, T, d]`` from a zero hidden state."""
+        if not self.recurrent:
+            return self.net(obs_n)
+        if obs_n.dim() != 3:
+            raise ValueError(
+                f"{self.arch} expects sequences [B, T, d], got {tuple(obs_n.shape)};"
+                " use reset_state() + step() for one control step at a time"
+            )
+        return self.net(obs_n)[0]
 
     def forward(self, obs: Tensor) -> Tensor:
         """Map raw observations ``[..., d]`` to raw actions ``[..., n]``."""
         return self.act_norm.denormalize(self.net_forward(self.obs_norm.normalize(obs)))
 
     def reset_state(self, batch_size: int = 1) -> None:
-        """Start a new episode (no-op for memoryless policies).
+        """Start a new batch of episodes: clears the hidden state of a recurrent net.
 
         Args:
-            batch_size: Number of episodes run in parallel.
+            batch_size: Number of episodes that ``step`` will receive in parallel.
         """
+        self._h = None
+        self._batch_size = batch_size
 
     @torch.no_grad()
     def step(self, obs: Tensor) -> Tensor:
-        """Closed-loop control step: raw ``obs [B, d]`` to raw ``act [B, n]`` (no gradients)."""
-        return self(obs)
+        """One closed-loop control step: raw ``obs [B, d]`` to raw ``act [B, n]`` (no gradients);
+        a recurrent net carries its hidden state from one call to the next."""
+        if not self.recurrent:
+            return self(obs)
+        if obs.dim() != 2:
+            raise ValueError(f"step expects [B, d], got {tuple(obs.shape)}")
+        if self._batch_size is not None and obs.shape[0] != self._batch_size:
+            raise ValueError(f"step got batch {obs.shape[0]} but reset_state({self._batch_size}) was called")
+        out, self._h = self.net(self.obs_norm.normalize(obs).unsqueeze(1), self._h)
+        return self.act_norm.denormalize(out.squeeze(1))
 
     # ----------------------------------------------------------------- steps
     def _loss(self, pred: Tensor, target: Tensor) -> Tensor:
@@ -183,12 +241,12 @@ class BCPolicy(L.LightningModule):
         return loss, preds, act
 
     def _shared_step(self, batch: Mapping[str, Tensor], stage: str, batch_idx: int) -> Tensor:
-        """Update the stage's metrics and loss mean; log once per epoch (see ``_log_epoch``).
+        """Update the stage's metrics and loss sum; log once per epoch (see ``_log_epoch``).
 
         ``self.log`` costs ~0.3 ms a call in Lightning 2.6, so logging the 11 metrics and the loss
         every step tripled the epoch time of MLP_Deep (``mpc-clone benchmark train``). Metrics and
-        the loss mean are torchmetrics objects updated per step and logged at epoch end; the
-        training step loss goes to the progress bar every ``log_every_n_steps`` steps.
+        the loss mean are updated per step and logged at epoch end; the training step loss goes to
+        the progress bar every ``log_every_n_steps`` steps.
         """
         loss, preds, targets = self.model_step(batch)
         getattr(self, f"{stage}_metrics").update(preds, targets)
@@ -242,184 +300,11 @@ class BCPolicy(L.LightningModule):
 
     # ----------------------------------------------------------------- optim
     def configure_optimizers(self) -> Any:
-        optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
-        if self.hparams.scheduler is None:
+        optimizer = self._make_optimizer(self.parameters())
+        if self._make_scheduler is None:
             return optimizer
-        max_epochs = self.trainer.max_epochs
-        if max_epochs is None or max_epochs < 1:
-            raise ValueError("scheduler='cosine' needs a finite trainer.max_epochs")
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max_epochs)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
-
-
-class MLPPolicy(BCPolicy):
-    """Feed-forward policy on the flat view ``obs [B, d] -> act [B, n]`` (paper's MLP_* configs).
-
-    Args:
-        input_dim: Observation size ``d``.
-        output_dim: Action size ``n``.
-        hidden_dims: Hidden layer widths; default is the paper's MLP_Deep.
-        dropout: Dropout after each hidden activation.
-        activation: Hidden activation (``relu``, ``tanh``, ``gelu``, ``elu``, ``silu``, ``leaky_relu``).
-        loss: ``"mse"`` or ``"mae"``, computed on normalised actions.
-        lr: AdamW learning rate.
-        weight_decay: AdamW weight decay.
-        scheduler: ``"cosine"`` or ``None``.
-        observation: Observation mode: ``cartesian``, ``cartesian_error`` or ``joint_target``.
-    """
-
-    def __init__(
-        self,
-        input_dim: int = 9,
-        output_dim: int = 3,
-        hidden_dims: list[int] = [256, 128, 64, 32],  # noqa: B006 (copied below; CLI shows the default)
-        dropout: float = 0.0,
-        activation: str = "relu",
-        loss: str = "mse",
-        lr: float = 1e-3,
-        weight_decay: float = 1e-2,
-        scheduler: str | None = None,
-        observation: str = "cartesian",
-    ) -> None:
-        hidden_dims = [int(h) for h in hidden_dims]
-        super().__init__(
-            input_dim=input_dim,
-            output_dim=output_dim,
-            loss=loss,
-            lr=lr,
-            weight_decay=weight_decay,
-            scheduler=scheduler,
-            observation=observation,
-        )
-        self.net = MLP(input_dim, output_dim, hidden_dims, activation=activation, dropout=dropout)
-
-
-class WindowMLPPolicy(MLPPolicy):
-    """MLP on the window view: ``obs = [s_{t-W+1}, ..., s_t, goal]`` flattened by the datamodule.
-
-    The net is the same MLP; ``window`` is stored in the hyperparameters so the evaluator can
-    build the same input in closed loop.
-
-    Args:
-        input_dim: Observation size ``window * state_dim + goal_dim`` (33 for the paper: 5*6+3).
-        output_dim: Action size ``n``.
-        window: Number of stacked states ``W``.
-        hidden_dims: Hidden layer widths.
-        dropout: Dropout after each hidden activation.
-        activation: Hidden activation.
-        loss: ``"mse"`` or ``"mae"``, computed on normalised actions.
-        lr: AdamW learning rate.
-        weight_decay: AdamW weight decay.
-        scheduler: ``"cosine"`` or ``None``.
-        observation: Observation mode of each stacked state/goal.
-    """
-
-    expected_view = "window"
-
-    def __init__(
-        self,
-        input_dim: int = 33,
-        output_dim: int = 3,
-        window: int = 5,
-        hidden_dims: list[int] = [256, 128, 64, 32],  # noqa: B006 (copied in MLPPolicy)
-        dropout: float = 0.0,
-        activation: str = "relu",
-        loss: str = "mse",
-        lr: float = 1e-3,
-        weight_decay: float = 1e-2,
-        scheduler: str | None = None,
-        observation: str = "cartesian",
-    ) -> None:
-        if window < 1:
-            raise ValueError(f"window must be >= 1, got {window}")
-        super().__init__(
-            input_dim=input_dim,
-            output_dim=output_dim,
-            hidden_dims=hidden_dims,
-            dropout=dropout,
-            activation=activation,
-            loss=loss,
-            lr=lr,
-            weight_decay=weight_decay,
-            scheduler=scheduler,
-            observation=observation,
-        )
-
-
-class GRUPolicy(BCPolicy):
-    """Recurrent policy on the sequence view ``obs [B, T, d] -> act [B, T, n]``.
-
-    For closed-loop control use ``reset_state(batch_size)`` at the start of each episode and
-    ``step(obs [B, d])`` at every control step: the hidden state is carried between calls (the
-    original implementation reset it every step).
-
-    Args:
-        input_dim: Observation size ``d``.
-        output_dim: Action size ``n``.
-        hidden: GRU hidden width (paper's GRU_Medium: 128).
-        layers: Number of stacked GRU layers (paper's GRU_Medium: 2).
-        dropout: Dropout between GRU layers.
-        loss: ``"mse"`` or ``"mae"``, computed on normalised actions.
-        lr: AdamW learning rate.
-        weight_decay: AdamW weight decay.
-        scheduler: ``"cosine"`` or ``None``.
-        observation: Observation mode: ``cartesian``, ``cartesian_error`` or ``joint_target``.
-    """
-
-    expected_view = "sequence"
-
-    def __init__(
-        self,
-        input_dim: int = 9,
-        output_dim: int = 3,
-        hidden: int = 128,
-        layers: int = 2,
-        dropout: float = 0.0,
-        loss: str = "mse",
-        lr: float = 1e-3,
-        weight_decay: float = 1e-2,
-        scheduler: str | None = None,
-        observation: str = "cartesian",
-    ) -> None:
-        super().__init__(
-            input_dim=input_dim,
-            output_dim=output_dim,
-            loss=loss,
-            lr=lr,
-            weight_decay=weight_decay,
-            scheduler=scheduler,
-            observation=observation,
-        )
-        self.net = GRUNet(input_dim, output_dim, hidden=hidden, layers=layers, dropout=dropout)
-        self._h: Tensor | None = None
-        self._batch_size: int | None = None
-
-    def net_forward(self, obs_n: Tensor) -> Tensor:
-        """Normalised ``[B, T, d]`` to normalised ``[B, T, n]``, starting from a zero hidden state."""
-        if obs_n.dim() != 3:
-            raise ValueError(
-                f"GRUPolicy.forward expects sequences [B, T, d], got {tuple(obs_n.shape)};"
-                " use reset_state() + step() for one control step at a time"
-            )
-        out, _ = self.net(obs_n)
-        return out
-
-    def reset_state(self, batch_size: int = 1) -> None:
-        """Clear the hidden state before a new episode.
-
-        Args:
-            batch_size: Number of episodes that ``step`` will receive in parallel.
-        """
-        self._h = None
-        self._batch_size = batch_size
-
-    @torch.no_grad()
-    def step(self, obs: Tensor) -> Tensor:
-        """One control step: raw ``obs [B, d]`` to raw ``act [B, n]``, carrying the hidden state."""
-        if obs.dim() != 2:
-            raise ValueError(f"step expects [B, d], got {tuple(obs.shape)}")
-        if self._batch_size is not None and obs.shape[0] != self._batch_size:
-            raise ValueError(f"step got batch {obs.shape[0]} but reset_state({self._batch_size}) was called")
-        x = self.obs_norm.normalize(obs).unsqueeze(1)
-        out, self._h = self.net(x, self._h)
-        return self.act_norm.denormalize(out.squeeze(1))
+        scheduler = self._make_scheduler(optimizer)
+        config: dict[str, Any] = {"scheduler": scheduler, "interval": self.hparams.lr_interval}
+        if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
+            config["monitor"] = "val/loss"
+        return {"optimizer": optimizer, "lr_scheduler": config}

@@ -23,6 +23,15 @@ def test_dims_known_before_setup(tiny_dataset):
     assert MPCDataModule(str(tiny_dataset)).act_dim == 3
 
 
+def test_window_is_one_state_outside_the_window_view(tiny_dataset):
+    """``dm.window`` is what the CLI links to the model: W in the window view, 1 in the others."""
+    assert MPCDataModule(str(tiny_dataset), view="window", window=3).window == 3
+    for view in ("flat", "sequence"):
+        dm = MPCDataModule(str(tiny_dataset), view=view, window=5)
+        assert dm.window == 1 and dm.state_dim == 6
+        assert dm.hparams.window == 5  # the argument as given (the config), not what the model gets
+
+
 def test_split_is_by_episode_seeded_and_complete(tiny_dataset):
     dm = _dm(tiny_dataset)
     s = dm.splits

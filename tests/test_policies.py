@@ -1,6 +1,9 @@
-"""Policies: normalisation inside the module, masked sequence loss, GRU stepping, a tiny real fit."""
+"""BCPolicy: normalisation inside the module, views from the injected net, masked sequence loss, GRU
+stepping, optimiser/scheduler factories, plain hparams and checkpoints without the CLI, a tiny real fit."""
 
 from __future__ import annotations
+
+import functools
 
 import lightning.pytorch as L
 import pytest
@@ -8,11 +11,17 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
-from mpc_clone.lightning_modules import BCPolicy, GRUPolicy, MLPPolicy, WindowMLPPolicy
-from mpc_clone.lightning_modules.components import MLP, GRUNet
+from mpc_clone.core.observation import OBS_MODES
+from mpc_clone.lightning_modules import MLP, BCPolicy, GRUNet
+from mpc_clone.lightning_modules.closed_loop import CheckpointError, ModulePolicy, load_module
+from mpc_clone.lightning_modules.injected import describe
 from mpc_clone.lightning_modules.normalizer import Normalizer
 
 D, N = 5, 3
+
+
+def mlp_policy(hidden_dims=(8,), d: int = D, n: int = N, **kw) -> BCPolicy:
+    return BCPolicy(MLP(d, n, list(hidden_dims)), **kw)
 
 
 def _stats(d: int = D, n: int = N, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -58,7 +67,7 @@ def test_normalizer_round_trip_and_std_clamp():
 # ------------------------------------------------------------------ normalisation inside the policy
 def test_forward_takes_raw_obs_and_returns_raw_actions():
     torch.manual_seed(0)
-    model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[16, 8]).eval()
+    model = mlp_policy([16, 8]).eval()
     s = _stats()
     model.set_normalization(**s)
     obs = torch.randn(4, D) * 3 + 1
@@ -72,12 +81,12 @@ def test_forward_takes_raw_obs_and_returns_raw_actions():
 def test_stats_survive_state_dict_and_are_not_overwritten_by_setup(tmp_path):
     torch.manual_seed(0)
     s = _stats(seed=1)
-    src = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8])
+    src = mlp_policy([8])
     src.set_normalization(**s)
     state = src.state_dict()
     assert {"obs_norm.mean", "obs_norm.std", "act_norm.mean", "act_norm.std", "stats_set"} <= set(state)
 
-    dst = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8])
+    dst = mlp_policy([8])
     assert not bool(dst.stats_set)
     dst.load_state_dict(state)
     obs = torch.randn(6, D)
@@ -90,26 +99,96 @@ def test_stats_survive_state_dict_and_are_not_overwritten_by_setup(tmp_path):
     torch.testing.assert_close(dst.obs_norm.mean, s["obs_mean"])  # setup kept the loaded stats
     torch.testing.assert_close(dst.act_norm.std, s["act_std"])
 
-    fresh = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8])
+    fresh = mlp_policy([8])
     trainer.validate(fresh, datamodule=dm, verbose=False)
     torch.testing.assert_close(fresh.obs_norm.mean, other["obs_mean"])  # a fresh model takes them
     assert bool(fresh.stats_set)
 
 
-def test_checkpoint_restores_hparams_and_stats(tmp_path):
-    torch.manual_seed(0)
-    model = WindowMLPPolicy(input_dim=D, output_dim=N, window=4, hidden_dims=[8], observation="joint_target")
-    trainer = L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False)
-    trainer.fit(model, datamodule=_SeqOrFlatDataModule(flat_batch(), stats=_stats(seed=3)))
-    path = tmp_path / "m.ckpt"
+def _fit_and_save(model: BCPolicy, path, data: dict | None = None, stats: dict | None = None) -> None:
+    trainer = L.Trainer(
+        max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False
+    )
+    trainer.fit(model, datamodule=_SeqOrFlatDataModule(data or flat_batch(), stats=stats or _stats(seed=3)))
     trainer.save_checkpoint(path)
-    loaded = WindowMLPPolicy.load_from_checkpoint(path)
-    assert loaded.hparams.window == 4
-    assert loaded.hparams.hidden_dims == [8]
-    assert loaded.hparams.observation == "joint_target"
-    torch.testing.assert_close(loaded.act_norm.mean, _stats(seed=3)["act_mean"])
+
+
+def test_a_module_built_in_python_saves_plain_hparams_and_loads_back(tmp_path):
+    """No CLI: the net and the optimiser are recorded as class_path/init_args, and load_module rebuilds
+    the same policy from them (``load_from_checkpoint`` needs the CLI's instantiator record, or net=)."""
+    torch.manual_seed(0)
+    sgd = functools.partial(torch.optim.SGD, lr=0.05, momentum=0.9)
+    model = BCPolicy(MLP(D, N, [8], activation="tanh"), optimizer=sgd, input_window=4, observation="joint_target")
+    path = tmp_path / "m.ckpt"
+    _fit_and_save(model, path)
+    hp = torch.load(path, weights_only=True)["hyper_parameters"]  # plain types only: weights_only works
+    assert hp["net"] == {
+        "class_path": "mpc_clone.lightning_modules.components.mlp.MLP",
+        "init_args": {"input_dim": D, "output_dim": N, "hidden_dims": [8], "activation": "tanh", "dropout": 0.0},
+    }
+    assert hp["optimizer"]["class_path"] == "torch.optim.sgd.SGD"
+    assert hp["optimizer"]["init_args"]["momentum"] == 0.9 and hp["optimizer"]["init_args"]["weight_decay"] == 0
+    assert hp["input_window"] == 4 and hp["observation"] == "joint_target" and hp["lr_scheduler"] is None
+
     obs = torch.randn(3, D)
-    torch.testing.assert_close(loaded.eval()(obs), model.eval()(obs))
+    for loaded in (load_module(path), load_module(str(path))):
+        assert (loaded.window, loaded.view, loaded.input_dim) == (4, "window", D)
+        assert loaded.hparams.observation == "joint_target" and loaded.net.activation == "tanh"
+        torch.testing.assert_close(loaded.act_norm.mean, _stats(seed=3)["act_mean"])
+        torch.testing.assert_close(loaded.eval()(obs), model.eval()(obs))
+        optimizer = loaded.configure_optimizers()  # the recorded optimiser, not the default AdamW
+        assert type(optimizer) is torch.optim.SGD and optimizer.defaults["lr"] == 0.05
+        assert optimizer.defaults["weight_decay"] == 0
+
+
+def test_a_gru_checkpoint_loads_back_with_its_hidden_state_api(tmp_path):
+    torch.manual_seed(0)
+    model = BCPolicy(GRUNet(D, N, hidden=8, layers=2))
+    path = tmp_path / "gru.ckpt"
+    _fit_and_save(model, path, data=seq_batch())
+    loaded = load_module(path).eval()
+    assert loaded.recurrent and loaded.view == "sequence" and loaded.net.gru.num_layers == 2
+    policy = ModulePolicy(loaded)
+    assert (policy.window, policy.input_dim, policy.observation, policy.name) == (1, D, "cartesian", "GRUNet")
+    obs = seq_batch()["obs"]
+    policy.reset(obs.shape[0])
+    stepped = [policy(obs[:, t].numpy()) for t in range(3)]
+    expected = model.eval()(obs[:, :3]).detach().numpy()
+    for t in range(3):
+        assert stepped[t] == pytest.approx(expected[:, t], abs=1e-5)
+
+
+def test_load_module_refuses_a_net_it_cannot_rebuild(tmp_path):
+    class Opaque(torch.nn.Module):  # keeps no attribute for its constructor argument
+        def __init__(self, width: int) -> None:
+            super().__init__()
+            self.input_dim, self.output_dim = D, N
+            self.lin = torch.nn.Linear(D, N)
+
+        def forward(self, x):
+            return self.lin(x)
+
+    with pytest.warns(UserWarning, match="cannot rebuild its net"):
+        model = BCPolicy(Opaque(4))
+    path = tmp_path / "opaque.ckpt"
+    _fit_and_save(model, path)
+    with pytest.raises(CheckpointError, match="no rebuildable net"):
+        load_module(path)
+    with pytest.raises(CheckpointError, match="checkpoint not found"):
+        load_module(tmp_path / "none.ckpt")
+
+
+def test_describe_records_classes_partials_and_nets():
+    assert describe(None) is None
+    adamw = describe(torch.optim.AdamW)
+    assert adamw["class_path"] == "torch.optim.adamw.AdamW" and adamw["init_args"]["weight_decay"] == 0.01
+    assert adamw["init_args"]["betas"] == [0.9, 0.999]  # tuples become lists (plain YAML)
+    step = describe(functools.partial(torch.optim.lr_scheduler.StepLR, step_size=3))
+    assert step["init_args"]["step_size"] == 3 and step["init_args"]["gamma"] == 0.1
+    assert describe(GRUNet(4, 2, hidden=8, layers=3))["init_args"] == {
+        "input_dim": 4, "output_dim": 2, "hidden": 8, "layers": 3, "dropout": 0.0,
+    }  # fmt: skip
+    assert isinstance(describe(lambda p: torch.optim.SGD(p, lr=1.0)), str)  # readable, not rebuildable
 
 
 # ------------------------------------------------------------------ losses
@@ -124,7 +203,7 @@ def test_loss_selection_mae_vs_mse_in_normalised_space():
     losses = {}
     for name in ("mse", "mae"):
         torch.manual_seed(0)
-        model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[8], loss=name)
+        model = mlp_policy([8], loss=name)
         model.set_normalization(**s)
         loss, preds, targets = model.model_step(batch)
         pred_n = (preds - s["act_mean"]) / s["act_std"]
@@ -136,7 +215,7 @@ def test_loss_selection_mae_vs_mse_in_normalised_space():
         losses[name] = loss.item()
     assert losses["mse"] != pytest.approx(losses["mae"])
     with pytest.raises(ValueError, match="loss"):
-        MLPPolicy(loss="huber")
+        mlp_policy(loss="huber")
 
 
 # ------------------------------------------------------------------ sequences / GRU
@@ -147,9 +226,9 @@ def seq_batch(lengths=(7, 4, 2), seed: int = 0) -> dict[str, torch.Tensor]:
     return {"obs": torch.randn(b, t, D, generator=g), "act": torch.randn(b, t, N, generator=g), "mask": mask}
 
 
-def _gru() -> GRUPolicy:
+def _gru() -> BCPolicy:
     torch.manual_seed(0)
-    model = GRUPolicy(input_dim=D, output_dim=N, hidden=16, layers=2).eval()
+    model = BCPolicy(GRUNet(D, N, hidden=16, layers=2)).eval()
     model.set_normalization(**_stats())
     return model
 
@@ -258,7 +337,8 @@ def test_tiny_fit_learns_linear_map_and_logs_metrics():
         "act_mean": train["act"].mean(0),
         "act_std": train["act"].std(0),
     }
-    model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[32], lr=1e-2, weight_decay=0.0)
+    adam = functools.partial(torch.optim.AdamW, lr=1e-2, weight_decay=0.0)
+    model = mlp_policy([32], optimizer=adam)
     dm = _SeqOrFlatDataModule(train, val, stats)
     with torch.no_grad():
         model.set_normalization(**stats)
@@ -296,11 +376,9 @@ def test_tiny_fit_learns_linear_map_and_logs_metrics():
     assert logged["val/loss"].item() == pytest.approx(after, rel=1e-4)
 
 
-def test_cosine_scheduler_anneals_over_max_epochs():
-    torch.manual_seed(0)
-    model = MLPPolicy(input_dim=D, output_dim=N, hidden_dims=[4], lr=1e-2, scheduler="cosine")
+def _short_fit(model: BCPolicy, epochs: int = 2) -> L.Trainer:
     trainer = L.Trainer(
-        max_epochs=2,
+        max_epochs=epochs,
         logger=False,
         enable_checkpointing=False,
         enable_progress_bar=False,
@@ -309,20 +387,54 @@ def test_cosine_scheduler_anneals_over_max_epochs():
         limit_val_batches=0,
     )
     trainer.fit(model, datamodule=_SeqOrFlatDataModule(flat_batch(), stats=_stats()))
-    assert trainer.optimizers[0].param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-9)
-    with pytest.raises(ValueError, match="scheduler"):
-        MLPPolicy(scheduler="step")
+    return trainer
+
+
+def test_optimizer_and_scheduler_come_from_the_injected_factories():
+    torch.manual_seed(0)
+    trainer = _short_fit(mlp_policy([4]))
+    (default,) = trainer.optimizers
+    assert type(default) is torch.optim.AdamW and default.defaults["lr"] == 1e-3  # the default: AdamW(lr=1e-3)
+    assert default.defaults["weight_decay"] == 0.01 and not trainer.lr_scheduler_configs
+
+    cosine = functools.partial(torch.optim.lr_scheduler.CosineAnnealingLR, T_max=2)
+    sgd = functools.partial(torch.optim.SGD, lr=1e-2)
+    trainer = _short_fit(mlp_policy([4], optimizer=sgd, lr_scheduler=cosine))
+    (optimizer,) = trainer.optimizers
+    assert type(optimizer) is torch.optim.SGD
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(0.0, abs=1e-9)  # annealed over the 2 epochs
+    assert trainer.lr_scheduler_configs[0].interval == "epoch"
+
+    step = functools.partial(torch.optim.lr_scheduler.StepLR, step_size=1, gamma=0.5)
+    trainer = _short_fit(mlp_policy([4], optimizer=sgd, lr_scheduler=step, lr_interval="step"), epochs=1)
+    assert trainer.lr_scheduler_configs[0].interval == "step"
+    plateau = functools.partial(torch.optim.lr_scheduler.ReduceLROnPlateau, patience=0)
+    config = mlp_policy([4], lr_scheduler=plateau).configure_optimizers()["lr_scheduler"]
+    assert config["monitor"] == "val/loss"
+
+
+def test_the_view_follows_from_the_net_and_the_input_window():
+    flat, window, gru = mlp_policy(), mlp_policy(input_window=5, d=33), BCPolicy(GRUNet(D, N, hidden=8, layers=1))
+    assert (flat.view, flat.window, flat.recurrent) == ("flat", 1, False)
+    assert (window.view, window.window, window.input_dim) == ("window", 5, 33)
+    assert (gru.view, gru.window, gru.recurrent) == ("sequence", 1, True)
+    assert (flat.arch, gru.arch) == ("MLP", "GRUNet")
+    with pytest.raises(ValueError, match="recurrent net takes the sequence view"):
+        BCPolicy(GRUNet(D, N, hidden=8, layers=1), input_window=5)
+    with pytest.raises(TypeError, match="input_dim and output_dim"):
+        BCPolicy(torch.nn.Linear(D, N))
 
 
 def test_hparams_and_defaults_for_cli():
-    mlp = MLPPolicy()
-    assert mlp.hparams.hidden_dims == [256, 128, 64, 32]
-    assert mlp.hparams.observation == "cartesian"
-    gru = GRUPolicy()
-    assert (gru.hparams.hidden, gru.hparams.layers) == (128, 2)
-    assert gru.net.gru.num_layers == 2 and gru.net.gru.hidden_size == 128
-    win = WindowMLPPolicy()
-    assert win.hparams.window == 5 and win.net.layers[0].in_features == 33
-    assert isinstance(win, BCPolicy)
+    assert MLP(D, N).hidden_dims == [256, 128, 64, 32]  # the paper's MLP_Deep
+    gru = GRUNet(D, N)
+    assert gru.gru.num_layers == 2 and gru.gru.hidden_size == 128  # the paper's GRU_Medium
+    model = mlp_policy()
+    assert model.hparams.observation == "cartesian" and model.hparams.loss == "mse"
+    assert model.hparams.input_window == 1 and model.hparams.lr_scheduler is None
+    for mode in OBS_MODES:  # every mode of the core, none copied here
+        assert mlp_policy(observation=mode).hparams.observation == mode
     with pytest.raises(ValueError, match="observation"):
-        MLPPolicy(observation="pixels")
+        mlp_policy(observation="pixels")
+    with pytest.raises(ValueError, match="input_window"):
+        mlp_policy(input_window=0)

@@ -1,17 +1,24 @@
-"""LightningCLI end to end: fit on a tiny HDF5, MLflow read back, test into the same run, configs."""
+"""LightningCLI end to end: fit on a tiny HDF5, MLflow read back, test into the same run, composed
+configs, links from the data into the injected net, checkpoints that load outside the CLI."""
 
 import subprocess
 import sys
+from importlib.resources import files
 from pathlib import Path
 
 import mlflow
 import pytest
+import torch
 import yaml
+from lightning.pytorch.callbacks import RichProgressBar
 
+from mpc_clone.lightning_modules.closed_loop import load_module
 from mpc_clone.workflows.cli import main
-from mpc_clone.workflows.train_cli import cli_main
+from mpc_clone.workflows.train_cli import cli_main, config_path
 
-CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.yaml"))
+CONFIG_DIR = Path(__file__).parent.parent / "configs"
+BASE = CONFIG_DIR / "base.yaml"
+CONFIGS = sorted(p for p in CONFIG_DIR.glob("*.yaml") if p != BASE)  # the variants
 
 
 def _uri(tmp_path):
@@ -35,7 +42,7 @@ def _fit_args(config, data, tmp_path, *extra):
 @pytest.fixture(scope="module")
 def fitted(tiny_dataset, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fit")
-    cli_main(_fit_args(CONFIGS[0].parent / "mlp_deep.yaml", tiny_dataset, tmp))
+    cli_main(_fit_args(CONFIG_DIR / "mlp_deep.yaml", tiny_dataset, tmp))
     client = mlflow.MlflowClient(_uri(tmp))
     exp = client.get_experiment_by_name("paper-architectures")
     (run,) = client.search_runs([exp.experiment_id])
@@ -48,10 +55,13 @@ def test_fit_leaves_a_complete_mlflow_run(fitted):
     assert "val/mse" in run.data.metrics and "val/direction_accuracy" in run.data.metrics
     assert "train/loss" in run.data.metrics
     params = run.data.params
-    assert params["config/model.init_args.hidden_dims"] == "[256, 128, 64, 32]"
+    assert params["config/model.init_args.net.init_args.hidden_dims"] == "[256, 128, 64, 32]"
+    assert params["config/model.init_args.optimizer.class_path"] == "torch.optim.AdamW"
+    assert params["config/trainer.callbacks.0.class_path"] == "mpc_clone.callbacks.ClosedLoopEvalCallback"
     assert params["config/data.view"] == "flat"
     tags = run.data.tags
-    assert tags["model"] == "MLPPolicy" and tags["view"] == "flat" and tags["loss"] == "mse"
+    assert tags["model"] == "MLP" and tags["view"] == "flat" and tags["loss"] == "mse"
+    assert tags["observation"] == "cartesian"
     assert len(tags["dataset"]) == 16
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert "config.yaml" in artifacts
@@ -63,13 +73,14 @@ def test_fit_leaves_a_complete_mlflow_run(fitted):
     config = yaml.safe_load(
         client.download_artifacts(run.info.run_id, "config.yaml", str(tmp)) and (tmp / "config.yaml").read_text()
     )
-    assert config["model"]["class_path"] == "mpc_clone.lightning_modules.MLPPolicy"
+    assert config["model"]["class_path"] == "mpc_clone.lightning_modules.BCPolicy"
+    assert config["model"]["init_args"]["net"]["class_path"] == "mpc_clone.lightning_modules.MLP"
 
 
 def test_test_writes_into_the_fit_run(fitted, tiny_dataset):
     tmp, client, run = fitted
     ckpt = next((tmp / "checkpoints" / run.info.run_id).glob("best*.ckpt"))
-    args = ["test", "--config", str(CONFIGS[0].parent / "mlp_deep.yaml"), "--data.path", str(tiny_dataset)]
+    args = ["test", "--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--data.path", str(tiny_dataset)]
     args += ["--ckpt_path", str(ckpt)]
     assert main(args) == 0
     again = client.get_run(run.info.run_id)
@@ -80,27 +91,124 @@ def test_test_writes_into_the_fit_run(fitted, tiny_dataset):
 
 
 def test_checkpoint_carries_what_the_policy_expects(fitted):
-    import torch
-
     tmp, _, run = fitted
     ckpt = torch.load(next((tmp / "checkpoints" / run.info.run_id).glob("last.ckpt")), weights_only=False)
     meta = ckpt["mpc_clone"]
     assert meta["mlflow_run_id"] == run.info.run_id
-    assert meta["observation"] == "cartesian" and meta["view"] == "flat"
+    assert meta["mlflow_tracking_uri"] == _uri(tmp) and meta["mlflow_experiment"] == "paper-architectures"
+    assert meta["observation"] == "cartesian" and meta["view"] == "flat" and meta["window"] == 1
     assert meta["actuation"] == "computed_torque" and len(meta["robot_sha256"]) == 64
+    assert meta["net_class"] == "mpc_clone.lightning_modules.components.mlp.MLP"
+    # the linked sizes reached the injected net, and the checkpoint rebuilds it outside the CLI
+    net = ckpt["hyper_parameters"]["net"]["init_args"]
+    assert (net["input_dim"], net["output_dim"], net["hidden_dims"]) == (9, 3, [256, 128, 64, 32])
+    module = load_module(tmp / "checkpoints" / run.info.run_id / "last.ckpt")
+    assert (module.input_dim, module.output_dim, module.window, module.view) == (9, 3, 1, "flat")
+    assert module.hparams.observation == "cartesian" and module.arch == "MLP"
+    torch.testing.assert_close(module.state_dict()["obs_norm.std"], ckpt["state_dict"]["obs_norm.std"])
+    # Lightning's own loader works too for a CLI checkpoint (its _instantiator record)
+    from mpc_clone.lightning_modules import BCPolicy
+
+    again = BCPolicy.load_from_checkpoint(tmp / "checkpoints" / run.info.run_id / "last.ckpt")
+    obs = torch.randn(4, 9) * 0.3
+    torch.testing.assert_close(again.eval()(obs), module.eval()(obs))
 
 
 def test_missing_checkpoint_is_one_clear_error(tiny_dataset, capsys):
-    args = ["test", "--config", str(CONFIGS[0].parent / "mlp_deep.yaml"), "--data.path", str(tiny_dataset)]
+    args = ["test", "--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--data.path", str(tiny_dataset)]
     assert main(args + ["--ckpt_path", "/no/such.ckpt"]) == 2
     assert "checkpoint not found: /no/such.ckpt" in capsys.readouterr().out
 
 
-def test_paper_configs_exist():
+def test_paper_configs_exist_and_ship_in_the_package():
     names = {p.stem for p in CONFIGS}
     expected = {f"{w}mlp_{k}" for w in ("", "win5_") for k in ("small", "medium", "deep", "deep_scaled")}
     expected |= {f"gru_{k}" for k in ("shallow", "medium", "deep", "wide")}
     assert expected <= names
+    packaged = files("mpc_clone.configs")
+    for path in [BASE, *CONFIGS]:
+        assert (packaged / path.name).read_text() == path.read_text(), path.name
+    assert Path(config_path("mlp_deep")).read_text() == (CONFIG_DIR / "mlp_deep.yaml").read_text()
+
+
+def _printed(capsys, *args) -> dict:
+    with pytest.raises(SystemExit) as exit_:
+        cli_main(["fit", *args, "--print_config"])
+    assert exit_.value.code == 0
+    return yaml.safe_load(capsys.readouterr().out)
+
+
+TABLE_III = {  # name: (net class, sizes, data view, batch size)
+    "mlp_small": ("MLP", {"hidden_dims": [64, 32]}, "flat", 64),
+    "mlp_medium": ("MLP", {"hidden_dims": [128, 64]}, "flat", 64),
+    "mlp_deep": ("MLP", {"hidden_dims": [256, 128, 64, 32]}, "flat", 64),
+    "mlp_deep_scaled": ("MLP", {"hidden_dims": [512, 256, 128, 64]}, "flat", 64),
+    "gru_shallow": ("GRUNet", {"hidden": 64, "layers": 1}, "sequence", 16),
+    "gru_medium": ("GRUNet", {"hidden": 128, "layers": 2}, "sequence", 16),
+    "gru_deep": ("GRUNet", {"hidden": 128, "layers": 4}, "sequence", 16),
+    "gru_wide": ("GRUNet", {"hidden": 256, "layers": 2}, "sequence", 16),
+}
+TABLE_III |= {f"win5_{k}": (n, s, "window", 64) for k, (n, s, _, _) in list(TABLE_III.items()) if n == "MLP"}
+
+
+@pytest.mark.parametrize("name", sorted(TABLE_III))
+def test_a_variant_alone_is_the_base_plus_the_variant(name, tiny_dataset, capsys):
+    alone = _printed(capsys, "--config", str(CONFIG_DIR / f"{name}.yaml"), "--data.path", str(tiny_dataset))
+    both = ["--config", str(BASE), "--config", str(CONFIG_DIR / f"{name}.yaml"), "--data.path", str(tiny_dataset)]
+    assert _printed(capsys, *both) == alone
+    net_class, sizes, view, batch_size = TABLE_III[name]
+    net = alone["model"]["init_args"]["net"]
+    assert net["class_path"] == f"mpc_clone.lightning_modules.{net_class}"
+    assert {k: net["init_args"][k] for k in sizes} == sizes
+    assert (alone["data"]["view"], alone["data"]["batch_size"]) == (view, batch_size)
+    assert alone["data"]["window"] == 5 and alone["trainer"]["logger"]["init_args"]["run_name"] == name
+    # what the base holds, every variant has: one edit of configs/base.yaml changes them all
+    (callback,) = alone["trainer"]["callbacks"]
+    assert callback["class_path"] == "mpc_clone.callbacks.ClosedLoopEvalCallback"
+    expected = {"episodes": 200, "steps": 150, "seed": 0, "protocol": "paper", "every_n_epochs": 10}
+    expected |= {"periodic_episodes": 20, "workers": 2}
+    assert {k: callback["init_args"][k] for k in expected} == expected
+    assert alone["trainer"]["logger"]["class_path"] == "mpc_clone.callbacks.MpcMLFlowLogger"
+    assert alone["trainer"]["logger"]["init_args"]["experiment_name"] == "paper-architectures"
+    assert alone["model"]["init_args"]["optimizer"]["class_path"] == "torch.optim.AdamW"
+    assert alone["model"]["init_args"]["optimizer"]["init_args"]["lr"] == 0.001
+    assert alone["model"]["init_args"]["optimizer"]["init_args"]["weight_decay"] == 0.01
+    assert (alone["model"]["init_args"]["loss"], alone["trainer"]["max_epochs"]) == ("mse", 50)
+
+
+def test_later_configs_and_flags_override_earlier_ones(tiny_dataset, capsys):
+    args = ["--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--config", str(CONFIG_DIR / "gru_wide.yaml")]
+    cfg = _printed(capsys, *args, "--data.path", str(tiny_dataset), "--model.optimizer.lr", "0.01")
+    assert cfg["model"]["init_args"]["net"]["class_path"] == "mpc_clone.lightning_modules.GRUNet"
+    assert cfg["data"]["view"] == "sequence" and cfg["trainer"]["logger"]["init_args"]["run_name"] == "gru_wide"
+    assert cfg["model"]["init_args"]["optimizer"]["init_args"]["lr"] == 0.01
+    sched = ["--model.lr_scheduler", "torch.optim.lr_scheduler.CosineAnnealingLR", "--model.lr_scheduler.T_max", "7"]
+    cfg = _printed(capsys, "--config", str(CONFIG_DIR / "mlp_small.yaml"), "--data.path", str(tiny_dataset), *sched)
+    assert cfg["model"]["init_args"]["lr_scheduler"]["init_args"]["T_max"] == 7
+
+
+def test_the_data_sizes_and_window_are_linked_into_the_model(tiny_dataset, tmp_path):
+    base = ["--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--data.path", str(tiny_dataset)]
+    base += ["--trainer.logger.init_args.tracking_uri", _uri(tmp_path)]
+    for extra, (d, window, view) in {
+        (): (9, 1, "flat"),
+        ("--data.view", "window"): (33, 5, "window"),
+        ("--data.view", "window", "--data.window", "3", "--data.observation", "cartesian_error"): (24, 3, "window"),
+    }.items():
+        cli = cli_main([*base, *extra], run=False)
+        model = cli.model
+        assert (model.input_dim, model.window, model.view) == (d, window, view)
+        assert model.net.layers[0].in_features == d and model.net.layers[-1].out_features == 3
+        assert model.hparams.observation == cli.datamodule.observation
+
+
+def test_disabling_the_progress_bar_drops_the_rich_default(tiny_dataset, tmp_path):
+    base = ["--config", str(CONFIG_DIR / "mlp_small.yaml"), "--data.path", str(tiny_dataset)]
+    base += ["--trainer.logger.init_args.tracking_uri", _uri(tmp_path)]
+    with_bar = cli_main(base, run=False).trainer.callbacks
+    without = cli_main([*base, "--trainer.enable_progress_bar", "false"], run=False).trainer.callbacks
+    assert any(isinstance(c, RichProgressBar) for c in with_bar)
+    assert not any(isinstance(c, RichProgressBar) for c in without)
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.stem)
@@ -118,13 +226,13 @@ def test_print_config_round_trips(config, tiny_dataset, tmp_path, capsys):
         ["fit", "--config", str(dumped), "--trainer.fast_dev_run", "true"]
         + ["--trainer.logger.init_args.tracking_uri", _uri(tmp_path), "--checkpoint.root", str(tmp_path)]
     )
-    assert cli.model.hparams.input_dim == cli.datamodule.obs_dim
-    assert type(cli.model).expected_view == cli.datamodule.view
+    assert cli.model.input_dim == cli.datamodule.obs_dim and cli.model.window == cli.datamodule.window
+    assert cli.model.view == cli.datamodule.view
     assert cli.trainer.state.finished
 
 
 def test_view_mismatch_is_refused(tiny_dataset, tmp_path):
-    args = _fit_args(CONFIGS[0].parent / "mlp_deep.yaml", tiny_dataset, tmp_path, "--data.view", "sequence")
+    args = _fit_args(CONFIG_DIR / "mlp_deep.yaml", tiny_dataset, tmp_path, "--data.view", "sequence")
     with pytest.raises(ValueError, match="trains on the 'flat' view"):
         cli_main(args)
 
@@ -134,7 +242,7 @@ def test_ddp_on_two_cpu_processes_gives_the_same_metrics(fitted, tiny_dataset):
     tmp, client, run = fitted
     ckpt = str(next((tmp / "checkpoints" / run.info.run_id).glob("last.ckpt")))
     base = [sys.executable, "-m", "mpc_clone.workflows.cli", "validate", "--config"]
-    base += [str(CONFIGS[0].parent / "mlp_deep.yaml"), "--data.path", str(tiny_dataset), "--ckpt_path", ckpt]
+    base += [str(CONFIG_DIR / "mlp_deep.yaml"), "--data.path", str(tiny_dataset), "--ckpt_path", ckpt]
     base += ["--data.batch_size", "30"]  # 60 validation steps: 2 batches, one per rank
     for extra in (
         [],
@@ -147,7 +255,7 @@ def test_ddp_on_two_cpu_processes_gives_the_same_metrics(fitted, tiny_dataset):
     assert ddp == pytest.approx(single, rel=1e-5)
     # and the same config trains under DDP
     fit = [sys.executable, "-m", "mpc_clone.workflows.cli"] + _fit_args(
-        CONFIGS[0].parent / "mlp_deep.yaml", tiny_dataset, tmp,
+        CONFIG_DIR / "mlp_deep.yaml", tiny_dataset, tmp,
         "--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu",
         "--trainer.logger.init_args.experiment_name", "ddp-check",
     )  # fmt: skip

@@ -8,30 +8,36 @@ from torch import Tensor, nn
 class GRUNet(nn.Module):
     """Stacked GRU (batch first) followed by a linear layer applied at every time step.
 
+    ``recurrent = True`` tells the policy that this net takes ``(x [B, T, d], h)`` and returns
+    ``(y [B, T, n], h)``: it trains on the sequence view and carries ``h`` in closed loop. Every
+    constructor argument is kept as an attribute of the same name (see :class:`MLP`).
+
     Args:
-        input_dim: Size of the input vector at each step.
-        output_dim: Size of the output vector at each step.
-        hidden: Hidden-state width of each GRU layer.
-        layers: Number of stacked GRU layers.
+        input_dim: Size of the input vector at each step (the CLI links it from ``data.obs_dim``).
+        output_dim: Size of the output vector at each step (the CLI links it from ``data.act_dim``).
+        hidden: Hidden-state width of each GRU layer (paper's GRU_Medium: 128).
+        layers: Number of stacked GRU layers (paper's GRU_Medium: 2).
         dropout: Dropout between GRU layers (only used when ``layers > 1``).
     """
 
-    def __init__(self, input_dim: int, output_dim: int, hidden: int, layers: int, dropout: float = 0.0) -> None:
+    recurrent = True
+
+    def __init__(
+        self, input_dim: int, output_dim: int, hidden: int = 128, layers: int = 2, dropout: float = 0.0
+    ) -> None:
         super().__init__()
         if layers < 1:
             raise ValueError(f"layers must be >= 1, got {layers}")
+        self.input_dim, self.output_dim = int(input_dim), int(output_dim)
+        self.hidden, self.layers, self.dropout = int(hidden), int(layers), float(dropout)
         self.gru = nn.GRU(
-            input_size=input_dim,
-            hidden_size=hidden,
-            num_layers=layers,
+            input_size=self.input_dim,
+            hidden_size=self.hidden,
+            num_layers=self.layers,
             batch_first=True,
-            dropout=dropout if layers > 1 else 0.0,
+            dropout=self.dropout if self.layers > 1 else 0.0,
         )
-        self.head = nn.Linear(hidden, output_dim)
-        self.input_dim = input_dim
-        self.output_dim = output_dim
-        self.hidden = hidden
-        self.layers = layers
+        self.head = nn.Linear(self.hidden, self.output_dim)
 
     def forward(self, x: Tensor, h: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Run the GRU over a sequence.

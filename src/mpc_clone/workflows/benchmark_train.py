@@ -12,7 +12,7 @@ Equal work on both sides:
   its ``train_dataloader`` (batches gathered by index) and ``on_after_batch_transfer`` (noise); the
   bare loop shuffles with ``torch.randperm`` each epoch, gathers the same tensors by index and draws
   the same fresh per-batch noise on a copy.
-* model: two :class:`~mpc_clone.lightning_modules.policies.MLPPolicy` built from the same seed
+* model: two :class:`~mpc_clone.lightning_modules.policies.BCPolicy` with an ``MLP``, built from the same seed
   (identical weights) with the datamodule's normalisation statistics; the bare loop calls
   ``model.model_step(batch)`` (loss in normalised space, as ``training_step`` does), ``backward``,
   the optimiser from ``model.configure_optimizers()`` (AdamW) and ``zero_grad``.
@@ -46,7 +46,7 @@ from rich.console import Console
 from rich.table import Table
 
 from mpc_clone.datamodules.mpc_datamodule import MPCDataModule
-from mpc_clone.lightning_modules.policies import MLPPolicy
+from mpc_clone.lightning_modules import MLP, BCPolicy
 
 _STAT_KEYS = ("obs_mean", "obs_std", "act_mean", "act_std")
 
@@ -59,7 +59,7 @@ class BareLoop:
     metric ``compute()`` + ``reset()`` at the end of the epoch.
     """
 
-    def __init__(self, dm: MPCDataModule, model: MLPPolicy, batch_size: int) -> None:
+    def __init__(self, dm: MPCDataModule, model: BCPolicy, batch_size: int) -> None:
         data = dm.split_tensors("train")
         self.obs, self.act = data["obs"], data["act"]
         self.state_dim = dm.state_dim
@@ -145,10 +145,10 @@ def median_after_warmup(times: Sequence[float]) -> float:
     return statistics.median(times[1:])
 
 
-def make_policy(dm: MPCDataModule, hidden_dims: Sequence[int], seed: int) -> MLPPolicy:
-    """An ``MLPPolicy`` for ``dm`` with its normalisation statistics; weights from ``seed``."""
+def make_policy(dm: MPCDataModule, hidden_dims: Sequence[int], seed: int) -> BCPolicy:
+    """A ``BCPolicy`` with an ``MLP`` for ``dm`` and its normalisation statistics; weights from ``seed``."""
     torch.manual_seed(seed)
-    model = MLPPolicy(input_dim=dm.obs_dim, output_dim=dm.act_dim, hidden_dims=list(hidden_dims))
+    model = BCPolicy(MLP(dm.obs_dim, dm.act_dim, list(hidden_dims)))
     stats = dm.normalization_stats()
     model.set_normalization(**{k: stats[k] for k in _STAT_KEYS})
     return model
@@ -221,7 +221,7 @@ def bench_train(
 ) -> dict:
     """Time an epoch of Lightning ``fit`` and of a bare PyTorch loop on the same data and model.
 
-    The bare loop does the work of ``MLPPolicy.training_step`` without Lightning: the same batches
+    The bare loop does the work of ``BCPolicy.training_step`` without Lightning: the same batches
     (index-gathered from the datamodule's train tensors, fresh paper noise per batch), the
     ``model_step`` loss, backward, AdamW step, ``zero_grad``; and it updates the same train
     ``MetricCollection`` every step (computed and reset once per epoch) because the Lightning side

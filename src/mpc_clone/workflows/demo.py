@@ -1,7 +1,7 @@
 """`mpc-clone demo`: the whole pipeline on an embedded default, in minutes, with no server.
 
 1. generate a modest coverage dataset of expert demonstrations (resumed/reused if present);
-2. fit MLP_Deep with LightningCLI (configs/mlp_deep.yaml's settings), logged to MLflow;
+2. fit MLP_Deep with LightningCLI (the packaged configs/mlp_deep.yaml), logged to MLflow;
 3. the ClosedLoopEvalCallback evaluates the best checkpoint in closed loop beside the expert;
 4. print the summary table against the paper's numbers.
 """
@@ -35,19 +35,10 @@ class DemoSettings:
     tracking_uri: str | None = None
 
 
-def demo_config() -> str:
-    """``configs/mlp_deep.yaml`` of this checkout (the demo overrides data, epochs and experiment)."""
-    for base in (Path.cwd(), Path(__file__).resolve().parents[3]):
-        path = base / "configs" / "mlp_deep.yaml"
-        if path.is_file():
-            return str(path)
-    raise FileNotFoundError("configs/mlp_deep.yaml not found: run the demo from the mpc-clone checkout")
-
-
 def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
     from mpc_clone.callbacks import ClosedLoopEvalCallback
     from mpc_clone.workflows.evaluate_cli import render_table
-    from mpc_clone.workflows.train_cli import cli_main
+    from mpc_clone.workflows.train_cli import cli_main, config_path
 
     t0 = time.perf_counter()
     console.rule("[bold]1/3 expert demonstrations")
@@ -56,7 +47,7 @@ def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
     t_data = time.perf_counter() - t0
 
     console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
-    args = ["fit", "--config", demo_config(), "--data.path", str(path)]
+    args = ["fit", "--config", config_path("mlp_deep"), "--data.path", str(path)]
     args += ["--trainer.max_epochs", str(s.max_epochs), "--trainer.callbacks.episodes", str(s.eval_episodes)]
     args += ["--trainer.logger.init_args.experiment_name", s.experiment]
     args += ["--trainer.logger.init_args.run_name", f"demo_mlp_deep_{s.observation}"]

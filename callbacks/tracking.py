@@ -1,4 +1,5 @@
-"""MLflow wiring: a logger with the project's store defaults, and a config-saving callback.
+"""MLflow wiring of the Lightning wing: a logger with the project's store defaults, and a
+config-saving callback (configs name them as ``mpc_clone.callbacks.MpcMLFlowLogger``).
 
 MLflow 3 refuses the plain ``./mlruns`` file store, so runs go to ``sqlite:///mlruns/mlflow.db``
 with artifacts under ``mlruns/artifacts`` (both inside the design card's ``mlruns/`` folder).
@@ -128,7 +129,8 @@ class MLflowSaveConfigCallback(SaveConfigCallback):
         hp = dict(pl_module.hparams)
         dm = trainer.datamodule
         tags = {
-            "model": type(pl_module).__name__,
+            # the architecture (the injected net's class: MLP, GRUNet); the view tells flat from window
+            "model": getattr(pl_module, "arch", type(pl_module).__name__),
             "loss": hp.get("loss"),
             "observation": hp.get("observation"),
             "view": getattr(dm, "view", None),
