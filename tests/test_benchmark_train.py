@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import statistics
 
 import pytest
 import torch
@@ -16,16 +17,19 @@ def test_bench_train_reports_both_sides_and_their_ratio(tiny_dataset):
     out = io.StringIO()
     threads_before = torch.get_num_threads()
     r = bench_train(
-        str(tiny_dataset), epochs=1, batch_size=32, hidden_dims=[16, 8], console=Console(file=out, width=160)
+        str(tiny_dataset), epochs=2, batch_size=32, hidden_dims=[16, 8], console=Console(file=out, width=160)
     )
     assert torch.get_num_threads() == threads_before
-    assert r["lightning_ms"] > 0 and r["bare_ms"] > 0
-    assert r["ratio"] == pytest.approx(r["lightning_ms"] / r["bare_ms"])
-    assert r["lightning_steps_per_s"] > 0 and r["bare_steps_per_s"] > 0
-    assert r["samples"] > 0 and r["batches"] == math.ceil(r["samples"] / 32)
-    # warm-up epoch + 1 timed epoch on each side
-    assert len(r["lightning_epochs_ms"]) == 2 and len(r["bare_epochs_ms"]) == 2
-    assert math.isfinite(r["lightning_loss"]) and math.isfinite(r["bare_loss"])
+    # warm-up epoch + 2 timed epochs on each side; the figures are medians of the timed ones only
+    assert len(r["lightning_epochs_ms"]) == 3 and len(r["bare_epochs_ms"]) == 3
+    assert r["lightning_ms"] == pytest.approx(statistics.median(r["lightning_epochs_ms"][1:]))
+    assert r["bare_ms"] == pytest.approx(statistics.median(r["bare_epochs_ms"][1:]))
+    assert r["lightning_ms"] > 0 and r["bare_ms"] > 0 and r["ratio"] > 0
+    assert r["samples"] == 16 * 30 and r["batches"] == math.ceil(r["samples"] / 32)  # the training split
+    assert r["lightning_steps_per_s"] == pytest.approx(r["batches"] / r["lightning_ms"] * 1e3)
+    # equal work: same data, initial weights and optimiser give the same loss after the same epochs
+    # (a bare loop that skipped the noise, the normalisation or the optimiser step would not)
+    assert r["bare_loss"] == pytest.approx(r["lightning_loss"], rel=0.05)
     text = out.getvalue()
     assert "ratio" in text
     assert "Lightning" in text and "bare" in text
