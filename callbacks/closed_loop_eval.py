@@ -157,7 +157,7 @@ class ClosedLoopEvalCallback(Callback):
                 cfg = replace(cfg, workers=1, record_qpos=0)  # the module in memory: in this process
                 was_training, device = pl_module.training, pl_module.device
                 try:
-                    policy = ModulePolicy(pl_module, name=type(pl_module).__name__)
+                    policy = ModulePolicy(pl_module, name=getattr(pl_module, "arch", type(pl_module).__name__))
                     res = evaluate(robot, lambda _r: policy, cfg, name=policy.name, latency_decisions=0)
                 finally:  # ModulePolicy moved it to the CPU in eval mode: put it back for training
                     pl_module.to(device)
@@ -170,8 +170,12 @@ class ClosedLoopEvalCallback(Callback):
             last = {k: (math.inf if k.endswith("_m") else -math.inf) for k in self._periodic_keys()}
         else:
             last = self._last
-        for key, v in last.items():
-            pl_module.log(key, v, on_epoch=True, sync_dist=False, logger=fresh and self._last is not None)
+        for key, v in last.items():  # for checkpoint monitors and the progress bar, every epoch
+            pl_module.log(key, v, on_epoch=True, sync_dist=False, logger=False)
+        if fresh and trainer.logger is not None and trainer.is_global_zero:  # the logger: evaluations only
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*special characters in metric name.*")
+                trainer.logger.log_metrics(dict(last), step=trainer.global_step)
 
     # ------------------------------------------------------------------ end of fit
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -183,7 +187,7 @@ class ClosedLoopEvalCallback(Callback):
         best = getattr(trainer.checkpoint_callback, "best_model_path", "") if trainer.checkpoint_callback else ""
         was_training, device = pl_module.training, pl_module.device
         robot, cfg = self._robot_and_config(trainer, self.episodes, self.seed)
-        name = type(pl_module).__name__
+        name = getattr(pl_module, "arch", type(pl_module).__name__)
         if best:  # workers load the best checkpoint themselves
             factory = partial(load_checkpoint_policy, best, name=name)
         else:  # no checkpoint: the module in memory, in this process

@@ -8,8 +8,15 @@
 
 Data is read once in ``setup()`` into tensors; batches are gathered by index from those tensors
 (no per-sample Python ``__getitem__``). The split is by episode, seeded, and derivable from
-``(episode indices, split_seed, fractions)``, so ``test`` sees the episodes ``fit`` held out.
+``(episode keys, split_seed, fractions)``, so ``test`` sees the episodes ``fit`` held out.
 Augmentation noise is drawn fresh for every training batch, on a copy.
+
+Several files (expert data of several seeds, DART, relabelled states, DAgger rounds) are read
+together. The split is over *episode groups* ``(seed, index)``: the episodes of every origin
+made from the same seeded target and start share one group, so a relabelled copy or a DART
+rollout of a held-out episode never reaches training. Validation and test hold the expert's own
+episodes of their groups only (the same held-out set whatever data was added), training holds
+every origin of its groups.
 """
 
 from __future__ import annotations
@@ -40,21 +47,28 @@ class _IndexedTensors(Dataset):
         return {k: v[idx] for k, v in self.tensors.items()}
 
 
-def split_episodes(indices: list[int], val_fraction: float, test_fraction: float, seed: int) -> dict[str, list[int]]:
-    """Seeded split of episode indices into train / val / test (sorted lists)."""
+def split_episodes(keys: list, val_fraction: float, test_fraction: float, seed: int) -> dict[str, list]:
+    """Seeded split of episode keys (ints or tuples) into train / val / test (sorted lists)."""
     if not (0 <= val_fraction < 1 and 0 <= test_fraction < 1 and val_fraction + test_fraction < 1):
         raise ValueError(f"bad split fractions val={val_fraction}, test={test_fraction}")
-    order = np.random.default_rng(seed).permutation(np.asarray(sorted(indices)))
+    ordered = sorted(keys)
+    order = [ordered[i] for i in np.random.default_rng(seed).permutation(len(ordered))]
     n = len(order)
     n_val = int(round(val_fraction * n))
     n_test = int(round(test_fraction * n))
     if n - n_val - n_test < 1:
         raise ValueError(f"{n} episodes are too few for a split with val={val_fraction}, test={test_fraction}")
     return {
-        "test": sorted(order[:n_test].tolist()),
-        "val": sorted(order[n_test : n_test + n_val].tolist()),
-        "train": sorted(order[n_test + n_val :].tolist()),
+        "test": sorted(order[:n_test]),
+        "val": sorted(order[n_test : n_test + n_val]),
+        "train": sorted(order[n_test + n_val :]),
     }
+
+
+def group_of(rec: EpisodeRecord) -> tuple[int, int]:
+    """The split group of an episode: its seeded target and start, ``(seed, index)``."""
+    _, _, seed, index = rec.key
+    return seed, index
 
 
 class MPCDataModule(L.LightningDataModule):
@@ -118,7 +132,7 @@ class MPCDataModule(L.LightningDataModule):
         self.obs_dim = obs_dim(observation, self.n_joints, window)
         self.act_dim = self.n_joints
         self.state_dim = 2 * self.n_joints * window
-        self.splits: dict[str, list[int]] | None = None
+        self.splits: dict[str, list[tuple[int, int]]] | None = None  # split -> groups (seed, index)
         self.fingerprint: str = self.info.fingerprint
         self._data: dict[str, dict[str, torch.Tensor]] = {}
         self._stats: dict[str, torch.Tensor] | None = None
@@ -131,23 +145,28 @@ class MPCDataModule(L.LightningDataModule):
         if self._data:
             return
         # validated in __init__: read without checking every episode a second time
-        episodes = {rec.index: rec for rec in iter_episodes(self.path, check=False)}
-        splits = split_episodes(list(episodes), self.val_fraction, self.test_fraction, self.split_seed)
+        records = list(iter_episodes(self.path, check=False))
+        groups: dict[tuple[int, int], list[EpisodeRecord]] = {}
+        for rec in records:
+            groups.setdefault(group_of(rec), []).append(rec)
+        splits = split_episodes(list(groups), self.val_fraction, self.test_fraction, self.split_seed)
         if self.max_samples is not None:
-            splits["train"] = self._subset(splits["train"], episodes)
+            splits["train"] = self._subset(splits["train"], groups)
         self.splits = splits
-        for name, idx in splits.items():
-            self._data[name] = self._tensors([episodes[i] for i in idx])
+        held_out = "expert" if any(r.key[0] == "expert" for r in records) else None
+        for name, keys in splits.items():
+            recs = [r for g in keys for r in groups[g] if name == "train" or held_out in (None, r.key[0])]
+            self._data[name] = self._tensors(recs)
         self._stats = self._compute_stats(self._data["train"])
 
-    def _subset(self, train: list[int], episodes: dict[int, EpisodeRecord]) -> list[int]:
-        order = np.random.default_rng(self.split_seed + 1).permutation(train)
+    def _subset(self, train: list, groups: dict) -> list:
+        order = [train[i] for i in np.random.default_rng(self.split_seed + 1).permutation(len(train))]
         chosen, total = [], 0
-        for i in order:
+        for g in order:
             if total >= self.max_samples:
                 break
-            chosen.append(int(i))
-            total += int(np.count_nonzero(episodes[int(i)].valid))
+            chosen.append(g)
+            total += sum(int(np.count_nonzero(r.valid)) for r in groups[g])
         return sorted(chosen)
 
     def _episode_obs(self, rec: EpisodeRecord) -> np.ndarray:

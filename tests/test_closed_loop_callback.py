@@ -21,13 +21,17 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
         + ["--trainer.callbacks.episodes", "4", "--trainer.callbacks.workers", "1"]
         + ["--trainer.callbacks.latency_decisions", "50", "--trainer.callbacks.every_n_epochs", "2"]
         + ["--trainer.callbacks.periodic_episodes", "2"]
-        # the periodic evaluation (every 2nd epoch) is what ModelCheckpoint selects on
-        + ["--checkpoint.monitor", "eval/success@0.02", "--checkpoint.mode", "max"]
+        # the periodic evaluation (every 2nd epoch, validation seed) is what ModelCheckpoint selects on
+        + ["--checkpoint.monitor", "val/success@0.02", "--checkpoint.mode", "max"]
     )
     callback = next(c for c in cli.trainer.callbacks if isinstance(c, ClosedLoopEvalCallback))
     assert callback.result is not None and callback.result.summary["episodes"] == 4
-    assert "eval/success@0.02" in cli.trainer.callback_metrics  # logged during training
+    assert callback.result.summary["seed"] == 0 and callback.validation_seed != 0  # selection never sees seed 0
+    assert "val/success@0.02" in cli.trainer.callback_metrics  # logged during training
     assert cli.trainer.checkpoint_callback.best_model_score is not None
+    assert "epoch=01" in cli.trainer.checkpoint_callback.best_model_path or "best-01" in (
+        cli.trainer.checkpoint_callback.best_model_path
+    )  # the only evaluated epoch beats the placeholder of epoch 0
 
     client = mlflow.MlflowClient(uri)
     (run,) = client.search_runs([client.get_experiment_by_name("paper-architectures").experiment_id])
@@ -42,7 +46,10 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
     ):
         assert key in metrics, key
     assert metrics["expert/success0.02"] == callback.expert["success_rate"]["0.02"]
-    assert len(client.get_metric_history(run.info.run_id, "eval/success0.02")) >= 2  # periodic + final
+    # the periodic evaluation reached MLflow once (epoch 2), the carried values never did
+    assert len(client.get_metric_history(run.info.run_id, "val/success0.02")) == 1
+    assert len(client.get_metric_history(run.info.run_id, "eval/success0.02")) == 1  # final
+    assert "eval/cost_ratio_median" in metrics and "eval/success_lower950.02" in metrics
     files = {f.path for f in client.list_artifacts(run.info.run_id, "eval")}
     for name in (
         "success_by_tolerance.png",
@@ -63,6 +70,16 @@ def test_monitoring_eval_metrics_needs_a_periodic_evaluation(tiny_dataset, tmp_p
 
     args = ["fit", "--config", str(CONFIG), "--data.path", str(tiny_dataset), "--trainer.max_epochs", "1"]
     args += ["--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp_path}/m.db"]
-    args += ["--trainer.callbacks.every_n_epochs", "null", "--checkpoint.monitor", "eval/success@0.02"]
+    args += ["--trainer.callbacks.every_n_epochs", "null", "--checkpoint.monitor", "val/success@0.02"]
     with pytest.raises(ValueError, match="every_n_epochs is not set"):
+        cli_main(args)
+
+
+def test_monitoring_the_report_seed_is_refused(tiny_dataset, tmp_path):
+    import pytest
+
+    args = ["fit", "--config", str(CONFIG), "--data.path", str(tiny_dataset), "--trainer.max_epochs", "1"]
+    args += ["--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp_path}/m.db"]
+    args += ["--checkpoint.monitor", "eval/success@0.02"]
+    with pytest.raises(ValueError, match="validation seed"):
         cli_main(args)

@@ -10,7 +10,7 @@ from mpc_clone.datamodules import MPCDataModule, split_episodes
 
 
 def _dm(path, **kw):
-    dm = MPCDataModule(str(path), **kw)
+    dm = MPCDataModule(path if isinstance(path, list) else str(path), **kw)
     dm.setup("fit")
     return dm
 
@@ -36,14 +36,16 @@ def test_split_is_by_episode_seeded_and_complete(tiny_dataset):
     dm = _dm(tiny_dataset)
     s = dm.splits
     assert len(s["train"]) == 16 and len(s["val"]) == 2 and len(s["test"]) == 2
-    assert sorted(s["train"] + s["val"] + s["test"]) == list(range(20))
-    assert split_episodes(list(range(20)), 0.1, 0.1, 0) == s
-    assert split_episodes(list(range(20)), 0.1, 0.1, 1) != s
+    assert sorted(s["train"] + s["val"] + s["test"]) == [(0, i) for i in range(20)]  # groups (seed, index)
+    assert split_episodes([(0, i) for i in range(20)], 0.1, 0.1, 0) == s
+    assert split_episodes([(0, i) for i in range(20)], 0.1, 0.1, 1) != s
+    # the same split as plain indices would get: keys sort the same, the permutation is positional
+    assert [i for _, i in s["test"]] == split_episodes(list(range(20)), 0.1, 0.1, 0)["test"]
 
 
 def test_flat_view_rows_are_the_episodes_steps(tiny_dataset):
     dm = _dm(tiny_dataset)
-    recs = {r.index: r for r in iter_episodes(tiny_dataset)}
+    recs = {(r.attrs["seed"], r.index): r for r in iter_episodes(tiny_dataset)}
     train = dm.split_tensors("train")
     assert train["obs"].shape == (16 * 30, 9) and train["act"].shape == (16 * 30, 3)
     first = recs[dm.splits["train"][0]]
@@ -54,7 +56,7 @@ def test_flat_view_rows_are_the_episodes_steps(tiny_dataset):
 
 def test_window_view_stacks_oldest_first_and_pads_with_the_first_state(tiny_dataset):
     dm = _dm(tiny_dataset, view="window", window=5)
-    first = {r.index: r for r in iter_episodes(tiny_dataset)}[dm.splits["train"][0]]
+    first = {(r.attrs["seed"], r.index): r for r in iter_episodes(tiny_dataset)}[dm.splits["train"][0]]
     obs = dm.split_tensors("train")["obs"][:30].numpy()
     assert obs.shape == (30, 33)
     windows = obs[:, :30].reshape(30, 5, 6)
@@ -74,7 +76,7 @@ def test_sequence_view_pads_and_masks(tiny_dataset):
 
 
 def test_observation_modes(tiny_dataset):
-    rec = {r.index: r for r in iter_episodes(tiny_dataset)}
+    rec = {(r.attrs["seed"], r.index): r for r in iter_episodes(tiny_dataset)}
     dm = _dm(tiny_dataset, observation="cartesian_error")
     first = rec[dm.splits["train"][0]]
     obs = dm.split_tensors("train")["obs"][:30].numpy()
@@ -82,6 +84,9 @@ def test_observation_modes(tiny_dataset):
     dm = _dm(tiny_dataset, observation="joint_target")
     obs = dm.split_tensors("train")["obs"][:30].numpy()
     np.testing.assert_allclose(obs[:, 6:], np.tile(first.q_target, (30, 1)), atol=1e-6)
+    dm = _dm(tiny_dataset, observation="joint_error")
+    obs = dm.split_tensors("train")["obs"][:30].numpy()
+    np.testing.assert_allclose(obs[:, 6:], first.q_target - first.states[:, :3], atol=1e-6)
 
 
 def test_flagged_steps_never_reach_a_batch(tiny_dataset, tmp_path):
@@ -144,3 +149,19 @@ def test_bad_arguments_are_named(tiny_dataset, tmp_path):
 
     with pytest.raises(DatasetError, match="dataset not found"):
         MPCDataModule(str(tmp_path / "none.h5"))
+
+
+def test_added_origins_train_only_and_held_out_groups_stay_out(tiny_dataset, tmp_path, paper_robot):
+    """A DART file of the same seed shares the expert's groups: its copies of held-out episodes are
+    not trained on, and validation/test stay the expert's own episodes."""
+    from dataclasses import replace
+
+    from mpc_clone.core.generation import PROFILES, generate
+
+    dart = tmp_path / "dart.h5"
+    generate(dart, 20, seed=0, robot=paper_robot, profile=replace(PROFILES["coverage"], steps=30, dart_noise=1.0))
+    base, both = _dm(tiny_dataset), _dm([str(tiny_dataset), str(dart)])
+    assert both.splits == base.splits
+    for split in ("val", "test"):
+        torch.testing.assert_close(both.split_tensors(split)["obs"], base.split_tensors(split)["obs"])
+    assert len(both.split_tensors("train")["obs"]) == 2 * len(base.split_tensors("train")["obs"])

@@ -309,11 +309,11 @@ def test_evaluate_cli_writes_json_and_refuses_missing_checkpoints(tmp_path, monk
 def test_a_gru_module_runs_statefully_through_the_evaluator(paper_robot):
     import torch
 
-    from mpc_clone.lightning_modules import GRUPolicy
+    from mpc_clone.lightning_modules import BCPolicy, GRUNet
     from mpc_clone.lightning_modules.closed_loop import ModulePolicy
 
     torch.manual_seed(0)
-    module = GRUPolicy(input_dim=9, output_dim=3, hidden=8, layers=1)
+    module = BCPolicy(GRUNet(9, 3, hidden=8, layers=1))
     policy = ModulePolicy(module)
     seen = []
     real_step = module.step

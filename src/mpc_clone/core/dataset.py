@@ -41,8 +41,9 @@ from mpc_clone.core.errors import InputError
 SCHEMA_VERSION = 1
 EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
 # where the episodes of a file come from: the expert's own rollouts, rollouts with DART noise on
-# the executed action, or states a policy visited (DAgger round r), all labelled by the expert
-ORIGINS = ("expert", "dart", "dagger")
+# the executed action, perturbed copies of demonstration states (relabelled noise, copy r), or
+# states a policy visited (DAgger round r); all labelled by the expert at the recorded state
+ORIGINS = ("expert", "dart", "relabel", "dagger")
 OPTIONAL_FILE_ATTRS = {"origin": "expert", "round": 0}
 STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
     "states": ("float32", lambda n: (2 * n,)),
@@ -122,7 +123,8 @@ def _key(head: dict, g: h5py.Group) -> EpisodeKey:
 
 def describe_key(key: EpisodeKey) -> str:
     origin, rnd, seed, index = key
-    return f"{origin}{f' round {rnd}' if origin == 'dagger' else ''} seed {seed} episode {index}"
+    label = {"dagger": f" round {rnd}", "relabel": f" copy {rnd}"}.get(origin, "")
+    return f"{origin}{label} seed {seed} episode {index}"
 
 
 # ---------------------------------------------------------------------- writing
@@ -172,8 +174,10 @@ class DatasetWriter:
         """Episode indices already written or skipped."""
         return {int(k) for k in self._f[EPISODES]} | {int(k) for k in self._f[SKIPPED]}
 
-    def write_episode(self, rec: EpisodeRecord) -> None:
-        name = episode_name(rec.index)
+    def write_episode(self, rec: EpisodeRecord, name: str | None = None) -> None:
+        """Write ``rec`` as ``/episodes/<name>`` (the 6-digit index by default; files whose
+        episodes share indices, such as relabelled copies of several seeds, name them otherwise)."""
+        name = name or episode_name(rec.index)
         partial = self._f.require_group(PARTIAL)
         if name in partial:
             del partial[name]

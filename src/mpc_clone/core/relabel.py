@@ -1,0 +1,201 @@
+"""Relabelled state noise: perturbed copies of demonstration states, each labelled by the expert
+at the perturbed state.
+
+Noise added to a policy's training input while the label stays the clean expert action teaches
+the policy to ignore errors below the noise scale (measured: the paper's sigma 0.01 rad leaves a
+1-2 cm plateau). Labelling each perturbed state with the expert's own action there teaches the
+opposite: how the expert corrects that error. The MPC costs ~0.1 ms a state, so a relabelled
+set is precomputed once, as a dataset file of origin ``relabel`` that is read together with the
+demonstrations (``--data.path [demo.h5, demo_relabel.h5]``).
+
+Copy ``k`` of episode ``(seed, index)`` is keyed ``("relabel", k, seed, index)``: it shares its
+source's split group, so copies of held-out episodes never reach training. Its noise depends
+only on ``(noise seed, source seed, index, k)``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_clone import __version__
+from mpc_clone.core.dataset import (
+    SCHEMA_VERSION,
+    DatasetError,
+    DatasetWriter,
+    EpisodeRecord,
+    header_json,
+    iter_episodes,
+    validate,
+)
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.expert import ExpertSpec, label_states
+from mpc_clone.core.parallel import make_pool
+from mpc_clone.core.robot import Robot
+
+RELABEL_STREAM = 4  # random stream of the perturbations (beside those of mpc_clone.core.episodes)
+SOURCE_ORIGINS = ("expert", "dart")  # what gets perturbed: demonstrations, not earlier copies
+
+
+@dataclass(frozen=True)
+class RelabelConfig:
+    """Args:
+    q_noise: standard deviation of the joint-angle perturbation, rad.
+    qd_noise: standard deviation of the joint-velocity perturbation, rad/s.
+    copies: perturbed copies of every demonstration episode.
+    seed: seed of the perturbations.
+    workers: worker processes.
+    """
+
+    q_noise: float = 0.05
+    qd_noise: float = 0.1
+    copies: int = 1
+    seed: int = 0
+    workers: int = 1
+    sources: tuple[str, ...] = field(default=SOURCE_ORIGINS)
+
+    def __post_init__(self) -> None:
+        if self.q_noise < 0 or self.qd_noise < 0 or not (self.q_noise > 0 or self.qd_noise > 0):
+            raise InputError(f"state noise must be >= 0 and not all zero, got q {self.q_noise}, qd {self.qd_noise}")
+        if self.copies < 1:
+            raise InputError(f"--copies must be >= 1, got {self.copies}")
+        if self.workers < 1:
+            raise InputError(f"--workers must be >= 1, got {self.workers}")
+
+
+def perturb(robot: Robot, states: np.ndarray, cfg: RelabelConfig, src_seed: int, index: int, copy: int) -> np.ndarray:
+    """The perturbed copy ``copy`` of an episode's states (angles kept inside the joint limits)."""
+    rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(RELABEL_STREAM, src_seed, index, copy)))
+    n = robot.n
+    out = np.array(states, dtype=float)
+    out[:, :n] = robot.clip_to_limits(out[:, :n] + rng.normal(0.0, cfg.q_noise, (len(out), n)))
+    out[:, n:] += rng.normal(0.0, cfg.qd_noise, (len(out), n))
+    return out
+
+
+def relabel_episode(robot: Robot, expert_spec: ExpertSpec, rec: EpisodeRecord, cfg: RelabelConfig, copy: int, tools):
+    """One perturbed, expert-labelled copy of ``rec``."""
+    expert, sim = tools
+    _, _, seed, index = rec.key
+    states = perturb(robot, rec.states, cfg, seed, index, copy)
+    t0 = time.perf_counter()
+    labels, solved = label_states(expert, sim, rec.q_target, states)
+    per_step = (time.perf_counter() - t0) / len(states)
+    ee = np.array([robot.fk(x[: robot.n]) for x in states])
+    steps = len(states)
+    return EpisodeRecord(
+        index=index,
+        states=states,
+        targets=rec.targets,
+        actions=labels,
+        torques=np.zeros((steps, robot.n)),  # never executed: no applied torque
+        ee_pos=ee,
+        valid=solved,
+        solve_time=np.full(steps, per_step),
+        saturated=np.zeros(steps, dtype=np.int32),
+        q_target=rec.q_target,
+        attrs={
+            "seed": seed,
+            "origin": "relabel",
+            "round": copy,
+            "source_origin": rec.key[0],
+            "q_noise": cfg.q_noise,
+            "qd_noise": cfg.qd_noise,
+            "reached": bool(rec.attrs.get("reached", False)),
+            "final_error": float(rec.attrs.get("final_error", -1.0)),
+        },
+    )
+
+
+_W: dict[str, Any] = {}
+
+
+def _init(robot: Robot, spec: ExpertSpec, cfg: RelabelConfig) -> None:
+    _W.update(robot=robot, spec=spec, cfg=cfg, tools=(spec.make_expert(robot), spec.make_sim(robot)))
+
+
+def _run(job: tuple[EpisodeRecord, int]) -> EpisodeRecord:
+    rec, copy = job
+    return relabel_episode(_W["robot"], _W["spec"], rec, _W["cfg"], copy, _W["tools"])
+
+
+@dataclass
+class RelabelResult:
+    path: Path
+    written: int
+    labels: int
+    elapsed_s: float
+
+    @property
+    def labels_per_s(self) -> float:
+        return self.labels / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+
+def relabel(
+    source: str | Path | list,
+    out: str | Path,
+    cfg: RelabelConfig,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> RelabelResult:
+    """Write ``cfg.copies`` perturbed, relabelled copies of every demonstration of ``source``.
+
+    The robot and the expert are the source's (its header), so the copies aggregate with it.
+    """
+    from mpc_clone.core.expert import ExpertSpec
+
+    info = validate(source)
+    head = info.header
+    robot = Robot(xml=str(head["robot_mjcf"]), site=str(head["site"]))
+    spec = ExpertSpec.from_header(head)
+    recs = [r for r in iter_episodes(source, check=False) if r.key[0] in cfg.sources]
+    if not recs:
+        raise DatasetError(f"{source}: no episodes of origin {cfg.sources} to perturb")
+    params = {k: v for k, v in asdict(cfg).items() if k != "workers"}
+    header = {
+        "schema_version": SCHEMA_VERSION,
+        "robot_mjcf": robot.xml,
+        "robot_sha256": robot.sha256,
+        "site": robot.site_name,
+        "n_joints": robot.n,
+        "actuation": spec.actuation,
+        "control_period": spec.control_period,
+        "expert_params": spec.to_json(),
+        "seed": cfg.seed,
+        "origin": "relabel",
+        "round": 0,
+        "profile": "relabel",
+        "profile_params": header_json(params | {"source_fingerprint": info.fingerprint}),
+        "episodes_planned": len(recs) * cfg.copies,
+        "shard": "0/1",
+        "package_version": __version__,
+        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    jobs = [(r, k) for k in range(1, cfg.copies + 1) for r in recs]
+    t0 = time.perf_counter()
+    written = labels = 0
+    with DatasetWriter(out, header) as writer:
+
+        def consume(rec: EpisodeRecord) -> None:
+            nonlocal written, labels
+            writer.write_episode(rec, f"{rec.attrs['round']:02d}-{rec.attrs['seed']}-{rec.index:06d}")
+            written += 1
+            labels += int(np.count_nonzero(rec.valid))
+            if on_progress is not None:
+                on_progress(written, len(jobs))
+
+        if cfg.workers <= 1:
+            tools = (spec.make_expert(robot), spec.make_sim(robot))
+            for rec, k in jobs:
+                consume(relabel_episode(robot, spec, rec, cfg, k, tools))
+        else:
+            with make_pool(cfg.workers, _init, (robot, spec, cfg)) as pool:
+                for rec in pool.imap(_run, jobs, chunksize=4):
+                    consume(rec)
+        writer.finish()
+    return RelabelResult(Path(out), written, labels, time.perf_counter() - t0)
