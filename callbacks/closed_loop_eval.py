@@ -114,7 +114,7 @@ class ClosedLoopEvalCallback(Callback):
         header = getattr(trainer.datamodule, "header", None)
         if not header:
             raise RuntimeError("ClosedLoopEvalCallback needs an MPCDataModule (robot and plant come from the data)")
-        robot = Robot(xml=str(header["robot_mjcf"]), site=str(header["site"]))
+        robot = Robot.from_header(header)  # MJCF text, assets and joint selection, checked by hash
         cfg = EvalConfig(
             episodes=episodes,
             steps=self.steps,

@@ -50,7 +50,7 @@ def test_unactuated_hinge_on_the_chain(tmp_path):
     xml = TWO_LINK_XML.replace('<motor name="m_elbow" joint="elbow" gear="2" ctrlrange="-1 1"/>', "")
     path = tmp_path / "bad.xml"
     path.write_text(xml)
-    with pytest.raises(RobotModelError, match="hinge 'elbow'.*no motor"):
+    with pytest.raises(RobotModelError, match="hinge 'elbow'.*no actuator"):
         Robot(path, site="tip")
 
 
@@ -63,14 +63,14 @@ def test_unparsable_and_missing_files(tmp_path):
         Robot(tmp_path / "nope.xml")
 
 
-def test_no_motor_at_all(tmp_path):
+def test_no_actuator_at_all(tmp_path):
     xml = (
         "<mujoco><worldbody><body><joint type='hinge'/><geom size='.1'/>"
         "<site name='ee_site'/></body></worldbody></mujoco>"
     )
     path = tmp_path / "nomotor.xml"
     path.write_text(xml)
-    with pytest.raises(RobotModelError, match="no hinge joint driven by a motor"):
+    with pytest.raises(RobotModelError, match="no actuator"):
         Robot(path)
 
 

@@ -5,7 +5,11 @@ Schema (version 1), documented in ``docs/dataset.md``::
     /                      attrs: schema_version, robot_mjcf, robot_sha256, site, n_joints,
                                   actuation, control_period, expert_params (JSON), seed, profile,
                                   profile_params (JSON), episodes_planned, shard, package_version,
-                                  created_at, complete
+                                  created_at, complete; optional: robot_joints (JSON list, an
+                                  explicit joint selection), robot_non_arm, stop_reasons (JSON),
+                                  target_rejection (JSON)
+    /robot_assets          uint8: JSON {name: {sha256, data (base64)}} of the model's mesh,
+                           texture, height-field and skin files (absent when it uses none)
     /episodes/000042       one group per kept episode (6-digit zero-padded index)
         states   (T, 2n) float32   [q, qd] before the decision
         targets  (T, 3)  float32   Cartesian target
@@ -16,9 +20,10 @@ Schema (version 1), documented in ``docs/dataset.md``::
         solve_time (T,)  float32   MPC wall time per step, s
         saturated  (T,)  int32     clamped (joint, substep) pairs in the period
         q_target (n,)    float64   the IK joint target of the episode
-        attrs: index, seed, ik_residual, ik_converged, reached, final_error, unstable, q0, qd0
+        attrs: index, seed, ik_residual, ik_converged, reached, final_error, unstable, q0, qd0,
+               stop_reason, stop_detail, stop_step, target_draws, target_rejected_{ik,contact,path}
     /skipped/000043        an episode the profile dropped (the paper keeps only reached ones):
-        attrs: index, final_error, reason  (no data; lets --resume skip it)
+        attrs: index, final_error, reason, stop_reason, ...  (no data; lets --resume skip it)
 
 Crash safety: an episode is written under ``/_partial/<name>`` and moved into ``/episodes`` only
 when all its datasets are written, then the file is flushed. A killed writer leaves complete
@@ -37,6 +42,7 @@ import h5py
 import numpy as np
 
 from mpc_clone.core.errors import InputError
+from mpc_clone.core.robot import RobotModelError, decode_assets, model_sha256
 
 SCHEMA_VERSION = 1
 EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
@@ -44,7 +50,8 @@ EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
 # the executed action, perturbed copies of demonstration states (relabelled noise, copy r), or
 # states a policy visited (DAgger round r); all labelled by the expert at the recorded state
 ORIGINS = ("expert", "dart", "relabel", "dagger")
-OPTIONAL_FILE_ATTRS = {"origin": "expert", "round": 0}
+OPTIONAL_FILE_ATTRS = {"origin": "expert", "round": 0, "robot_assets": "", "robot_joints": "", "robot_non_arm": "hold"}
+ASSETS = "robot_assets"  # dataset holding the model's asset files (JSON, utf-8 bytes)
 STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
     "states": ("float32", lambda n: (2 * n,)),
     "targets": ("float32", lambda n: (3,)),
@@ -153,6 +160,10 @@ class DatasetWriter:
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._f = h5py.File(self.path, "w")
+            header = dict(header)
+            assets = header.pop(ASSETS, "") or ""
+            if assets:  # can exceed HDF5's 64 KB attribute limit: a dataset
+                self._f.create_dataset(ASSETS, data=np.frombuffer(str(assets).encode(), dtype=np.uint8))
             for key, value in header.items():
                 self._f.attrs[key] = value
             self._f.attrs["complete"] = False
@@ -193,14 +204,17 @@ class DatasetWriter:
         self._f.move(f"{PARTIAL}/{name}", f"{EPISODES}/{name}")
         self._f.flush()
 
-    def write_skipped(self, index: int, final_error: float, reason: str) -> None:
+    def write_skipped(self, index: int, final_error: float, reason: str, attrs: dict | None = None) -> None:
         g = self._f[SKIPPED].create_group(episode_name(index))
-        g.attrs.update({"index": index, "final_error": final_error, "reason": reason})
+        g.attrs.update({**(attrs or {}), "index": index, "final_error": final_error, "reason": reason})
         self._f.flush()
 
     def finish(self) -> None:
         if PARTIAL in self._f:
             del self._f[PARTIAL]
+        stops = stop_statistics([self._f])
+        self._f.attrs["stop_reasons"] = header_json(stops["stop_reasons"])
+        self._f.attrs["target_rejection"] = header_json(stops["target_rejection"])
         self._f.attrs["complete"] = True
         self._f.flush()
 
@@ -258,6 +272,8 @@ def _header(f: h5py.File, path: Path) -> dict:
         raise DatasetError(f"{path}: no /{EPISODES} group")
     head = {k: f.attrs[k] for k in f.attrs}
     head = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in head.items()}
+    if ASSETS in f:
+        head[ASSETS] = bytes(f[ASSETS][()]).decode()
     for k, default in OPTIONAL_FILE_ATTRS.items():
         head.setdefault(k, default)
     if head["origin"] not in ORIGINS:
@@ -277,6 +293,9 @@ class DatasetInfo:
     complete: bool
     origins: dict[str, int] = field(default_factory=dict)  # "expert", "dart", "dagger round 2" -> episodes
     keys_digest: str = ""  # sha256 over the sorted (key, steps) of every episode
+    # episodes (kept and skipped) that ended 1 cm or more from their target, by stop reason
+    stop_reasons: dict[str, int] = field(default_factory=dict)
+    target_rejection: dict = field(default_factory=dict)  # target draws, kept, rejection rate, by reason
 
     @property
     def n_joints(self) -> int:
@@ -340,9 +359,11 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
         with _open(p) as f:
             head = _header(f, p)
             n = int(head["n_joints"])
-            robot_hash = hashlib.sha256(str(head["robot_mjcf"]).encode()).hexdigest()
+            robot_hash = stored_robot_sha256(head, p)
             if robot_hash != head["robot_sha256"]:
-                raise DatasetError(f"{p}: robot_sha256 does not match the stored MJCF (file edited or corrupt)")
+                raise DatasetError(
+                    f"{p}: robot_sha256 does not match the stored MJCF and assets (file edited or corrupt)"
+                )
             if first is None:
                 first = head
             else:
@@ -374,7 +395,52 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
         where = paths[0] if len(paths) == 1 else f"{len(paths)} files"
         raise DatasetError(f"{where}: the dataset holds no episodes")
     digest = hashlib.sha256(repr(sorted(lengths.items())).encode()).hexdigest()
-    return DatasetInfo(paths, first, episodes, samples, valid, skipped, reached, complete, origins, digest)
+    stops = stop_statistics(paths)
+    return DatasetInfo(
+        paths, first, episodes, samples, valid, skipped, reached, complete, origins, digest,
+        stops["stop_reasons"], stops["target_rejection"],
+    )  # fmt: skip
+
+
+def stored_robot_sha256(head: dict, where: str | Path) -> str:
+    """The hash of the robot a header stores (MJCF text, assets, joint selection), recomputed."""
+    try:
+        assets = decode_assets(head.get(ASSETS))
+    except RobotModelError as exc:
+        raise DatasetError(f"{where}: {exc}") from exc
+    joints = str(head.get("robot_joints") or "")
+    try:
+        selection = json.loads(joints) if joints.strip() else None
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{where}: robot_joints is not a JSON list ({exc})") from exc
+    return model_sha256(str(head["robot_mjcf"]), assets, selection, str(head.get("robot_non_arm") or "hold"))
+
+
+def stop_statistics(files: Iterable[str | Path | h5py.File]) -> dict:
+    """``stop_reasons`` (episodes ending >= 1 cm away, kept or skipped, by reason) and
+    ``target_rejection`` (target draws and rejections) over the episodes of ``files``; episodes
+    written before stop reasons existed count as neither."""
+    from mpc_clone.core.stall import count_reasons
+    from mpc_clone.core.targets import REJECT_REASONS, rejection_summary
+
+    reasons: list[str] = []
+    draws: list[tuple[int, dict[str, int]]] = []
+    for item in files:
+        f = item if isinstance(item, h5py.File) else _open(Path(item))
+        try:
+            for group in (EPISODES, SKIPPED):
+                if group not in f:
+                    continue
+                for g in f[group].values():
+                    a = g.attrs
+                    reasons.append(str(a.get("stop_reason", "")))
+                    if "target_draws" in a:
+                        rej = {k: int(a.get(f"target_rejected_{k}", 0)) for k in REJECT_REASONS}
+                        draws.append((int(a["target_draws"]), rej))
+        finally:
+            if not isinstance(item, h5py.File):
+                f.close()
+    return {"stop_reasons": count_reasons(reasons), "target_rejection": rejection_summary(draws) if draws else {}}
 
 
 def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -> Iterator[EpisodeRecord]:

@@ -16,12 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.targets import CylindricalSampler, JointSpaceSampler, Target
+from mpc_clone.core.targets import Sampler, Target
 
 INITIAL_MODES = ("zero", "random")
 # generation, evaluation, the random choices of mixture controllers (DAgger's beta), and the
 # noise DART adds to the executed action
 DATA_STREAM, EVAL_STREAM, MIXTURE_STREAM, DART_STREAM = 0, 1, 2, 3
+# random starts are redrawn (at most this often) while the arm would start in contact
+MAX_START_DRAWS = 100
 
 
 def episode_rng(seed: int, index: int, stream: int = DATA_STREAM) -> np.random.Generator:
@@ -39,7 +41,7 @@ class EpisodeSpec:
 
 def make_episode(
     robot: Robot,
-    sampler: CylindricalSampler | JointSpaceSampler,
+    sampler: Sampler,
     seed: int,
     index: int,
     initial: str = "zero",
@@ -54,8 +56,10 @@ def make_episode(
         sampler: target sampler (deterministic in the generator it is given).
         seed: run seed.
         index: episode number.
-        initial: ``"zero"`` (the paper: q = 0, qd = 0) or ``"random"`` (uniform within the joint
-            limits less ``init_margin`` of each range, velocities uniform in +-``init_velocity``).
+        initial: ``"zero"`` (the paper: q = 0, qd = 0; the model's ``home`` keyframe when it has
+            one) or ``"random"`` (uniform within the joint limits less ``init_margin`` of each
+            range, redrawn while the arm would touch something, velocities uniform in
+            +-``init_velocity``).
         init_margin: fraction of each joint range kept free at both ends for random starts.
         init_velocity: bound of random initial joint velocities in rad/s.
         stream: random stream (``DATA_STREAM`` for generation, ``EVAL_STREAM`` for evaluation).
@@ -65,10 +69,15 @@ def make_episode(
     rng = episode_rng(seed, index, stream)
     target = sampler.sample(rng)
     if initial == "zero":
-        q0, qd0 = robot.clip_to_limits(np.zeros(robot.n)), np.zeros(robot.n)
+        q0, qd0 = robot.home.copy(), np.zeros(robot.n)
     else:
         span = robot.upper - robot.lower
-        q0 = rng.uniform(robot.lower + init_margin * span, robot.upper - init_margin * span)
+        lo, hi = robot.lower + init_margin * span, robot.upper - init_margin * span
+        q0 = rng.uniform(lo, hi)
+        for _ in range(MAX_START_DRAWS):  # no draw at all on an arm that cannot collide
+            if not robot.contacts_at(q0):
+                break
+            q0 = rng.uniform(lo, hi)
         qd0 = rng.uniform(-init_velocity, init_velocity, robot.n) if init_velocity > 0 else np.zeros(robot.n)
     return EpisodeSpec(index=index, seed=seed, target=target, q0=q0, qd0=qd0)
 
@@ -79,7 +88,7 @@ PROTOCOLS = {"paper": "zero", "random-start": "random"}
 
 def episode_specs(
     robot: Robot,
-    sampler: CylindricalSampler | JointSpaceSampler,
+    sampler: Sampler,
     seed: int,
     indices: Sequence[int],
     initial: str = "zero",

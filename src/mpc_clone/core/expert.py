@@ -19,10 +19,12 @@ from mpc_clone.core.ik import IKParams, IKResult, IKSolver
 from mpc_clone.core.mpc import LinearMPC, MPCParams
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION, ArmSim
+from mpc_clone.core.stall import EpisodeMonitor, StallParams
 
 # fast: the condensed QP; reference: the paper's Opti formulation with our constraints, strict
 # OSQP settings; paper: the paper's Opti formulation, constraint set and OSQP settings
 MPC_KINDS = ("fast", "reference", "paper")
+DEFAULT_STALL = StallParams()
 
 
 @dataclass(frozen=True)
@@ -171,6 +173,7 @@ class Expert:
         else:
             sol = self.mpc.solve(x0, x_ref)
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
+        sim.last_solved = bool(sol.solved)  # what a stall diagnosis reads (mpc_infeasible)
         return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s)
 
 
@@ -191,6 +194,10 @@ class Trajectory:
     reached: bool  # ever inside the stop tolerance (2 cm by default)
     unstable: bool
     ik: IKResult
+    # why the episode ended outside the stall tolerance (1 cm): '' when it did not (see core/stall.py)
+    stop_reason: str = ""
+    stop_detail: str = ""
+    stop_step: int | None = None  # control step of the stall that ended the episode
 
     def __len__(self) -> int:
         return len(self.states)
@@ -207,6 +214,7 @@ def run_expert_episode(
     reach_tol: float = 0.02,
     ik: IKResult | None = None,
     executed_noise: np.ndarray | None = None,
+    stall: StallParams | None = DEFAULT_STALL,
 ) -> Trajectory:
     """Run the expert from ``(q0, qd0)`` towards ``target``.
 
@@ -223,6 +231,8 @@ def run_expert_episode(
         ik: an IK answer already computed for ``target`` (the samplers compute one).
         executed_noise: ``(steps, n)`` added to the action the simulation executes (DART); the
             recorded action stays the expert's clean action at the visited state.
+        stall: a stall (no progress for ``stall.window`` steps outside ``stall.tol``) ends the
+            episode with its diagnosed reason; ``None`` runs on whatever happens.
     """
     n = expert.robot.n
     target = np.asarray(target, dtype=float)
@@ -238,13 +248,15 @@ def run_expert_episode(
     solved = np.zeros(steps, dtype=bool)
     solve_time = np.zeros(steps)
     saturated = np.zeros(steps, dtype=np.int32)
-    reached, unstable, t = False, False, 0
+    reached, unstable, stopped, t = False, False, False, 0
+    monitor = EpisodeMonitor(expert.robot, ik.q, ik.converged, ik.residual, stall or StallParams(), sim.substeps)
     for t in range(steps):
         states[t] = sim.state()
         ee[t] = sim.ee_pos()
         err = float(np.linalg.norm(target - ee[t]))
         reached |= err < reach_tol
         if stop_tol is not None and err < stop_tol:
+            stopped = True
             break
         dec = expert.act(sim)
         actions[t], solved[t], solve_time[t] = dec.u, dec.solved, dec.solve_time_s
@@ -254,11 +266,15 @@ def run_expert_episode(
             unstable = True
             t += 1
             break
+        if monitor.update(t, err, sim.data, info, dec.solved) and stall is not None:
+            t += 1
+            break
     else:
         t = steps
     final = sim.ee_pos()
     final_error = float(np.linalg.norm(target - final))
     reached |= final_error < reach_tol
+    why = monitor.result(0.0 if stopped else final_error, sim.data, "unstable simulation" if unstable else None)
     return Trajectory(
         states=states[:t],
         targets=np.tile(target, (t, 1)),
@@ -273,6 +289,9 @@ def run_expert_episode(
         reached=reached,
         unstable=unstable,
         ik=ik,
+        stop_reason=why.reason,
+        stop_detail=why.detail,
+        stop_step=why.step,
     )
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -20,7 +20,8 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec, run_expert_episode
 from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.targets import make_sampler
+from mpc_clone.core.stall import count_reasons
+from mpc_clone.core.targets import REJECT_REASONS, make_sampler, rejection_summary
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,8 @@ class Profile:
         keep_failed: keep episodes that never reached 2 cm (marked ``reached=False``).
         init_margin: fraction of each joint range kept free at both ends for random starts.
         init_velocity: bound of random initial joint velocities, rad/s.
-        sampler: target sampler, ``"auto"``, ``"cylindrical"`` or ``"joint"``.
+        sampler: target region: ``"auto"``, ``"cylindrical"``, ``"joint"``,
+            ``"cylinder:R0,R1,Z0,Z1[,CX,CY]"`` or ``"box:X0,X1,Y0,Y1,Z0,Z1"`` (see core/targets.py).
         dart_noise: DART: standard deviation of Gaussian noise added to the *executed* action
             (in the action's units: rad/s^2 for ``computed_torque``, N*m for ``bias``); the label
             stays the expert's clean action at the visited state. 0: plain expert rollouts.
@@ -94,7 +96,9 @@ class EpisodeMaker:
         self.sampler = make_sampler(profile.sampler, self.expert.ik)
         self.seed, self.profile = seed, profile
 
-    def make(self, index: int) -> tuple[int, EpisodeRecord | None, float]:
+    def make(self, index: int) -> tuple[int, EpisodeRecord | None, dict]:
+        """Episode ``index``: its record (``None`` when the profile drops it) and a summary
+        (final error, stop reason and detail, target draws and rejections by reason)."""
         p = self.profile
         spec = make_episode(self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity)
         noise = None
@@ -111,8 +115,16 @@ class EpisodeMaker:
             ik=spec.target.ik,
             executed_noise=noise,
         )
+        summary = {
+            "final_error": traj.final_error,
+            "stop_reason": traj.stop_reason,
+            "stop_detail": traj.stop_detail,
+            "stop_step": -1 if traj.stop_step is None else int(traj.stop_step),
+            "target_draws": spec.target.draws,
+            **{f"target_rejected_{k}": int(spec.target.rejected.get(k, 0)) for k in REJECT_REASONS},
+        }
         if not traj.reached and not p.keep_failed:
-            return index, None, traj.final_error
+            return index, None, summary
         rec = EpisodeRecord(
             index=index,
             states=traj.states,
@@ -133,9 +145,10 @@ class EpisodeMaker:
                 "unstable": traj.unstable,
                 "q0": spec.q0,
                 "qd0": spec.qd0,
+                **{k: v for k, v in summary.items() if k != "final_error"},
             },
         )
-        return index, rec, traj.final_error
+        return index, rec, summary
 
 
 _WORKER: EpisodeMaker | None = None
@@ -159,6 +172,7 @@ class Progress:
     samples: int
     failures: int  # episodes that never reached 2 cm (kept or skipped)
     elapsed_s: float
+    reasons: dict[str, int] = field(default_factory=dict)  # episodes ending >= 1 cm away, by stop reason
 
 
 @dataclass
@@ -170,6 +184,10 @@ class GenerateResult:
     samples: int
     failures: int
     elapsed_s: float
+    # episodes of this run that ended 1 cm or more from their target, by stop reason (core/stall.py)
+    reasons: dict[str, int] = field(default_factory=dict)
+    # target draws of this run: kept, rejected, rejection rate and rejections by reason
+    target_rejection: dict = field(default_factory=dict)
 
     @property
     def samples_per_s(self) -> float:
@@ -219,10 +237,7 @@ def generate(
         probe.sampler.sample(episode_rng(seed, indices[0]))
     header = {
         "schema_version": SCHEMA_VERSION,
-        "robot_mjcf": robot.xml,
-        "robot_sha256": robot.sha256,
-        "site": robot.site_name,
-        "n_joints": robot.n,
+        **robot.header_attrs(),
         "actuation": spec.actuation,
         "control_period": spec.control_period,
         "expert_params": spec.to_json(),
@@ -241,11 +256,16 @@ def generate(
         done = writer.done_indices()
         todo = [i for i in indices if i not in done]
         written = skipped = samples = failures = 0
+        stops: list[str] = []
+        draws: list[tuple[int, dict[str, int]]] = []
 
-        def consume(index: int, rec: EpisodeRecord | None, final_error: float) -> None:
+        def consume(index: int, rec: EpisodeRecord | None, summary: dict) -> None:
             nonlocal written, skipped, samples, failures
             if rec is None:
-                writer.write_skipped(index, final_error, "did not reach 2 cm")
+                why = summary["stop_reason"] or "timeout"
+                detail = f": {summary['stop_detail']}" if summary["stop_detail"] else ""
+                extra = {k: v for k, v in summary.items() if k != "final_error"}
+                writer.write_skipped(index, summary["final_error"], f"did not reach 2 cm ({why}{detail})", extra)
                 skipped += 1
                 failures += 1
             else:
@@ -253,9 +273,13 @@ def generate(
                 written += 1
                 samples += len(rec)
                 failures += int(not rec.attrs["reached"])
+            stops.append(summary["stop_reason"])
+            draws.append((summary["target_draws"], {k: summary[f"target_rejected_{k}"] for k in REJECT_REASONS}))
             if on_progress is not None:
                 n_done = written + skipped
-                on_progress(Progress(n_done, len(todo), samples, failures, time.perf_counter() - t0))
+                on_progress(
+                    Progress(n_done, len(todo), samples, failures, time.perf_counter() - t0, count_reasons(stops))
+                )
 
         if workers <= 1 or len(todo) <= 1:
             for i in todo:
@@ -273,6 +297,8 @@ def generate(
         samples=samples,
         failures=failures,
         elapsed_s=time.perf_counter() - t0,
+        reasons=count_reasons(stops),
+        target_rejection=rejection_summary(draws),
     )
 
 

@@ -83,12 +83,12 @@ class IKSolver:
         return q, err, p.max_iters
 
     def solve(self, p_des: np.ndarray, q0: np.ndarray | None = None) -> IKResult:
-        """Solve for ``p_des`` (3,) starting at ``q0`` (zeros when ``None``)."""
+        """Solve for ``p_des`` (3,) starting at ``q0`` (the robot's home pose when ``None``: q = 0
+        unless the model has a ``home`` keyframe)."""
         p_des = np.asarray(p_des, dtype=float)
         if p_des.shape != (3,) or not np.all(np.isfinite(p_des)):
             raise ValueError(f"IK target must be 3 finite numbers, got {p_des!r}")
-        n = self.robot.n
-        start = np.zeros(n) if q0 is None else self.robot.clip_to_limits(np.asarray(q0, dtype=float))
+        start = self.robot.home.copy() if q0 is None else self.robot.clip_to_limits(np.asarray(q0, dtype=float))
         # q0 singular (e.g. straight up): nudge off the singularity before the first descent
         starts = [start + 1e-3] + list(self._seeds)
         best_q, best_err, total = start, np.inf, 0

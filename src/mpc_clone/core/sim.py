@@ -11,6 +11,16 @@ the control is set; ``mj_step2`` integrates):
   ``friction_compensation``) removes the steady-state offset that static friction leaves.
 
 Torques are clamped to the actuator limits; every clamped (joint, substep) is counted.
+
+The wanted joint torque reaches the model through each arm actuator's own law. A plain motor
+(``force = gain * ctrl``) takes ``ctrl = tau / (gear * gain)`` (the fast loop, the paper's arm).
+Any other affine actuator (``position``, ``velocity``, affine ``general``: ``force = gain(l, v) *
+ctrl + bias(l, v)``) is inverted at every substep from the actuator's current length and velocity:
+``ctrl = (tau / gear - bias) / gain``, with the torque first clamped to what ``ctrlrange`` and
+``forcerange`` allow at this state (:meth:`ArmSim.torque_interval`, also what the MPC's torque
+bounds are built from). Actuators that are not the arm's are held (a servo at its initial length;
+other affine actuators by a gravity-compensated PD through their own law) or set to zero force,
+as the robot's ``non_arm`` says. A keyframe named ``home`` sets the pose of everything at reset.
 """
 
 from __future__ import annotations
@@ -41,6 +51,13 @@ class StepInfo:
     torque: np.ndarray  # mean applied joint torque over the period (n,)
     saturated: int  # clamped (joint, substep) pairs in this period
     unstable: bool  # non-finite state or MuJoCo's divergence warning
+    saturated_joints: tuple[int, ...] = ()  # clamped substeps per joint (n,) in this period
+
+
+# acceleration (rad/s^2) at which the friction feed-forward's tanh reaches 76 % on light joints
+FRICTION_EPS_ACC = 0.1
+# angular frequency (rad/s) of the PD that holds actuated non-arm joints that have no position feedback
+HOLD_OMEGA = 20.0
 
 
 class ArmSim:
@@ -51,7 +68,11 @@ class ArmSim:
         actuation: ``"bias"`` or ``"computed_torque"``.
         control_period: seconds a control is held (0.05 s = 50 substeps of 1 ms on the paper's arm).
         friction_compensation: add the smooth dry-friction feed-forward in ``computed_torque`` mode.
-        friction_eps: torque scale (N*m) of the tanh that smooths the friction feed-forward.
+        friction_eps: torque scale (N*m) of the tanh that smooths the friction feed-forward; a
+            joint lighter than ``friction_eps / FRICTION_EPS_ACC`` (0.5 kg*m^2) gets the smaller
+            scale ``FRICTION_EPS_ACC * M0`` (M0 its inertia at ``qpos0``), so that the smoothing acts
+            at the same acceleration on light arms (a hobby-servo arm's 0.03 kg*m^2 joints would
+            otherwise keep most of their dry friction uncompensated near the target).
         torque_margin: fraction of each torque limit the MPC leaves unused, for the change of
             M(q), bias and damping torque within a held period (measured on the paper's arm: 0.1
             cuts clamped substeps from 2.3 % to well under 1 % at unchanged success).
@@ -81,7 +102,8 @@ class ArmSim:
         self._damping = robot.damping
         self.friction_compensation = friction_compensation and actuation == "computed_torque"
         self._friction = robot.frictionloss if self.friction_compensation else np.zeros(self.n)
-        self._inv_friction_eps = 1.0 / friction_eps
+        m0 = robot.model.dof_M0[self._didx]
+        self._inv_friction_eps = [1.0 / min(friction_eps, FRICTION_EPS_ACC * float(v)) for v in m0]
         self._act_view = _as_view(self._aidx)
         # plain-float copies for the substep loop
         self._dof_list = [int(j) for j in self._didx]
@@ -95,14 +117,53 @@ class ArmSim:
         self._full_m = np.zeros((self.model.nv, self.model.nv))
         self._step1_done = False
         self._bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        # the MPC solve status of the last decision taken on this simulation (None: no MPC acted)
+        self.last_solved: bool | None = None
+        # affine actuators (anything but plain motors, or held non-arm actuators): the general loop
+        self._affine = not robot.plain_motors or any(h.mode != "servo" for h in robot.held)
+        self._act_params = [self._params(a) for a in robot.actuators]
+        m = self.model
+        self._jnt_frc = []
+        for j in robot.joints:
+            if hasattr(m, "jnt_actfrclimited") and m.jnt_actfrclimited[j.joint_id]:
+                lo, hi = (float(v) for v in m.jnt_actfrcrange[j.joint_id])
+            else:
+                lo, hi = -math.inf, math.inf
+            self._jnt_frc.append((lo, hi))
+        self._held_loop = [
+            (h.actuator.actuator_id, self._params(h.actuator), h.qpos_adr, h.dof_adr, h.mode,
+             float(m.dof_M0[h.dof_adr]), float(m.dof_damping[h.dof_adr]))
+            for h in robot.held
+            if h.mode != "servo"
+        ]  # fmt: skip
+        self._hold_q0: list[float] = [0.0] * len(self._held_loop)
+
+    @staticmethod
+    def _params(act) -> tuple[float, ...]:
+        g0, g1, g2 = act.gain
+        b0, b1, b2 = act.bias
+        return (g0, g1, g2, b0, b1, b2, act.gear, *act.ctrl_range, *act.force_range)
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray, qd: np.ndarray | None = None) -> None:
-        mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[self._qidx] = q
-        self.data.qvel[self._didx] = 0.0 if qd is None else qd
-        mujoco.mj_step1(self.model, self.data)
+        """Everything at home (the ``home`` keyframe, else ``qpos0``), the arm at ``(q, qd)``."""
+        m, d = self.model, self.data
+        if self.robot.home_key >= 0:
+            mujoco.mj_resetDataKeyframe(m, d, self.robot.home_key)
+        else:
+            mujoco.mj_resetData(m, d)
+        d.qpos[self._qidx] = q
+        d.qvel[self._didx] = 0.0 if qd is None else qd
+        mujoco.mj_step1(m, d)
         self._step1_done = True
+        self.last_solved = None
+        for h in self.robot.held:  # a servo holds its initial length: force 0 there
+            a = h.actuator
+            if h.mode == "servo":
+                length = float(d.actuator_length[a.actuator_id])
+                c = -(a.bias[0] + a.bias[1] * length) / a.gain[0]
+                d.ctrl[a.actuator_id] = min(max(c, a.ctrl_range[0]), a.ctrl_range[1])
+        self._hold_q0 = [float(d.qpos[adr]) for _, _, adr, *_ in self._held_loop]
 
     def state(self) -> np.ndarray:
         """``[q, qd]`` (2n,) of the arm joints."""
@@ -140,9 +201,30 @@ class ArmSim:
         else:
             offset = bias + self._damping * self.data.qvel[self._didx]
             tmap = self.mass_matrix()
-        # the friction feed-forward may take up to f; the margin absorbs drift within the period
-        room = self._limit * (1.0 - self.torque_margin) - self._friction
-        return tmap, -room - offset, room - offset
+        if not self._affine:
+            # the friction feed-forward may take up to f; the margin absorbs drift within the period
+            room = self._limit * (1.0 - self.torque_margin) - self._friction
+            return tmap, -room - offset, room - offset
+        t_lo, t_hi = self.torque_interval()
+        both = np.isfinite(t_lo) & np.isfinite(t_hi)
+        mid = np.where(both, 0.5 * (t_lo + t_hi), 0.0)
+        half = np.where(both, 0.5 * (t_hi - t_lo), np.inf)
+        room = half * (1.0 - self.torque_margin) - self._friction
+        lo = np.where(both, mid - room, t_lo + self._friction)
+        hi = np.where(both, mid + room, t_hi - self._friction)
+        return tmap, lo - offset, hi - offset
+
+    def torque_interval(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) (n,): the joint torques each arm actuator can apply at the current state."""
+        self._ensure_step1()
+        d = self.data
+        lo, hi = np.empty(self.n), np.empty(self.n)
+        for k, act in enumerate(self.robot.actuators):
+            a = act.actuator_id
+            lo[k], hi[k] = act.torque_interval(float(d.actuator_length[a]), float(d.actuator_velocity[a]))
+            j_lo, j_hi = self._jnt_frc[k]
+            lo[k], hi[k] = max(lo[k], j_lo), min(hi[k], j_hi)
+        return lo, hi
 
     # ------------------------------------------------------------------ stepping
     def step(self, u: np.ndarray) -> StepInfo:
@@ -154,6 +236,8 @@ class ArmSim:
         """
         if not np.all(np.isfinite(u)):
             return StepInfo(torque=np.full(self.n, np.nan), saturated=0, unstable=True)
+        if self._affine:
+            return self._step_affine(u)
         m, d = self.model, self.data
         bias, qvel, ctrl = d.qfrc_bias, d.qvel, d.ctrl
         computed = self.actuation == "computed_torque"
@@ -170,7 +254,7 @@ class ArmSim:
         step1, step2, mul_m = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_mulM
         torque_sum = [0.0] * self.n
         ctrl_out = [0.0] * self.n
-        saturated = 0
+        sat = [0] * self.n
         warn0 = d.warning[self._bad_qacc].number
         for _ in range(self.substeps):
             if not self._step1_done:
@@ -186,19 +270,25 @@ class ArmSim:
                     mu = mu_all[j]
                     tau = mu + b[j] + damping[k] * v[j]
                     if friction[k]:
-                        tau += friction[k] * tanh(mu * inv_eps)
+                        tau += friction[k] * tanh(mu * inv_eps[k])
                 else:
                     tau = u_list[k] + b[j]
                 lim = limits[k]
                 if tau > lim:
-                    tau, saturated = lim, saturated + 1
+                    tau = lim
+                    sat[k] += 1
                 elif tau < -lim:
-                    tau, saturated = -lim, saturated + 1
+                    tau = -lim
+                    sat[k] += 1
                 torque_sum[k] += tau
                 ctrl_out[k] = tau * inv_gear[k]
             ctrl[av] = ctrl_out
             step2(m, d)
-        step1(m, d)  # M and bias of the new state, ready for the next decision
+        return self._finish(torque_sum, sat, warn0)
+
+    def _finish(self, torque_sum: list[float], sat: list[int], warn0: int) -> StepInfo:
+        m, d = self.model, self.data
+        mujoco.mj_step1(m, d)  # M and bias of the new state, ready for the next decision
         self._step1_done = True
         unstable = bool(
             d.warning[self._bad_qacc].number > warn0
@@ -206,4 +296,85 @@ class ArmSim:
             or not np.all(np.isfinite(d.qvel[self._didx]))
         )
         torque = np.array(torque_sum) / self.substeps
-        return StepInfo(torque=torque, saturated=saturated, unstable=unstable)
+        return StepInfo(torque=torque, saturated=sum(sat), unstable=unstable, saturated_joints=tuple(sat))
+
+    def _step_affine(self, u: np.ndarray) -> StepInfo:
+        """The substep loop for affine actuators: each one's own law inverted at every substep."""
+        m, d = self.model, self.data
+        bias, qvel, qpos, ctrl = d.qfrc_bias, d.qvel, d.qpos, d.ctrl
+        act_len, act_vel = d.actuator_length, d.actuator_velocity
+        computed = self.actuation == "computed_torque"
+        dofs, acts = self._dof_list, [int(a) for a in self._aidx]
+        params, jfrc = self._act_params, self._jnt_frc
+        damping, friction, inv_eps = self._damping_list, self._friction_list, self._inv_friction_eps
+        held, hold_q0 = self._held_loop, self._hold_q0
+        w, w2 = HOLD_OMEGA, HOLD_OMEGA * HOLD_OMEGA
+        joints = range(self.n)
+        u_list = [float(v) for v in u]
+        vec, res = self._vec, self._res
+        if computed:
+            vec[:] = 0.0
+            vec[self._didx] = u
+        tanh, inf = math.tanh, math.inf
+        step1, step2, mul_m = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_mulM
+        torque_sum = [0.0] * self.n
+        sat = [0] * self.n
+        warn0 = d.warning[self._bad_qacc].number
+        for _ in range(self.substeps):
+            if not self._step1_done:
+                step1(m, d)
+            self._step1_done = False
+            b = bias.tolist()
+            lengths, velocities = act_len.tolist(), act_vel.tolist()
+            if computed:
+                mul_m(m, d, res, vec)
+                mu_all, v = res.tolist(), qvel.tolist()
+            for k in joints:
+                j = dofs[k]
+                if computed:
+                    mu = mu_all[j]
+                    tau = mu + b[j] + damping[k] * v[j]
+                    if friction[k]:
+                        tau += friction[k] * tanh(mu * inv_eps[k])
+                else:
+                    tau = u_list[k] + b[j]
+                a = acts[k]
+                g0, g1, g2, b0, b1, b2, gear, c_lo, c_hi, f_lo, f_hi = params[k]
+                length, vel = lengths[a], velocities[a]
+                gain = g0 + g1 * length + g2 * vel
+                off = b0 + b1 * length + b2 * vel
+                if gain:
+                    f1, f2 = gain * c_lo + off, gain * c_hi + off
+                    if f1 > f2:
+                        f1, f2 = f2, f1
+                else:
+                    f1 = f2 = off
+                f1 = min(max(f1, f_lo), f_hi)
+                f2 = min(max(f2, f_lo), f_hi)
+                t1, t2 = (gear * f1, gear * f2) if gear > 0 else (gear * f2, gear * f1)
+                j_lo, j_hi = jfrc[k]
+                if j_lo > -inf or j_hi < inf:
+                    t1, t2 = max(t1, j_lo), min(t2, j_hi)
+                if tau > t2:
+                    tau = t2
+                    sat[k] += 1
+                elif tau < t1:
+                    tau = t1
+                    sat[k] += 1
+                torque_sum[k] += tau
+                ctrl[a] = (tau / gear - off) / gain if gain else 0.0
+            for i, (a, prm, adr, dof, mode, m0, damp) in enumerate(held):
+                g0, g1, g2, b0, b1, b2, gear, c_lo, c_hi, f_lo, f_hi = prm
+                length, vel = lengths[a], velocities[a]
+                gain = g0 + g1 * length + g2 * vel
+                off = b0 + b1 * length + b2 * vel
+                if mode == "free":
+                    force = 0.0
+                else:  # hold: gravity-compensated PD through the actuator's own law
+                    qd = qvel[dof]
+                    force = (b[dof] + damp * qd + m0 * (w2 * (hold_q0[i] - qpos[adr]) - 2.0 * w * qd)) / gear
+                    force = min(max(force, f_lo), f_hi)
+                c = (force - off) / gain if gain else 0.0
+                ctrl[a] = min(max(c, c_lo), c_hi)
+            step2(m, d)
+        return self._finish(torque_sum, sat, warn0)

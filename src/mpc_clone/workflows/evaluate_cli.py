@@ -14,25 +14,33 @@ from rich.table import Table
 
 from mpc_clone import paper
 from mpc_clone.core.evaluation import EvalConfig, EvalResult, cost_ratio, evaluate, expert_factory, expert_reference
-from mpc_clone.core.robot import Robot
+from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION
 
 
-def resolve_controller(policy: str, robot_path: str | None, site: str, actuation: str | None):
+def resolve_controller(
+    policy: str,
+    robot_path: str | None,
+    site: str,
+    actuation: str | None,
+    joints: list[str] | None = None,
+    non_arm: str | None = None,
+):
     """(robot, factory, name, actuation, control period) for ``expert`` or a checkpoint path."""
+    arm = {"joints": joints, "non_arm": non_arm or DEFAULT_NON_ARM}
     if policy == "expert":
-        return Robot(robot_path, site=site), None, "expert", actuation or DEFAULT_ACTUATION, None
+        return Robot(robot_path, site=site, **arm), None, "expert", actuation or DEFAULT_ACTUATION, None
     path = Path(policy)
     if path.suffix == ".ckpt" or path.is_file():
         from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
 
         meta = checkpoint_meta(path)
         if robot_path is not None:
-            robot = Robot(robot_path, site=site)
-        elif meta.get("robot_mjcf"):
-            robot = Robot(xml=meta["robot_mjcf"], site=meta.get("site", site))
+            robot = Robot(robot_path, site=site, **arm)
+        elif meta.get("robot_mjcf"):  # the model (text, assets, joint selection) the data was made with
+            robot = Robot.from_header(meta, site=site)
         else:
-            robot = Robot(None, site=site)
+            robot = Robot(None, site=site, **arm)
         return (
             robot,
             partial(load_checkpoint_policy, str(path)),
@@ -53,8 +61,10 @@ def run_evaluate(
     actuation: str | None = None,
     latency_decisions: int = 2000,
     render: int = 0,
+    joints: list[str] | None = None,
+    non_arm: str | None = None,
 ) -> tuple[EvalResult, dict[str, Any]]:
-    robot, factory, name, mode, period = resolve_controller(policy, robot_path, site, actuation)
+    robot, factory, name, mode, period = resolve_controller(policy, robot_path, site, actuation, joints, non_arm)
     plant = {"actuation": mode} | ({"control_period": float(period)} if period else {})
     cfg = replace(cfg, expert=replace(cfg.expert, **plant), record_qpos=render)
     if factory is None:  # the expert, on the plant being evaluated
@@ -73,6 +83,9 @@ def run_evaluate(
             expert = expert_reference(robot, cfg, latency_decisions)
         result.summary["cost_ratio"] = cost_ratio(result.episodes, expert)
     render_table(console, result.summary, expert)
+    render_stops(console, result.summary)
+    if name != "expert":
+        render_stops(console, expert)
     if out:
         payload = json.loads(result.to_json())
         payload["expert_reference"] = {k: v for k, v in expert.items() if k != "per_episode"}
@@ -89,6 +102,22 @@ def run_evaluate(
         if render_episodes(robot, episodes[:render], gif) is not None:
             console.print(f"wrote {gif}")
     return result, expert
+
+
+def render_stops(console: Console, summary: dict[str, Any]) -> None:
+    """Why episodes ended 1 cm or more from their target, and how many target draws were rejected."""
+    who = summary.get("controller", "controller")
+    reasons = summary.get("stop_reasons")
+    if reasons is not None:
+        text = ", ".join(f"{k} {v}" for k, v in reasons.items()) if reasons else "none"
+        console.print(f"{who}: episodes ending >= 1 cm from their target, by reason: {text}")
+    rej = summary.get("target_rejection")
+    if rej and rej.get("draws"):
+        by = ", ".join(f"{k} {v}" for k, v in (rej.get("by_reason") or {}).items())
+        console.print(
+            f"{who}: targets: {rej['draws']} draws for {rej['kept']} kept, {100 * rej['rejection_rate']:.1f} %"
+            f" rejected{f' ({by})' if by else ''}"
+        )
 
 
 def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any]) -> None:

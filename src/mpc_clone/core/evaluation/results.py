@@ -12,6 +12,8 @@ import numpy as np
 
 from mpc_clone.core.evaluation.config import SETTLE_STEPS, EvalConfig
 from mpc_clone.core.robot import Robot
+from mpc_clone.core.stall import count_reasons
+from mpc_clone.core.targets import rejection_summary
 
 # one-sided 95 % normal quantile for the Wilson lower confidence bound
 Z_95_ONE_SIDED = 1.6448536269514722
@@ -32,6 +34,13 @@ class EpisodeResult:
     # steps plus |x_T - x_ref|_QN^2, x_ref = [q_des, 0], u the applied action; inf when failed
     cost: float = math.nan
     qpos: list[list[float]] | None = None  # (steps + 1, nq) when recorded
+    # why the episode ended 1 cm or more from its target ('' otherwise; see core/stall.py), the
+    # control step of its stall, and the target draws its sampler rejected (by reason)
+    stop_reason: str = ""
+    stop_detail: str = ""
+    stop_step: int | None = None
+    target_draws: int = 1
+    target_rejected: dict[str, int] = field(default_factory=dict)
     # trajectories (``record_trajectories``): NaN after a failure
     states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 2n)
     ee_pos: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 3)
@@ -142,6 +151,9 @@ def summarize(
         "mean_tracking_error_m": float(np.nanmean(tracking)),
         "failed_episodes": int((~ok).sum()),
         "failure_reasons": reasons,
+        # episodes ending 1 cm or more from their target, by reason (core/stall.py)
+        "stop_reasons": count_reasons([r.stop_reason for r in results]),
+        "target_rejection": rejection_summary((r.target_draws, r.target_rejected) for r in results),
         "median_cost": float(np.median(costs)) if n else math.nan,
         "mujoco_warnings": int(warnings),
         "saturated_substeps": int(sum(r.saturated for r in results)),

@@ -23,6 +23,7 @@ from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.mpc import cost_weights
 from mpc_clone.core.parallel import check_picklable, make_pool
 from mpc_clone.core.robot import Robot
+from mpc_clone.core.stall import EpisodeMonitor
 from mpc_clone.core.targets import make_sampler
 
 ControllerFactory = Callable[[Robot], Any]
@@ -46,6 +47,9 @@ def run_batch(
     x_ref = np.array([np.concatenate([s.target.ik.q, np.zeros(n)]) for s in specs])
     w_q, w_r, w_qn = (np.diag(m) for m in cost_weights(n, cfg.expert.mpc))
     controller.reset(specs)
+    # why an episode stops short (stall diagnosis); rollouts run on, reasons go to the results
+    monitors = [EpisodeMonitor(robot, s.target.ik.q, s.target.ik.converged, s.target.ik.residual,
+                               substeps=sim.substeps) for s, sim in zip(specs, sims, strict=True)]  # fmt: skip
     errors = np.full((batch, steps + 1), np.nan)
     cost = np.zeros(batch)
     failed: list[str | None] = [None] * batch
@@ -91,6 +95,8 @@ def run_batch(
                 traj["saturated_steps"][b, t] = info.saturated
             if info.unstable:
                 failed[b], active[b] = f"unstable simulation at step {t}", False
+            else:
+                monitors[b].update(t, errors[b, t], sim.data, info, sim.last_solved)
     warnings = sum(int(w.number) for sim in sims for w in sim.data.warning)
     results = []
     for b, spec in enumerate(specs):
@@ -100,6 +106,7 @@ def run_batch(
             inside = np.nonzero(e < tol)[0]
             first[str(tol)] = int(inside[0]) if len(inside) else None
         ok = failed[b] is None
+        why = monitors[b].result(float(e[-1]) if ok else math.inf, sims[b].data, failed[b])
         results.append(
             EpisodeResult(
                 index=spec.index,
@@ -112,6 +119,11 @@ def run_batch(
                 saturated=int(saturated[b]),
                 ik_time_s=ik_time,
                 cost=float(cost[b]) if ok else math.inf,
+                stop_reason=why.reason,
+                stop_detail=why.detail,
+                stop_step=why.step,
+                target_draws=spec.target.draws,
+                target_rejected=dict(spec.target.rejected),
                 qpos=qpos.get(b),
                 q_target=spec.target.ik.q.copy() if traj is not None else None,
                 **({k: v[b] for k, v in traj.items()} if traj is not None else {}),
