@@ -16,6 +16,14 @@ from mpc_clone import paper
 from mpc_clone.core.evaluation import EvalResult
 
 
+def _log_if_positive(ax: Any, axis: str) -> None:
+    """Log scale when the plotted data has a positive finite value (a failed episode's error is inf)."""
+    data = [line.get_xdata() if axis == "x" else line.get_ydata() for line in ax.get_lines()]
+    values = np.concatenate([np.asarray(d, dtype=float) for d in data]) if data else np.array([])
+    if np.any(np.isfinite(values) & (values > 0)):
+        (ax.set_xscale if axis == "x" else ax.set_yscale)("log")
+
+
 def _figure() -> tuple[Figure, Any]:
     fig = Figure(figsize=(6, 3.5))
     return fig, fig.subplots()
@@ -52,7 +60,7 @@ def error_cdf_figure(policy: EvalResult, expert_finals: list[float]) -> Figure:
     ):
         v = np.sort(np.asarray(finals, dtype=float)) * 100
         ax.step(v, np.arange(1, len(v) + 1) / max(len(v), 1), where="post", label=label)
-    ax.set_xscale("log")
+    _log_if_positive(ax, "x")
     ax.set_xlabel("final end-effector error (cm)")
     ax.set_ylabel("fraction of episodes")
     for tol in policy.summary["success_rate"]:
@@ -88,7 +96,7 @@ def error_over_time_figure(policy: EvalResult, expert_episodes: list[dict], coun
         ax.plot(np.asarray(ep.errors) * 100, color=c, label=f"episode {ep.index}")
         if i < len(expert_episodes):
             ax.plot(np.asarray(expert_episodes[i]["errors"]) * 100, color=c, ls="--", lw=0.8)
-    ax.set_yscale("log")
+    _log_if_positive(ax, "y")
     ax.set_xlabel("control step")
     ax.set_ylabel("end-effector error (cm)")
     ax.set_title("error over time (solid: policy, dashed: expert)")
@@ -100,9 +108,11 @@ def error_over_time_figure(policy: EvalResult, expert_episodes: list[dict], coun
 def evaluation_figures(policy: EvalResult, expert: dict[str, Any]) -> dict[str, Figure]:
     """All four figures, keyed by artifact file name."""
     expert_eps = expert.get("per_episode", [])
-    return {
+    figures = {
         "success_by_tolerance.png": success_figure(policy.summary, expert),
         "final_error_cdf.png": error_cdf_figure(policy, [e["final_error"] for e in expert_eps]),
-        "latency.png": latency_figure(policy.summary, expert),
         "error_over_time.png": error_over_time_figure(policy, expert_eps),
     }
+    if policy.summary.get("latency_us"):  # not measured when latency_decisions = 0
+        figures["latency.png"] = latency_figure(policy.summary, expert)
+    return figures

@@ -1,0 +1,76 @@
+"""`mpc-clone dagger` end to end at a tiny size: a round collected, a child fit, selection on validation."""
+
+import json
+
+import mlflow
+from rich.console import Console
+
+from mpc_clone.core.dataset import iter_episodes, validate
+from mpc_clone.workflows.cli import main
+from mpc_clone.workflows.dagger import DaggerSettings, run_dagger
+from mpc_clone.workflows.train_cli import cli_main, config_path
+
+CONFIG = config_path("mlp_small")
+
+TINY_FIT = ["--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1"]
+TINY_FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
+TINY_FIT += ["--trainer.callbacks.every_n_epochs", "null"]
+
+
+def _checkpoint(tiny_dataset, tmp_path, uri):
+    args = ["fit", "--config", CONFIG, "--data.path", str(tiny_dataset)]
+    args += [
+        "--data.observation",
+        "joint_error",
+        "--trainer.max_epochs",
+        "1",
+        "--checkpoint.root",
+        str(tmp_path / "ck"),
+    ]
+    args += ["--trainer.logger.init_args.tracking_uri", uri, "--trainer.callbacks.episodes", "2"]
+    return cli_main(args + TINY_FIT).trainer.checkpoint_callback.best_model_path
+
+
+def test_a_dagger_round_end_to_end(tiny_dataset, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    ckpt = _checkpoint(tiny_dataset, tmp_path, uri)
+    s = DaggerSettings(
+        checkpoint=ckpt,
+        data=[str(tiny_dataset)],
+        config=CONFIG,
+        out=str(tmp_path / "rounds"),
+        rounds=1,
+        episodes=2,
+        betas=[0.5],
+        max_epochs=1,
+        val_episodes=2,
+        workers=1,
+        eval_episodes=2,
+        tracking_uri=uri,
+        extra_args=TINY_FIT + ["--checkpoint.root", str(tmp_path / "ck")],
+    )
+    result = run_dagger(Console(width=160), s)
+    (round1,) = [tmp_path / "rounds" / "round-1.h5"]
+    info = validate([tiny_dataset, round1])
+    assert info.origins == {"expert": 20, "dagger round 1": 2}
+    recs = list(iter_episodes(round1))
+    assert all(r.attrs["beta"] == 0.5 and len(r) == 150 for r in recs)
+    history = result["history"]
+    assert [h["round"] for h in history] == [0, 1] and history[1]["labels"] == history[0]["labels"] + 300
+    assert result["selected"]["round"] in (0, 1)
+    client = mlflow.MlflowClient(uri)
+    exp = client.get_experiment_by_name("dagger")
+    runs = client.search_runs([exp.experiment_id])
+    parent = next(r for r in runs if r.info.run_id == result["parent_run_id"])
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    assert len(children) == 1 and children[0].data.tags["dagger_round"] == "1"
+    assert len(client.get_metric_history(parent.info.run_id, "expert_labels")) == 2
+    local = client.download_artifacts(parent.info.run_id, "dagger.json", str(tmp_path))
+    assert json.loads(open(local).read())["selected"]["checkpoint"] == result["selected"]["checkpoint"]
+
+
+def test_dagger_cli_refuses_bad_input(tmp_path, capsys):
+    args = ["dagger", "--checkpoint", str(tmp_path / "none.ckpt"), "--data", str(tmp_path / "x.h5")]
+    assert main(args + ["--config", CONFIG]) == 2
+    assert "checkpoint not found" in capsys.readouterr().out
