@@ -16,6 +16,7 @@ import lightning.pytorch as L
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 
+from mpc_clone.core.robot import ROBOT_HEADER_KEYS
 from mpc_clone.lightning_modules.closed_loop import CKPT_KEY
 from mpc_clone.lightning_modules.injected import class_path
 
@@ -39,11 +40,12 @@ def run_metadata(trainer: L.Trainer, pl_module: L.LightningModule | None = None)
         )
     dm = getattr(trainer, "datamodule", None)
     if dm is not None:
-        for key in ("view", "window", "observation", "fingerprint", "n_joints"):
+        for key in ("view", "window", "observation", "fingerprint", "n_joints", "split_seed"):
             if hasattr(dm, key):
                 meta[key] = getattr(dm, key)
         header = getattr(dm, "header", {}) or {}
-        for key in ("robot_sha256", "actuation", "control_period", "robot_mjcf", "site"):
+        # the robot (with its assets and joint selection), the plant, and the expert of the labels
+        for key in (*ROBOT_HEADER_KEYS, "actuation", "control_period", "expert_params", "split_seed"):
             if key in header:
                 value = header[key]
                 meta[key] = value.item() if hasattr(value, "item") else value

@@ -212,10 +212,12 @@ class MPCDataModule(L.LightningDataModule):
             "obs_std": obs.std(0).double(),
             "act_mean": act.mean(0).double(),
             "act_std": act.std(0).double(),
+            "act_min": act.min(0).values.double(),
+            "act_max": act.max(0).values.double(),
         }
 
     def normalization_stats(self) -> dict[str, torch.Tensor]:
-        """Observation and action mean/std of the training split (valid steps only)."""
+        """Observation and action mean/std and the label range of the training split (valid steps only)."""
         if self._stats is None:
             self.setup()
         assert self._stats is not None

@@ -36,6 +36,8 @@ class ModulePolicy:
         self.window = int(module.window)
         self.input_dim = int(module.input_dim)
         self.name = name or module.arch
+        bounds = module.action_bounds
+        self.action_bounds = None if bounds is None else tuple(b.detach().cpu().numpy() for b in bounds)
 
     def reset(self, batch_size: int) -> None:
         self.module.reset_state(batch_size)

@@ -106,6 +106,10 @@ class BCPolicy(L.LightningModule):
         self.obs_norm = Normalizer(self.input_dim)
         self.act_norm = Normalizer(self.output_dim)
         self.register_buffer("stats_set", torch.tensor(False))
+        # the output clamp of closed-loop control (step) and of every exported runtime: the range of
+        # the expert's labels in the training split, which the MPC kept feasible for the actuators
+        self.register_buffer("act_low", torch.full((self.output_dim,), -torch.inf))
+        self.register_buffer("act_high", torch.full((self.output_dim,), torch.inf))
         self.train_metrics = make_metrics(self.output_dim, prefix="train/")
         self.val_metrics = make_metrics(self.output_dim, prefix="val/")
         self.test_metrics = make_metrics(self.output_dim, prefix="test/")
@@ -121,7 +125,15 @@ class BCPolicy(L.LightningModule):
         return type(self.net).__name__
 
     # ----------------------------------------------------------------- normalisation
-    def set_normalization(self, obs_mean: Tensor, obs_std: Tensor, act_mean: Tensor, act_std: Tensor) -> None:
+    def set_normalization(
+        self,
+        obs_mean: Tensor,
+        obs_std: Tensor,
+        act_mean: Tensor,
+        act_std: Tensor,
+        act_min: Tensor | None = None,
+        act_max: Tensor | None = None,
+    ) -> None:
         """Set the observation/action statistics (training split) and mark them as set.
 
         Args:
@@ -129,10 +141,22 @@ class BCPolicy(L.LightningModule):
             obs_std: Observation standard deviation ``[d]``.
             act_mean: Action mean ``[n]``.
             act_std: Action standard deviation ``[n]``.
+            act_min: Smallest label per joint ``[n]``: the lower output clamp of ``step``.
+            act_max: Largest label per joint ``[n]``: the upper output clamp of ``step``.
         """
         self.obs_norm.set_stats(obs_mean, obs_std)
         self.act_norm.set_stats(act_mean, act_std)
+        if act_min is not None and act_max is not None:
+            self.act_low.copy_(torch.as_tensor(act_min).reshape(-1).to(self.act_low))
+            self.act_high.copy_(torch.as_tensor(act_max).reshape(-1).to(self.act_high))
         self.stats_set.fill_(True)
+
+    @property
+    def action_bounds(self) -> tuple[Tensor, Tensor] | None:
+        """``(low, high)`` of the output clamp, or ``None`` when no bounds were set."""
+        if not (torch.isfinite(self.act_low).all() and torch.isfinite(self.act_high).all()):
+            return None
+        return self.act_low, self.act_high
 
     def setup(self, stage: str) -> None:
         """Take the normalisation statistics from the datamodule unless they are already set.
@@ -155,7 +179,8 @@ class BCPolicy(L.LightningModule):
         missing = [k for k in _STAT_KEYS if k not in stats]
         if missing:
             raise KeyError(f"normalization_stats() is missing {missing}")
-        self.set_normalization(**{k: stats[k] for k in _STAT_KEYS})
+        bounds = {k: stats[k] for k in ("act_min", "act_max") if k in stats}
+        self.set_normalization(**{k: stats[k] for k in _STAT_KEYS}, **bounds)
 
     def _check_data(self, datamodule: Any) -> None:
         """Refuse a datamodule whose view, window or observation this policy cannot consume."""
@@ -200,8 +225,12 @@ class BCPolicy(L.LightningModule):
 
     @torch.no_grad()
     def step(self, obs: Tensor) -> Tensor:
-        """One closed-loop control step: raw ``obs [B, d]`` to raw ``act [B, n]`` (no gradients);
-        a recurrent net carries its hidden state from one call to the next."""
+        """One closed-loop control step: raw ``obs [B, d]`` to raw ``act [B, n]`` (no gradients),
+        clamped to the training labels' range (:attr:`action_bounds`), as every exported runtime
+        clamps; a recurrent net carries its hidden state from one call to the next."""
+        return torch.maximum(torch.minimum(self._step(obs), self.act_high), self.act_low)
+
+    def _step(self, obs: Tensor) -> Tensor:
         if not self.recurrent:
             return self(obs)
         if obs.dim() != 2:

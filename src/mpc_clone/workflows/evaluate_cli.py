@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from mpc_clone import paper
+from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import EvalConfig, EvalResult, cost_ratio, evaluate, expert_factory, expert_reference
 from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION
@@ -31,6 +32,29 @@ def resolve_controller(
     if policy == "expert":
         return Robot(robot_path, site=site, **arm), None, "expert", actuation or DEFAULT_ACTUATION, None
     path = Path(policy)
+    from mpc_clone.core.exported import FORMAT_OF_SUFFIX, is_exported
+
+    if is_exported(path) or path.suffix in FORMAT_OF_SUFFIX:  # exported: no Lightning import on this path
+        import json
+
+        from mpc_clone.core.exported import load_exported, read_manifest
+
+        manifest, folder = read_manifest(path)
+        if robot_path is not None:
+            robot = Robot(robot_path, site=site, **arm)
+        elif (folder / "robot.json").is_file():
+            robot = Robot.from_header(json.loads((folder / "robot.json").read_text()), site=site)
+        else:
+            robot = Robot(None, site=site, **arm)
+        fmt = None if path.is_file() else "numpy"
+        name = f"{manifest.get('name', folder.name)} [{'numpy' if fmt else path.suffix.lstrip('.')}]"
+        return (
+            robot,
+            partial(load_exported, str(path), fmt, name=name),
+            name,
+            actuation or manifest.get("actuation", DEFAULT_ACTUATION),
+            manifest.get("control_period"),
+        )
     if path.suffix == ".ckpt" or path.is_file():
         from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
 
@@ -48,7 +72,10 @@ def resolve_controller(
             actuation or meta.get("actuation", DEFAULT_ACTUATION),
             meta.get("control_period"),
         )
-    raise FileNotFoundError(f"--policy must be 'expert' or a checkpoint file (.ckpt); not found: {policy}")
+    raise InputError(
+        f"--policy must be 'expert', a checkpoint (.ckpt) or an exported policy (a directory written by"
+        f" `mpc-clone export`, or its .npz/.onnx/.pt); not found: {policy}"
+    )
 
 
 def run_evaluate(

@@ -108,6 +108,7 @@ class PolicyController:
                 f" {d}: is --robot the arm the policy was trained on?"
             )
         self._reset = getattr(policy, "reset", None)
+        self.action_bounds = getattr(policy, "action_bounds", None)  # (low, high) of its output clamp
 
     def reset(self, episodes: Sequence[EpisodeSpec]) -> None:
         self._builder.reset(

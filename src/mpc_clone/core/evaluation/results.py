@@ -30,6 +30,7 @@ class EpisodeResult:
     failed: str | None  # reason when the episode broke (non-finite action, unstable simulation)
     saturated: int
     ik_time_s: float
+    action_bound_steps: int = 0  # steps at which the policy's output clamp bound (any joint)
     # closed-loop cost on the MPC's own objective: sum of |x - x_ref|_Q^2 + |u|_R^2 over the
     # steps plus |x_T - x_ref|_QN^2, x_ref = [q_des, 0], u the applied action; inf when failed
     cost: float = math.nan
@@ -157,6 +158,8 @@ def summarize(
         "median_cost": float(np.median(costs)) if n else math.nan,
         "mujoco_warnings": int(warnings),
         "saturated_substeps": int(sum(r.saturated for r in results)),
+        # control steps at which a policy's output clamp (the training labels' range) bound
+        "action_bound_steps": int(sum(r.action_bound_steps for r in results)),
         "ik_time_us_per_target": float(results[0].ik_time_s * 1e6) if results else 0.0,
         "latency_us": {k: latency[k] for k in ("p50", "p95", "p99", "mean")} if latency else None,
         "latency_decisions": latency.get("decisions") if latency else None,

@@ -55,6 +55,8 @@ def run_batch(
     failed: list[str | None] = [None] * batch
     active = np.ones(batch, dtype=bool)
     saturated = np.zeros(batch, dtype=np.int64)
+    bounds = getattr(controller, "action_bounds", None)  # a policy's output clamp: count where it binds
+    bound_steps = np.zeros(batch, dtype=np.int64)
     record = [b for b, spec in enumerate(specs) if spec.index < cfg.record_qpos]
     qpos: dict[int, list[list[float]]] = {b: [] for b in record}
     traj = None
@@ -81,6 +83,9 @@ def run_batch(
             cost[active] += (dx[active] ** 2) @ w_qn
             break
         actions = controller.act(StepBatch(states, ee, sims, active.copy()))
+        if bounds is not None:
+            with np.errstate(invalid="ignore"):
+                bound_steps += active & np.any((actions <= bounds[0]) | (actions >= bounds[1]), axis=1)
         for b, sim in enumerate(sims):
             if not active[b]:
                 continue
@@ -117,6 +122,7 @@ def run_batch(
                 steps_to_first_entry=first,
                 failed=failed[b],
                 saturated=int(saturated[b]),
+                action_bound_steps=int(bound_steps[b]),
                 ik_time_s=ik_time,
                 cost=float(cost[b]) if ok else math.inf,
                 stop_reason=why.reason,

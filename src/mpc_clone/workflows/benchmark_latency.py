@@ -1,0 +1,200 @@
+"""`mpc-clone benchmark latency [CKPT|EXPORT]`: decision latency of the MPCs and of the policy in
+every runtime, side by side in one process on one thread.
+
+Every implementation decides on the same states of real expert episodes (the validation seed),
+round robin: state ``i`` is decided by each implementation in turn before state ``i + 1``, so
+every row sees the same machine load. A decision is, for the MPCs, one solve of the QP the
+expert meets at that state (ours with the torque rows; the paper's ``Opti("conic")`` formulation
+with box bounds and OSQP's default settings, as it ran); for a policy, one call of the runtime
+on a prebuilt observation (``[1, d]`` float32). ``--batch B`` instead times ``B`` observations
+per call and reports decisions per second (evaluation at scale).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
+from mpc_clone.core.evaluation.latency import expert_states
+from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.exported import is_exported, load_exported, read_manifest
+from mpc_clone.core.mpc import LinearMPC
+from mpc_clone.core.mpc_reference import ReferenceMPC
+from mpc_clone.core.observation import build_observations
+from mpc_clone.core.robot import Robot
+
+ROWS = {
+    "paper_mpc": "paper's MPC: Opti('conic'), box bounds, OSQP defaults",
+    "fast_mpc": "fast MPC: condensed QP, torque rows (ours)",
+    "eager": "policy: eager PyTorch (LightningModule.step)",
+    "torchscript": "policy: TorchScript (traced, frozen)",
+    "onnx": "policy: ONNX Runtime (1 thread, sequential, all optimisations)",
+    "numpy": "policy: NumPy (policy.npz)",
+}
+
+
+def _percentiles(t: np.ndarray) -> dict[str, float]:
+    us = t * 1e6
+    return {
+        "p50": float(np.percentile(us, 50)),
+        "p95": float(np.percentile(us, 95)),
+        "p99": float(np.percentile(us, 99)),
+        "mean": float(us.mean()),
+    }
+
+
+def _problems(robot: Robot, spec: ExpertSpec, states: list[tuple[Any, np.ndarray, np.ndarray]]):
+    """The QP (x0, x_ref, torque map, lo, hi) the expert meets at each state."""
+    sim = spec.make_sim(robot)
+    out = []
+    for ep, xs, _ in states:
+        x_ref = np.concatenate([ep.target.ik.q, np.zeros(robot.n)])
+        for x in xs:
+            sim.reset(x[: robot.n], x[robot.n :])
+            tmap, lo, hi = sim.torque_bounds()
+            out.append((x.copy(), x_ref, tmap, lo, hi))
+    return out
+
+
+def bench_latency(
+    policy: str | None = None,
+    robot: Robot | None = None,
+    decisions: int = 5000,
+    warmup: int = 300,
+    batch: int = 1,
+) -> dict[str, Any]:
+    """Latencies (µs) and ratios; ``policy`` is a checkpoint or an exported directory (or None)."""
+    import torch
+
+    torch.set_num_threads(1)
+    export_dir: Path | None = None
+    eager = None
+    tmp = None
+    if policy is not None and is_exported(policy):
+        export_dir = Path(policy) if Path(policy).is_dir() else Path(policy).parent
+        manifest, _ = read_manifest(export_dir)
+    elif policy is not None:
+        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+        from mpc_clone.workflows.export import export
+
+        tmp = tempfile.TemporaryDirectory()
+        export_dir = Path(tmp.name) / "export"
+        manifest = export(policy, export_dir, parity_decisions=1000, log_to_mlflow=False)
+        eager = load_checkpoint_policy(policy)
+        robot = robot or Robot.from_header(checkpoint_meta(policy))
+    else:
+        manifest = None
+    if robot is None:
+        if export_dir is not None and (export_dir / "robot.json").is_file():
+            robot = Robot.from_header(json.loads((export_dir / "robot.json").read_text()))
+        else:
+            robot = Robot()
+    spec = ExpertSpec(**({} if manifest is None else {"actuation": manifest["actuation"]}))
+    cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
+    states = expert_states(robot, cfg, decisions + warmup)
+    problems = _problems(robot, spec, states)[: decisions + warmup]
+    impls: dict[str, Any] = {}
+    fast, paper = LinearMPC(robot.n, spec.mpc), ReferenceMPC(robot.n, spec.mpc, settings="paper")
+    if batch == 1:
+        impls["paper_mpc"] = lambda i: paper.solve(problems[i][0], problems[i][1])
+        impls["fast_mpc"] = lambda i: fast.solve(*problems[i])
+    obs = None
+    if manifest is not None:
+        rows = [
+            build_observations(manifest["observation"], xs, np.tile(ep.target.position, (len(xs), 1)), ee,
+                               ep.target.ik.q, int(manifest["window"]))
+            for ep, xs, ee in states
+        ]  # fmt: skip
+        obs = np.concatenate(rows).astype(np.float32)[: decisions + warmup]
+        if batch > 1:
+            obs = np.concatenate([obs] * batch)[: (decisions + warmup) * batch].reshape(-1, batch, obs.shape[1])
+        else:
+            obs = obs[:, None, :]
+        if eager is not None:
+            impls["eager"] = eager
+        for fmt in ("torchscript", "onnx", "numpy"):
+            if (export_dir / manifest["files"].get(fmt, "-")).is_file():
+                impls[fmt] = load_exported(export_dir, fmt)
+        for name in [k for k in impls if k not in ("paper_mpc", "fast_mpc")]:
+            runtime = impls[name]
+            runtime.reset(batch)
+            impls[name] = (lambda r: lambda i: r(obs[i]))(runtime)
+    times = {name: np.empty(decisions + warmup) for name in impls}
+    for i in range(decisions + warmup):
+        for name, fn in impls.items():
+            t0 = time.perf_counter()
+            fn(i)
+            times[name][i] = time.perf_counter() - t0
+    result: dict[str, Any] = {"decisions": decisions, "batch": batch, "rows": {}, "states": "expert episodes, seed "
+                              f"{VALIDATION_SEED}", "policy": policy}  # fmt: skip
+    for name, t in times.items():
+        t = t[warmup:]
+        row = _percentiles(t) | {"label": ROWS[name]}
+        if batch > 1:
+            row["decisions_per_s"] = float(batch / t.mean())
+        result["rows"][name] = row
+    base = result["rows"].get("paper_mpc"), result["rows"].get("fast_mpc")
+    for row in result["rows"].values():
+        if base[0]:
+            row["paper_mpc_over_this_p50"] = base[0]["p50"] / row["p50"]
+        if base[1]:
+            row["fast_mpc_over_this_p50"] = base[1]["p50"] / row["p50"]
+    policy_rows = {k: v for k, v in result["rows"].items() if k in ("torchscript", "onnx", "numpy")}
+    if policy_rows:
+        result["fastest_export"] = min(policy_rows, key=lambda k: policy_rows[k]["p50"])
+    if tmp is not None:
+        tmp.cleanup()
+    return result
+
+
+def render_latency(console, result: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    batch = result["batch"]
+    table = Table(
+        title=f"decision latency, {result['decisions']} decisions at batch {batch}, 1 thread, one process,"
+        f" round robin on {result['states']}"
+    )
+    cols = ["implementation", "p50 µs", "p95 µs", "p99 µs", "mean µs"]
+    cols += ["decisions/s"] if batch > 1 else ["paper MPC / this (p50)", "fast MPC / this (p50)"]
+    for c in cols:
+        table.add_column(c, justify="left" if c == "implementation" else "right")
+    for row in result["rows"].values():
+        cells = [row["label"], *(f"{row[k]:.1f}" for k in ("p50", "p95", "p99", "mean"))]
+        if batch > 1:
+            cells.append(f"{row['decisions_per_s']:.0f}")
+        else:
+            cells += [f"{row.get('paper_mpc_over_this_p50', float('nan')):.1f}x"]
+            cells += [f"{row.get('fast_mpc_over_this_p50', float('nan')):.1f}x"]
+        table.add_row(*cells)
+    console.print(table)
+
+
+def log_latency(policy: str | None, result: dict[str, Any]) -> str:
+    """Log the result to the MLflow run of the checkpoint ``policy`` (or of the export's run)."""
+    import mlflow
+
+    meta: dict[str, Any] = {}
+    if policy is not None and is_exported(policy):
+        meta, _ = read_manifest(policy)
+    elif policy is not None:
+        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+
+        meta = checkpoint_meta(policy)
+    run_id = meta.get("mlflow_run_id")
+    if not run_id:
+        return "no MLflow run recorded for this policy: nothing logged"
+    from mpc_clone.callbacks.tracking import default_tracking_uri
+
+    client = mlflow.MlflowClient(meta.get("mlflow_tracking_uri") or default_tracking_uri())
+    for name, row in result["rows"].items():
+        for k in ("p50", "p95", "p99", "mean"):
+            client.log_metric(run_id, f"latency/{name}_{k}_us", row[k])
+    client.log_text(run_id, json.dumps(result, indent=2), f"latency/batch{result['batch']}.json")
+    return f"logged to MLflow run {run_id}"

@@ -1,0 +1,223 @@
+"""`mpc-clone export CKPT --out DIR`: the deployable policy, parity-checked at export.
+
+The checkpoint's net becomes *arrays* (:mod:`mpc_clone.core.exported`): float32 weights with the
+training normalisation folded into the first and last layers and the output clamp of
+``BCPolicy.step`` stated, written as NumPy, ONNX and TorchScript from those same arrays. Each
+format is then run against the LightningModule (``step``, clamp included) on real
+in-distribution observations (expert episodes of the evaluation stream, built in the policy's own
+observation mode; whole episodes stepwise for a recurrent net), and the largest difference is
+written into the manifest. The export is refused when a format differs by more than ``tolerance``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpc_clone import __version__
+from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
+from mpc_clone.core.evaluation.latency import expert_states
+from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported, write_formats
+from mpc_clone.core.observation import JOINT_GOAL_MODES, build_observations, goal_dim
+from mpc_clone.core.robot import Robot
+from mpc_clone.lightning_modules import BCPolicy
+from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
+
+PARITY_TOLERANCE = 1e-5
+ROBOT_FILE = "robot.json"  # Robot.header_attrs() of the arm the policy drives (MJCF and assets)
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().double().numpy()
+
+
+def module_arrays(module: BCPolicy) -> dict[str, Any]:
+    """The folded float32 arrays of a trained policy (see :mod:`mpc_clone.core.numpy_policy`)."""
+    m, s = _np(module.obs_norm.mean), _np(module.obs_norm.std)
+    am, ast = _np(module.act_norm.mean), _np(module.act_norm.std)
+    bounds = module.action_bounds
+    low, high = (_np(bounds[0]), _np(bounds[1])) if bounds is not None else (np.full(len(am), -np.inf),) * 2
+    if bounds is None:
+        high = np.full(len(am), np.inf)
+    arrays: dict[str, Any] = {"action_low": low.astype(np.float32), "action_high": high.astype(np.float32)}
+    net = module.net
+    if module.recurrent:
+        gru, head = net.gru, net.head
+        arrays.update(kind=np.array("gru"), activation=np.array("none"))
+        for i in range(gru.num_layers):
+            w_ih, w_hh = _np(getattr(gru, f"weight_ih_l{i}")), _np(getattr(gru, f"weight_hh_l{i}"))
+            b_ih, b_hh = _np(getattr(gru, f"bias_ih_l{i}")), _np(getattr(gru, f"bias_hh_l{i}"))
+            if i == 0:  # (x - m) / s folded in: W (x - m) / s + b = (W / s) x + (b - W m / s)
+                b_ih = b_ih - w_ih @ (m / s)
+                w_ih = w_ih / s[None, :]
+            arrays.update({f"gru{i}_w_ih": w_ih.T, f"gru{i}_w_hh": w_hh.T, f"gru{i}_b_ih": b_ih, f"gru{i}_b_hh": b_hh})
+        w, b = _np(head.weight), _np(head.bias)
+        arrays.update(head_w=(w * ast[:, None]).T, head_b=b * ast + am)  # y * std + mean folded in
+    else:
+        linears = [layer for layer in net.layers if isinstance(layer, torch.nn.Linear)]
+        activation = str(getattr(net, "activation", "relu"))
+        arrays.update(kind=np.array("mlp"), activation=np.array(activation))
+        for i, lin in enumerate(linears):
+            w, b = _np(lin.weight), _np(lin.bias)
+            if i == 0:
+                b = b - w @ (m / s)
+                w = w / s[None, :]
+            if i == len(linears) - 1:
+                w, b = w * ast[:, None], b * ast + am
+            arrays[f"w{i}"], arrays[f"b{i}"] = w.T, b
+    return {
+        k: (v.astype(np.float32) if isinstance(v, np.ndarray) and v.dtype.kind == "f" else v) for k, v in arrays.items()
+    }
+
+
+def input_layout(observation: str, joints: list[str], window: int) -> list[str]:
+    """Names of the observation's columns, in order."""
+    state = [f"q[{j}]" for j in joints] + [f"qd[{j}]" for j in joints]
+    names = [f"t-{window - 1 - k}:{v}" for k in range(window) for v in state] if window > 1 else state
+    goal = {
+        "cartesian": ["p_des.x", "p_des.y", "p_des.z"],
+        "cartesian_error": ["p_des.x", "p_des.y", "p_des.z", "e.x", "e.y", "e.z"],
+        "joint_target": [f"q_des[{j}]" for j in joints],
+        "joint_error": [f"(q_des-q)[{j}]" for j in joints],
+    }[observation]
+    assert len(goal) == goal_dim(observation, len(joints))
+    return names + goal
+
+
+def parity_episodes(robot: Robot, spec: ExpertSpec, module: BCPolicy, decisions: int) -> list[np.ndarray]:
+    """Observation sequences of real expert episodes (validation seed) in the policy's mode."""
+    cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
+    observation = str(module.hparams.observation)
+    out = []
+    for ep, states, ee in expert_states(robot, cfg, decisions):
+        targets = np.tile(ep.target.position, (len(states), 1))
+        out.append(
+            build_observations(observation, states, targets, ee, ep.target.ik.q, module.window).astype(np.float32)
+        )
+    return out
+
+
+def module_outputs(module: BCPolicy, episodes: list[np.ndarray]) -> list[np.ndarray]:
+    outs = []
+    with torch.inference_mode():
+        for obs in episodes:
+            module.reset_state(1)
+            outs.append(np.concatenate([module.step(torch.from_numpy(row[None])).numpy() for row in obs]))
+    return outs
+
+
+def runtime_outputs(policy: Any, episodes: list[np.ndarray]) -> list[np.ndarray]:
+    outs = []
+    for obs in episodes:
+        policy.reset(1)
+        outs.append(np.concatenate([policy(row[None]) for row in obs]))
+    return outs
+
+
+def export(
+    checkpoint: str | Path,
+    out: str | Path,
+    formats: tuple[str, ...] = tuple(FILES),
+    parity_decisions: int = 10_000,
+    tolerance: float = PARITY_TOLERANCE,
+    log_to_mlflow: bool = True,
+) -> dict[str, Any]:
+    """Write the exported policy of ``checkpoint`` into ``out``; returns the manifest."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ExportError(f"{out} exists and is not empty: choose another --out")
+    meta = checkpoint_meta(checkpoint)
+    module = load_module(checkpoint).eval()
+    if not meta.get("robot_mjcf"):
+        raise ExportError(f"{checkpoint} does not record its robot (not written by `mpc-clone fit`)")
+    robot = Robot.from_header(meta)
+    spec = ExpertSpec(
+        actuation=str(meta.get("actuation", "computed_torque")), control_period=float(meta["control_period"])
+    )
+    arrays = module_arrays(module)
+    write_formats(arrays, out, formats)
+    (out / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
+    observation = str(module.hparams.observation)
+    manifest: dict[str, Any] = {
+        "name": Path(checkpoint).stem,
+        "kind": str(arrays["kind"]),
+        "activation": str(arrays["activation"]),
+        "observation": observation,
+        "window": module.window,
+        "input_dim": module.input_dim,
+        "output_dim": module.output_dim,
+        "input_names": input_layout(observation, [j.name for j in robot.joints], module.window),
+        "output_names": [f"u[{j.name}]" for j in robot.joints],
+        "action_units": "rad/s^2 (joint acceleration)"
+        if spec.actuation == "computed_torque"
+        else "N*m (beyond qfrc_bias)",
+        "needs_ik_target": observation in JOINT_GOAL_MODES,
+        "normalisation": "folded into the first and last layers: inputs raw SI, outputs raw action units",
+        "action_bounds": {"low": arrays["action_low"].tolist(), "high": arrays["action_high"].tolist()},
+        "clamp": "y = max(min(y, high), low), the same in every runtime and in BCPolicy.step",
+        "files": {f: FILES[f] for f in formats}
+        | ({"numpy_loader": "numpy_policy.py"} if "numpy" in formats else {})
+        | {"robot": ROBOT_FILE},
+        "robot_sha256": robot.sha256,
+        "site": robot.site_name,
+        "joints": [j.name for j in robot.joints],
+        "actuation": spec.actuation,
+        "control_period": spec.control_period,
+        "mlflow_run_id": meta.get("mlflow_run_id"),
+        "dataset": meta.get("fingerprint"),
+        "checkpoint": str(checkpoint),
+        "package_version": __version__,
+    }
+    if module.recurrent:
+        manifest.update(layers=int(module.net.gru.num_layers), hidden=int(module.net.gru.hidden_size))
+        manifest["hidden_state"] = "ONNX: inputs obs, h_in [layers, B, hidden]; outputs action, h_out"
+    episodes = parity_episodes(robot, spec, module, parity_decisions)
+    reference = module_outputs(module, episodes)
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2))  # the loaders read it
+    parity = {}
+    for fmt in formats:
+        got = runtime_outputs(load_exported(out, fmt), episodes)
+        parity[fmt] = float(max(np.abs(a - b).max() for a, b in zip(got, reference, strict=True)))
+    manifest["parity"] = {
+        "max_abs_diff": parity,
+        "inputs": int(sum(len(e) for e in episodes)),
+        "against": "BCPolicy.step on expert episodes of the validation seed"
+        + (", stepwise" if module.recurrent else ""),
+        "tolerance": tolerance,
+    }
+    manifest["export_seconds"] = time.perf_counter() - t0
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    bad = {f: d for f, d in parity.items() if not d <= tolerance}
+    if bad:
+        raise ExportError(f"export parity above {tolerance:g} for {bad}: the files in {out} are not trustworthy")
+    if log_to_mlflow and meta.get("mlflow_run_id") and meta.get("mlflow_tracking_uri"):
+        log_export(meta, out)
+    return manifest
+
+
+def log_export(meta: dict[str, Any], out: Path) -> None:
+    """The export as artifacts of the checkpoint's MLflow run (``export/``)."""
+    import mlflow
+
+    client = mlflow.MlflowClient(meta["mlflow_tracking_uri"])
+    client.log_artifacts(meta["mlflow_run_id"], str(out), "export")
+
+
+def render_export(console, manifest: dict[str, Any], out: str | Path) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"exported {manifest['name']} ({manifest['kind']}, {manifest['observation']}) to {out}")
+    for col in ("format", "file", "max |diff| vs the checkpoint"):
+        table.add_column(col)
+    parity = manifest["parity"]
+    for fmt, diff in parity["max_abs_diff"].items():
+        table.add_row(fmt, manifest["files"][fmt], f"{diff:.2e}")
+    table.caption = f"{parity['inputs']} inputs ({parity['against']}); tolerance {parity['tolerance']:g}"
+    console.print(table)

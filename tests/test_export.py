@@ -1,0 +1,110 @@
+"""`mpc-clone export`: folded arrays equal the LightningModule in every format; exported policies
+evaluate like their checkpoint; the latency benchmark runs every row side by side."""
+
+import json
+from functools import partial
+
+import numpy as np
+import pytest
+
+from mpc_clone.core.evaluation import EvalConfig, evaluate
+from mpc_clone.core.exported import ExportError, load_exported
+from mpc_clone.lightning_modules.closed_loop import load_checkpoint_policy
+from mpc_clone.workflows.benchmark_latency import bench_latency
+from mpc_clone.workflows.cli import main
+from mpc_clone.workflows.export import export
+from mpc_clone.workflows.train_cli import cli_main, config_path
+
+FIT = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "3", "--trainer.limit_val_batches", "1"]
+FIT += ["--trainer.callbacks.every_n_epochs", "null", "--trainer.callbacks.episodes", "2"]
+FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tiny_dataset, tmp_path_factory):
+    root = tmp_path_factory.mktemp("export")
+    uri = f"sqlite:///{root}/mlflow.db"
+    out = {}
+    for name, observation in (("mlp_small", "joint_error"), ("gru_shallow", "cartesian")):
+        args = ["fit", "--config", config_path(name), "--data.path", str(tiny_dataset)]
+        args += ["--data.observation", observation, "--checkpoint.root", str(root / "ck")]
+        args += ["--trainer.logger.init_args.tracking_uri", uri]
+        cli = cli_main(args + FIT)
+        out[name] = cli.trainer.checkpoint_callback.best_model_path
+    return out
+
+
+@pytest.mark.parametrize("name", ["mlp_small", "gru_shallow"])
+def test_every_format_matches_the_checkpoint(checkpoints, name, tmp_path):
+    manifest = export(checkpoints[name], tmp_path / "x", parity_decisions=300, log_to_mlflow=False)
+    parity = manifest["parity"]
+    assert set(parity["max_abs_diff"]) == {"numpy", "onnx", "torchscript"} and parity["inputs"] == 300
+    assert max(parity["max_abs_diff"].values()) <= 1e-5
+    assert manifest["kind"] == ("gru" if name == "gru_shallow" else "mlp")
+    assert len(manifest["input_names"]) == manifest["input_dim"]
+    assert {"numpy_policy.py", "policy.npz", "policy.onnx", "policy.pt", "robot.json"} <= {
+        p.name for p in (tmp_path / "x").iterdir()
+    }
+    low, high = np.array(manifest["action_bounds"]["low"]), np.array(manifest["action_bounds"]["high"])
+    assert np.all(low < high) and np.all(np.isfinite(low))  # the training labels' range
+
+
+def test_the_numpy_file_runs_alone(checkpoints, tmp_path):
+    """The copied loader imports nothing from mpc-clone: a robot's process needs only NumPy."""
+    import subprocess
+    import sys
+
+    export(checkpoints["mlp_small"], tmp_path / "x", formats=("numpy",), parity_decisions=150, log_to_mlflow=False)
+    code = (
+        "import sys, numpy as np; sys.modules['torch'] = None; sys.modules['mpc_clone'] = None\n"
+        "from numpy_policy import NumpyPolicy\n"
+        "p = NumpyPolicy('policy.npz'); p.reset(1); print(p(np.zeros((1, 9), np.float32)).shape)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path / "x", capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "(1, 3)"
+
+
+def test_an_exported_policy_evaluates_like_its_checkpoint(checkpoints, tmp_path, paper_robot):
+    export(checkpoints["mlp_small"], tmp_path / "x", parity_decisions=150, log_to_mlflow=False)
+    cfg = EvalConfig(episodes=4, steps=40)
+    ckpt = evaluate(paper_robot, partial(load_checkpoint_policy, checkpoints["mlp_small"]), cfg, latency_decisions=0)
+    for fmt in ("numpy", "onnx", "torchscript"):
+        res = evaluate(paper_robot, partial(load_exported, tmp_path / "x", fmt), cfg, latency_decisions=0)
+        assert res.summary["success_rate"] == ckpt.summary["success_rate"], fmt
+        np.testing.assert_allclose([e.final_error for e in res.episodes], [e.final_error for e in ckpt.episodes], atol=1e-4)
+    assert "action_bound_steps" in ckpt.summary
+
+
+def test_export_and_evaluate_commands(checkpoints, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "cli"
+    assert main(["export", checkpoints["gru_shallow"], "--out", str(out), "--parity-decisions", "150"]) == 0
+    assert "max |diff|" in capsys.readouterr().out
+    assert main(["export", checkpoints["gru_shallow"], "--out", str(out)]) == 2  # never overwrites
+    assert "not empty" in capsys.readouterr().out
+    args = ["evaluate", "--policy", str(out / "policy.onnx"), "--episodes", "2", "--steps", "20", "--workers", "1"]
+    assert main(args + ["--latency-decisions", "0", "--out", str(tmp_path / "e.json")]) == 0
+    data = json.loads((tmp_path / "e.json").read_text())
+    assert data["observation"] == "cartesian" and data["controller"].endswith("[onnx]")
+    assert main(["export", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path / "y")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().out
+
+
+def test_broken_export_directory_is_one_clear_error(tmp_path, capsys):
+    (tmp_path / "policy.onnx").write_bytes(b"")
+    assert main(["evaluate", "--policy", str(tmp_path / "policy.onnx"), "--episodes", "1"]) == 2
+    assert "no manifest.json" in capsys.readouterr().out
+    with pytest.raises(ExportError):
+        load_exported(tmp_path)
+
+
+def test_latency_benchmark_has_every_row(checkpoints):
+    result = bench_latency(checkpoints["mlp_small"], decisions=50, warmup=10)
+    assert set(result["rows"]) == {"paper_mpc", "fast_mpc", "eager", "torchscript", "onnx", "numpy"}
+    row = result["rows"]["numpy"]
+    assert row["p50"] > 0 and row["paper_mpc_over_this_p50"] == pytest.approx(
+        result["rows"]["paper_mpc"]["p50"] / row["p50"]
+    )
+    batched = bench_latency(checkpoints["mlp_small"], decisions=20, warmup=5, batch=16)
+    assert "paper_mpc" not in batched["rows"] and batched["rows"]["onnx"]["decisions_per_s"] > 0
