@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
+from pathlib import Path
 
 from rich.console import Console
 
-from mpc_clone.core.errors import MpcCloneError
+from mpc_clone.core.errors import InputError, MpcCloneError
 from mpc_clone.core.expert import MPC_KINDS, ExpertSpec
 from mpc_clone.core.generation import DEFAULT_PROFILE, PROFILE_EXPERTS, PROFILES, parse_shard
 from mpc_clone.core.observation import OBS_MODES
-from mpc_clone.core.robot import Robot
+from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
+from mpc_clone.core.targets import parse_region
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 CONSTRAINTS = ("actuator", "paper")  # the MPC's constraint set: ours, or the paper's |u| <= 50 only
@@ -28,6 +31,36 @@ def make_console() -> Console:
 def _robot_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default=None, help="MJCF arm (default: the paper's 3-DOF arm)")
     p.add_argument("--site", default="ee_site", help="end-effector site name")
+    p.add_argument(
+        "--joints",
+        default=None,
+        help="NAME,...: the arm's joints (default: every actuated hinge on the chain to the site)",
+    )
+    p.add_argument(
+        "--non-arm",
+        choices=NON_ARM_MODES,
+        default=DEFAULT_NON_ARM,
+        help="actuated joints that are not the arm's (a gripper): 'hold' them where they start with their own"
+        " actuator (default) or leave them 'free' (zero actuator force)",
+    )
+
+
+def _region_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--region",
+        default=None,
+        help="target region: auto (the paper's cylinder on its arm, joint space elsewhere), joint, cylindrical,"
+        " cylinder:R0,R1,Z0,Z1[,CX,CY] or box:X0,X1,Y0,Y1,Z0,Z1 (m, world frame)",
+    )
+
+
+def _joint_names(args: argparse.Namespace) -> list[str] | None:
+    text = getattr(args, "joints", None)
+    return [name.strip() for name in text.split(",") if name.strip()] if text else None
+
+
+def _robot(args: argparse.Namespace) -> Robot:
+    return Robot(args.robot, site=args.site, joints=_joint_names(args), non_arm=args.non_arm)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,6 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--epochs", type=int, default=3, help="timed epochs after one warm-up epoch")
     bt.add_argument("--batch-size", type=int, default=64)
 
+    bl = bench_sub.add_parser("latency", help="decision latency: MPCs and the policy in every runtime, side by side")
+    bl.add_argument("policy", nargs="?", default=None, help="a checkpoint or an exported policy (optional)")
+    bl.add_argument("--decisions", type=int, default=5000)
+    bl.add_argument("--batch", type=int, default=1, help="observations per call (> 1: throughput, no MPC rows)")
+    bl.add_argument("--out", default=None, help="write the result as JSON")
+    bl.add_argument("--log-to-run", action="store_true", help="log the result to the checkpoint's MLflow run")
+
     ev = sub.add_parser("evaluate", help="closed-loop success and latency of the expert or a checkpoint")
     ev.add_argument("--policy", required=True, help="'expert' or a checkpoint (.ckpt) written by fit")
     ev.add_argument("--episodes", type=int, default=1000)
@@ -65,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--actuation", choices=ACTUATION_MODES, default=None, help="default: the policy's data")
     ev.add_argument("--latency-decisions", type=int, default=2000, help="batch-1 decisions timed (0: skip)")
     ev.add_argument("--render", type=int, default=0, help="save a GIF of the first N episodes")
+    _region_arg(ev)
 
     gen = sub.add_parser("generate", help="write expert demonstrations to HDF5")
     _robot_args(gen)
@@ -96,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--init-margin", type=float, default=None, help="random starts: fraction of range kept free")
     gen.add_argument("--init-velocity", type=float, default=None, help="random starts: |qd0| bound, rad/s")
     gen.add_argument("--sampler", choices=("auto", "cylindrical", "joint"), default=None)
+    _region_arg(gen)
     gen.add_argument(
         "--dart-noise",
         type=float,
@@ -103,6 +145,43 @@ def build_parser() -> argparse.ArgumentParser:
         help="DART: std of Gaussian noise on the executed action (action units); labels stay the clean MPC action",
     )
     gen.add_argument("--mpc", choices=MPC_KINDS, default="fast", help=argparse.SUPPRESS)
+
+    rel = sub.add_parser(
+        "relabel", help="perturbed copies of demonstration states, labelled by the expert at the perturbed state"
+    )
+    rel.add_argument("--data", required=True, nargs="+", help="the demonstrations (files or a shard directory)")
+    rel.add_argument("--out", required=True, help="HDF5 file of the copies (read it together with --data)")
+    rel.add_argument("--q-noise", type=float, default=0.05, help="std of the joint-angle perturbation, rad")
+    rel.add_argument("--qd-noise", type=float, default=0.1, help="std of the joint-velocity perturbation, rad/s")
+    rel.add_argument("--copies", type=int, default=1, help="perturbed copies per episode")
+    rel.add_argument("--seed", type=int, default=0, help="seed of the perturbations")
+    rel.add_argument("--workers", type=int, default=2)
+
+    dag = sub.add_parser("dagger", help="DAgger rounds with the MPC as oracle, selected on a validation seed")
+    dag.add_argument("--checkpoint", required=True, help="the policy to start from (a fit checkpoint)")
+    dag.add_argument("--data", required=True, nargs="+", help="the demonstrations it was trained on")
+    dag.add_argument("--config", required=True, help="training config of every round (e.g. configs/mlp_deep.yaml)")
+    dag.add_argument("--out", default="data/dagger", help="directory of the round files (resumed if present)")
+    dag.add_argument("--rounds", type=int, default=3)
+    dag.add_argument("--episodes", type=int, default=200, help="rollouts per round")
+    dag.add_argument("--betas", default="0.5,0.25,0", help="beta per round (the last repeats)")
+    dag.add_argument("--seed", type=int, default=0, help="seed of the rollouts' targets, starts and mixture")
+    dag.add_argument("--max-epochs", type=int, default=15)
+    dag.add_argument("--warm-start", action="store_true", help="start each round from the selected weights")
+    dag.add_argument("--val-episodes", type=int, default=100, help="validation episodes per protocol and round")
+    dag.add_argument("--select-tolerance", type=float, default=0.01, help="success tolerance the selection uses, m")
+    dag.add_argument("--patience", type=int, default=2, help="stop after this many rounds without improvement")
+    dag.add_argument("--workers", type=int, default=2)
+    dag.add_argument("--eval-episodes", type=int, default=200, help="each round's final (report-seed) evaluation")
+    dag.add_argument("--experiment", default="dagger", help="MLflow experiment")
+    dag.add_argument("--tracking-uri", default=None)
+
+    exp = sub.add_parser("export", help="TorchScript, ONNX and NumPy files of a checkpoint, parity-checked")
+    exp.add_argument("checkpoint", help="a checkpoint written by fit")
+    exp.add_argument("--out", required=True, help="directory to write (must not exist or be empty)")
+    exp.add_argument("--formats", default="numpy,onnx,torchscript", help="comma-separated subset")
+    exp.add_argument("--parity-decisions", type=int, default=10_000, help="in-distribution inputs of the parity check")
+    exp.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
 
     chk = sub.add_parser("check", help="validate a dataset (file, list of files or shard directory)")
     chk.add_argument("paths", nargs="+")
@@ -161,7 +240,9 @@ def main(argv: list[str] | None = None) -> int:
         return _lightning(argv, console, from_command_line)
     args = build_parser().parse_args(argv)
     try:
-        robot = Robot(args.robot, site=args.site) if hasattr(args, "robot") and args.command != "evaluate" else None
+        if getattr(args, "region", None):
+            parse_region(args.region)  # a malformed region fails before any work
+        robot = _robot(args) if hasattr(args, "robot") and args.command != "evaluate" else None
         if args.command == "benchmark" and args.what == "expert":
             from mpc_clone.workflows.benchmark_expert import bench_expert, render_expert_benchmark
 
@@ -176,16 +257,34 @@ def main(argv: list[str] | None = None) -> int:
             from mpc_clone.workflows.benchmark_train import bench_train
 
             bench_train(args.data, epochs=args.epochs, batch_size=args.batch_size, console=console)
+        elif args.command == "benchmark" and args.what == "latency":
+            from mpc_clone.workflows.benchmark_latency import bench_latency, log_latency, render_latency
+
+            if args.decisions < 1 or args.batch < 1:
+                raise InputError(f"--decisions and --batch must be >= 1, got {args.decisions} and {args.batch}")
+            result = bench_latency(args.policy, decisions=args.decisions, batch=args.batch)
+            render_latency(console, result)
+            if args.out:
+                Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+                Path(args.out).write_text(json.dumps(result, indent=2))
+                console.print(f"wrote {args.out}")
+            if args.log_to_run:
+                console.print(log_latency(args.policy, result))
         elif args.command == "evaluate":
             from mpc_clone.core.evaluation import EvalConfig
             from mpc_clone.workflows.evaluate_cli import run_evaluate
 
             cfg = EvalConfig(
-                episodes=args.episodes, steps=args.steps, seed=args.seed, protocol=args.protocol, workers=args.workers
+                episodes=args.episodes,
+                steps=args.steps,
+                seed=args.seed,
+                protocol=args.protocol,
+                workers=args.workers,
+                sampler=args.region or "auto",
             )  # the plant (actuation, control period) comes from the policy in run_evaluate
             run_evaluate(
                 console, args.policy, cfg, args.robot, args.site, args.out, args.actuation,
-                args.latency_decisions, args.render,
+                args.latency_decisions, args.render, joints=_joint_names(args), non_arm=args.non_arm,
             )  # fmt: skip
         elif args.command == "generate":
             from dataclasses import replace
@@ -198,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
                     ("steps", args.steps),
                     ("init_margin", args.init_margin),
                     ("init_velocity", args.init_velocity),
-                    ("sampler", args.sampler),
+                    ("sampler", args.region or args.sampler),
                     ("dart_noise", args.dart_noise),
                 )
                 if v is not None
@@ -215,6 +314,31 @@ def main(argv: list[str] | None = None) -> int:
                 profile=replace(PROFILES[args.profile], **overrides),
                 expert=_expert_spec(args),
             )
+        elif args.command == "relabel":
+            from mpc_clone.core.relabel import RelabelConfig
+            from mpc_clone.workflows.data_cli import run_relabel
+
+            cfg = RelabelConfig(args.q_noise, args.qd_noise, args.copies, args.seed, args.workers)
+            run_relabel(console, args.data if len(args.data) > 1 else args.data[0], args.out, cfg)
+        elif args.command == "dagger":
+            from mpc_clone.workflows.dagger import DaggerSettings, run_dagger
+
+            settings = DaggerSettings(
+                checkpoint=args.checkpoint, data=list(args.data), config=args.config, out=args.out,
+                rounds=args.rounds, episodes=args.episodes, betas=_floats(args.betas, "--betas"), seed=args.seed,
+                max_epochs=args.max_epochs, warm_start=args.warm_start, val_episodes=args.val_episodes,
+                select_tolerance=args.select_tolerance, patience=args.patience, workers=args.workers,
+                eval_episodes=args.eval_episodes, experiment=args.experiment, tracking_uri=args.tracking_uri,
+            )  # fmt: skip
+            run_dagger(console, settings)
+        elif args.command == "export":
+            from mpc_clone.workflows.export import export, render_export
+
+            formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+            manifest = export(
+                args.checkpoint, args.out, formats, args.parity_decisions, log_to_mlflow=not args.no_mlflow
+            )
+            render_export(console, manifest, args.out)
         elif args.command == "check":
             from mpc_clone.core.dataset import validate
             from mpc_clone.workflows.data_cli import render_check
@@ -234,6 +358,13 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"[bold red]error:[/bold red] {exc}")
         return 2
     return 0
+
+
+def _floats(text: str, flag: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise InputError(f"{flag} must be comma-separated numbers, got {text!r}") from exc
 
 
 def _expert_spec(args: argparse.Namespace) -> ExpertSpec:

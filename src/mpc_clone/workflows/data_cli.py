@@ -46,7 +46,34 @@ def run_generate(console: Console, robot: Robot, **kwargs) -> GenerateResult:
         f"{f', {result.already_done} were already there' if result.already_done else ''}"
         f" in {result.elapsed_s:.1f} s: {result.samples_per_s:.0f} samples/s"
     )
+    console.print(f"episodes ending >= 1 cm from their target, by reason: {_counts(result.reasons)}")
+    rej = result.target_rejection
+    if rej.get("draws"):
+        console.print(f"targets: {_rejection(rej)}")
     return result
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items()) if counts else "none"
+
+
+def _rejection(rej: dict) -> str:
+    by = _counts(rej.get("by_reason") or {})
+    return f"{rej['draws']} draws for {rej['kept']} kept, {100 * rej['rejection_rate']:.1f} % rejected ({by})"
+
+
+def run_relabel(console: Console, source, out, cfg) -> None:
+    from mpc_clone.core.relabel import relabel
+
+    with Progress(
+        TextColumn("[bold]relabel"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
+    ) as bar:
+        task = bar.add_task("copies", total=None)
+        res = relabel(source, out, cfg, on_progress=lambda d, t: bar.update(task, completed=d, total=t))
+    console.print(
+        f"wrote {res.written} relabelled episodes ({res.labels} expert labels) to {res.path} in {res.elapsed_s:.1f} s:"
+        f" {res.labels_per_s:.0f} labels/s. Train on both: --data.path '[{source}, {out}]'"
+    )
 
 
 def render_check(info: DatasetInfo, console: Console) -> None:
@@ -71,6 +98,8 @@ def render_check(info: DatasetInfo, console: Console) -> None:
             "complete",
             "yes" if info.complete else "[yellow]no: interrupted, finish it with generate --resume[/]",
         ),
+        ("stop reasons", f"{_counts(info.stop_reasons)} (episodes ending >= 1 cm from their target)"),
+        ("targets", _rejection(info.target_rejection) if info.target_rejection.get("draws") else "not recorded"),
         ("fingerprint", info.fingerprint),
     ]
     for k, v in rows:
