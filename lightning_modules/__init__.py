@@ -2,5 +2,6 @@
 
 from .components import MLP, GRUNet
 from .policies import BCPolicy
+from .schedules import CosineToEnd
 
-__all__ = ["BCPolicy", "MLP", "GRUNet"]
+__all__ = ["BCPolicy", "MLP", "GRUNet", "CosineToEnd"]

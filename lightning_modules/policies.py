@@ -333,6 +333,12 @@ class BCPolicy(L.LightningModule):
         if self._make_scheduler is None:
             return optimizer
         scheduler = self._make_scheduler(optimizer)
+        if getattr(scheduler, "follows_trainer", False):  # e.g. CosineToEnd: its length is the fit's
+            per_epoch = self.hparams.lr_interval == "epoch"
+            length = self.trainer.max_epochs if per_epoch else self.trainer.estimated_stepping_batches
+            if length is None or length < 1:
+                raise ValueError(f"{type(scheduler).__name__} needs a finite trainer.max_epochs")
+            scheduler.set_length(length)
         config: dict[str, Any] = {"scheduler": scheduler, "interval": self.hparams.lr_interval}
         if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
             config["monitor"] = "val/loss"

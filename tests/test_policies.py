@@ -438,3 +438,29 @@ def test_hparams_and_defaults_for_cli():
         mlp_policy(observation="pixels")
     with pytest.raises(ValueError, match="input_window"):
         mlp_policy(input_window=0)
+
+
+def test_cosine_to_end_follows_the_trainers_length():
+    import lightning.pytorch as L
+
+    from mpc_clone.lightning_modules import MLP, CosineToEnd
+
+    model = BCPolicy(MLP(4, 2, [8]), lr_scheduler=lambda opt: CosineToEnd(opt, floor=0.1))
+    x = torch.randn(64, 4)
+    data = DataLoader([{"obs": x[i], "act": x[i, :2]} for i in range(64)], batch_size=16)
+    lrs = []
+
+    class Record(L.Callback):
+        def on_train_epoch_start(self, trainer, pl_module):
+            lrs.append(trainer.optimizers[0].param_groups[0]["lr"])
+
+    trainer = L.Trainer(max_epochs=5, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, callbacks=[Record()], accelerator="cpu")  # fmt: skip
+    trainer.fit(model, data)
+    import math
+
+    import numpy as np
+
+    expected = [1e-3 * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t / 5))) for t in range(5)]
+    np.testing.assert_allclose(lrs, expected, rtol=1e-9)
+    assert trainer.lr_scheduler_configs[0].scheduler.length == 5
