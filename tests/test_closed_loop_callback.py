@@ -62,7 +62,7 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
         assert f"eval/{name}" in files, name
     local = Path(client.download_artifacts(run.info.run_id, "eval/policy.json", str(tmp_path)))
     data = json.loads(local.read_text())
-    assert data["episodes"] == 4 and len(data["per_episode"]) == 4 and data["observation"] == "cartesian"
+    assert data["episodes"] == 4 and len(data["per_episode"]) == 4 and data["observation"] == "joint_error"
 
 
 def test_monitoring_eval_metrics_needs_a_periodic_evaluation(tiny_dataset, tmp_path):

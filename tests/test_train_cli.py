@@ -35,6 +35,9 @@ def _fit_args(config, data, tmp_path, *extra):
         "--trainer.limit_val_batches", "1",
         "--trainer.logger.init_args.tracking_uri", _uri(tmp_path),
         "--checkpoint.root", str(tmp_path / "checkpoints"),
+        # a small closed-loop evaluation: what it logs is tested in test_closed_loop_callback.py
+        "--trainer.callbacks.episodes", "4", "--trainer.callbacks.workers", "1",
+        "--trainer.callbacks.latency_decisions", "50",
         *extra,
     ]  # fmt: skip
 
@@ -61,7 +64,7 @@ def test_fit_leaves_a_complete_mlflow_run(fitted):
     assert params["config/data.view"] == "flat"
     tags = run.data.tags
     assert tags["model"] == "MLP" and tags["view"] == "flat" and tags["loss"] == "mse"
-    assert tags["observation"] == "cartesian"
+    assert tags["observation"] == "joint_error"
     assert len(tags["dataset"]) == 16
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert "config.yaml" in artifacts
@@ -96,7 +99,7 @@ def test_checkpoint_carries_what_the_policy_expects(fitted):
     meta = ckpt["mpc_clone"]
     assert meta["mlflow_run_id"] == run.info.run_id
     assert meta["mlflow_tracking_uri"] == _uri(tmp) and meta["mlflow_experiment"] == "paper-architectures"
-    assert meta["observation"] == "cartesian" and meta["view"] == "flat" and meta["window"] == 1
+    assert meta["observation"] == "joint_error" and meta["view"] == "flat" and meta["window"] == 1
     assert meta["actuation"] == "computed_torque" and len(meta["robot_sha256"]) == 64
     assert meta["net_class"] == "mpc_clone.lightning_modules.components.mlp.MLP"
     # the linked sizes reached the injected net, and the checkpoint rebuilds it outside the CLI
@@ -104,7 +107,7 @@ def test_checkpoint_carries_what_the_policy_expects(fitted):
     assert (net["input_dim"], net["output_dim"], net["hidden_dims"]) == (9, 3, [256, 128, 64, 32])
     module = load_module(tmp / "checkpoints" / run.info.run_id / "last.ckpt")
     assert (module.input_dim, module.output_dim, module.window, module.view) == (9, 3, 1, "flat")
-    assert module.hparams.observation == "cartesian" and module.arch == "MLP"
+    assert module.hparams.observation == "joint_error" and module.arch == "MLP"
     torch.testing.assert_close(module.state_dict()["obs_norm.std"], ckpt["state_dict"]["obs_norm.std"])
     # Lightning's own loader works too for a CLI checkpoint (its _instantiator record)
     from mpc_clone.lightning_modules import BCPolicy
@@ -165,15 +168,38 @@ def test_a_variant_alone_is_the_base_plus_the_variant(name, tiny_dataset, capsys
     # what the base holds, every variant has: one edit of configs/base.yaml changes them all
     (callback,) = alone["trainer"]["callbacks"]
     assert callback["class_path"] == "mpc_clone.callbacks.ClosedLoopEvalCallback"
-    expected = {"episodes": 200, "steps": 150, "seed": 0, "protocol": "paper", "every_n_epochs": 10}
-    expected |= {"periodic_episodes": 20, "workers": 2}
+    expected = {"episodes": 200, "steps": 150, "seed": 0, "protocol": "paper", "every_n_epochs": 5}
+    expected |= {"periodic_episodes": 50, "workers": 2, "validation_seed": 1000}
     assert {k: callback["init_args"][k] for k in expected} == expected
     assert alone["trainer"]["logger"]["class_path"] == "mpc_clone.callbacks.MpcMLFlowLogger"
     assert alone["trainer"]["logger"]["init_args"]["experiment_name"] == "paper-architectures"
     assert alone["model"]["init_args"]["optimizer"]["class_path"] == "torch.optim.AdamW"
     assert alone["model"]["init_args"]["optimizer"]["init_args"]["lr"] == 0.001
     assert alone["model"]["init_args"]["optimizer"]["init_args"]["weight_decay"] == 0.01
-    assert (alone["model"]["init_args"]["loss"], alone["trainer"]["max_epochs"]) == ("mse", 50)
+    assert (alone["model"]["init_args"]["loss"], alone["trainer"]["max_epochs"]) == ("mse", 15)
+    # the measured recipe (README "Fidelity"): joint-error input, no noise, cosine decay, closed-loop selection
+    assert alone["model"]["init_args"]["lr_scheduler"]["class_path"] == "mpc_clone.lightning_modules.CosineToEnd"
+    assert (alone["data"]["observation"], alone["data"]["state_noise_std"], alone["data"]["action_noise_std"]) == (
+        "joint_error",
+        0.0,
+        0.0,
+    )
+    assert (alone["checkpoint"]["monitor"], alone["checkpoint"]["mode"]) == ("val/mean_final_error_m", "min")
+
+
+def test_the_paper_recipe_is_one_more_config(tiny_dataset, capsys):
+    paper = CONFIG_DIR / "recipes" / "paper.yaml"
+    cfg = _printed(
+        capsys, "--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--config", str(paper), "--data.path", str(tiny_dataset)
+    )
+    assert (cfg["data"]["observation"], cfg["data"]["state_noise_std"], cfg["data"]["action_noise_std"]) == (
+        "cartesian",
+        0.01,
+        0.005,
+    )
+    assert cfg["model"]["init_args"]["lr_scheduler"] is None and cfg["trainer"]["max_epochs"] == 50
+    assert cfg["checkpoint"]["monitor"] == "val/loss"
+    assert config_path("recipes/paper") and Path(config_path("recipes/paper")).read_text() == paper.read_text()
 
 
 def test_later_configs_and_flags_override_earlier_ones(tiny_dataset, capsys):

@@ -1,0 +1,1 @@
+"""Training recipes layered over a variant config (see base.yaml)."""
