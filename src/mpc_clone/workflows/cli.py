@@ -195,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--max-epochs", type=int, default=15)
     demo.add_argument("--eval-episodes", type=int, default=200)
     demo.add_argument(
-        "--observation", choices=OBS_MODES, default="joint_target", help="policy input; cartesian is the paper's"
+        "--observation", choices=OBS_MODES, default="joint_error", help="policy input; cartesian is the paper's"
     )
     demo.add_argument("--experiment", default="demo", help="MLflow experiment")
     demo.add_argument("--tracking-uri", default=None, help="MLflow store (default sqlite:///mlruns/mlflow.db)")

@@ -28,9 +28,10 @@ class DemoSettings:
     workers: int = 2
     max_epochs: int = 15
     eval_episodes: int = 200
-    # joint_target ([q, qd, q_des], IK once per target) closes most of the paper's precision gap;
-    # the paper's own input is "cartesian" (measured in the issue notes: 88.5 % vs 6 % at 2 cm)
-    observation: str = "joint_target"
+    # joint_error ([q, qd, q_des - q], IK once per target) with the base config's cosine decay and
+    # no input noise is the recipe measured best in closed loop (README "Fidelity"); the paper's
+    # own input is "cartesian"
+    observation: str = "joint_error"
     experiment: str = "demo"
     tracking_uri: str | None = None
 
