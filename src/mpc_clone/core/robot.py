@@ -433,6 +433,7 @@ class Robot:
         self._scratch = mujoco.MjData(model)
         self.arm_bodies = self._arm_bodies()
         self._collide: tuple[mujoco.MjModel, mujoco.MjData, float] | None = None
+        self._can_collide: bool | None = None
 
     def __reduce__(self):
         """Pickle as the model text and assets (workers rebuild the same model; MjModel/MjData stay local)."""
@@ -640,6 +641,11 @@ class Robot:
     @property
     def can_collide(self) -> bool:
         """Some geom moved by the arm can touch something (contype/conaffinity or explicit pairs)."""
+        if self._can_collide is None:
+            self._can_collide = self._any_arm_collision()
+        return self._can_collide
+
+    def _any_arm_collision(self) -> bool:
         m = self.model
         arm_geoms = self.arm_bodies[m.geom_bodyid]
         if m.npair:

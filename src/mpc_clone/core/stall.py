@@ -20,8 +20,9 @@ steps ran out) unless the diagnosis at its last state finds a cause; a broken on
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -76,48 +77,69 @@ class StopReason:
     step: int | None = None  # control step of the stall (None: at the end, or no stall)
 
 
-@dataclass
 class StallDetector:
-    """The stall test of one episode, fed once per control step."""
+    """The stall test of one episode, fed once per control step (cheap: it runs on every step of
+    data generation; the per-joint bookkeeping is only read when a stall is diagnosed)."""
 
-    params: StallParams = field(default_factory=StallParams)
-    errors: list[float] = field(default_factory=list)
-    joint_errors: list[float] = field(default_factory=list)
-    saturation: list[np.ndarray] = field(default_factory=list)  # per step: saturated share per joint
-    solved: list[bool | None] = field(default_factory=list)
+    def __init__(self, params: StallParams | None = None):
+        self.params = params or StallParams()
+        self.errors: list[float] = []
+        self.joint_errors: list[float] = []
+        self.steps: list[tuple[tuple[int, ...], np.ndarray]] = []  # (clamped substeps per joint, mean torque)
+        self.solved: list[bool | None] = []
+        self._best_before = (math.inf, math.inf)  # best (Cartesian, joint) error before the window
 
     def update(
-        self, error: float, q: np.ndarray, q_des: np.ndarray, saturation: np.ndarray, solved: bool | None
-    ) -> bool:
-        """Record one step (error before it, per-joint saturation share, MPC status); stalled now?"""
+        self, error: float, q: Sequence[float], q_des: Sequence[float], saturated: tuple[int, ...],
+        torque: np.ndarray, solved: bool | None,
+    ) -> bool:  # fmt: skip
+        """Record one step (error before it, the state after it, its saturation, MPC status); stalled now?"""
         p = self.params
-        self.errors.append(float(error))
-        self.joint_errors.append(float(np.linalg.norm(np.asarray(q) - q_des)))
-        self.saturation.append(saturation)
+        errors, joint_errors = self.errors, self.joint_errors
+        errors.append(float(error))
+        joint_errors.append(math.sqrt(sum((a - b) * (a - b) for a, b in zip(q, q_des, strict=True))))
+        self.steps.append((saturated, torque))
         self.solved.append(solved)
         k = p.window
-        if len(self.errors) <= k or not error >= p.tol:
+        if len(errors) <= k:
             return False
-        progress_m = min(self.errors[:-k]) - min(self.errors[-k:])
-        progress_q = min(self.joint_errors[:-k]) - min(self.joint_errors[-k:])
+        m, j = self._best_before
+        self._best_before = (min(m, errors[-k - 1]), min(j, joint_errors[-k - 1]))
+        if not error >= p.tol:
+            return False
+        progress_m = self._best_before[0] - min(errors[-k:])
+        progress_q = self._best_before[1] - min(joint_errors[-k:])
         return progress_m < p.min_progress_m and progress_q < p.min_progress_rad
 
-    def recent(self) -> tuple[float, np.ndarray]:
-        """(share of failed MPC solves, mean clamped share per joint) over the last window."""
+    def recent(self, torque_limit: np.ndarray, substeps: int) -> tuple[float, np.ndarray]:
+        """(share of failed MPC solves, saturated share per joint) over the last window.
+
+        A joint counts as saturated in a step by the share of substeps its torque was clamped, or
+        fully when its mean applied torque was at ``torque_bound`` of its limit (the MPC keeps its
+        labels a margin inside the limits, so an arm too weak for its load is held back by the
+        MPC's constraint rather than clamped by the simulation).
+        """
         k = self.params.window
         solved = [s for s in self.solved[-k:] if s is not None]
         unsolved = (len(solved) - sum(solved)) / len(solved) if solved else 0.0
-        sat = self.saturation[-k:]
-        return unsolved, (np.mean(sat, axis=0) if sat else np.zeros(1))
+        shares = []
+        for clamped, torque in self.steps[-k:]:
+            share = np.zeros(len(torque_limit))
+            if len(clamped) == len(share):
+                share = np.asarray(clamped, dtype=float) / max(substeps, 1)
+            if torque is not None and np.all(np.isfinite(torque)):
+                share = np.where(np.abs(torque) >= self.params.torque_bound * torque_limit, 1.0, share)
+            shares.append(share)
+        return unsolved, (np.mean(shares, axis=0) if shares else np.zeros(len(torque_limit)))
 
 
 def diagnose(robot: Robot, data: mujoco.MjData, q_des: np.ndarray, ik_converged: bool, ik_residual: float,
-             detector: StallDetector) -> tuple[str, str]:  # fmt: skip
+             detector: StallDetector, substeps: int = 1) -> tuple[str, str]:  # fmt: skip
     """(reason, detail) of the arm's state in ``data`` (after collision detection, e.g. ``mj_step1``)."""
     p = detector.params
     if not ik_converged:
         return "ik_unreachable", f"IK residual {ik_residual * 100:.1f} cm"
-    unsolved, sat = detector.recent()
+    unsolved, sat = detector.recent(robot.torque_limit, substeps)
     if unsolved >= p.unsolved_fraction:
         return "mpc_infeasible", f"{unsolved:.0%} of the last {p.window} MPC solves failed"
     contacts = robot.arm_contacts(data, limit=p.contact_distance)
@@ -160,6 +182,7 @@ class EpisodeMonitor:
     def __init__(self, robot: Robot, q_des: np.ndarray, ik_converged: bool, ik_residual: float,
                  params: StallParams | None = None, substeps: int = 1):  # fmt: skip
         self.robot, self.q_des = robot, np.asarray(q_des, dtype=float)
+        self._q_des = self.q_des.tolist()
         self.ik_converged, self.ik_residual = bool(ik_converged), float(ik_residual)
         self.detector = StallDetector(params or StallParams())
         self.substeps = substeps
@@ -167,30 +190,18 @@ class EpisodeMonitor:
 
     def update(self, step: int, error: float, data: mujoco.MjData, info: StepInfo, solved: bool | None) -> bool:
         """Record a step (error before it, its :class:`StepInfo`, the state after it in ``data``);
-        True at the first stall.
-
-        A joint counts as saturated in a step by the share of substeps its torque was clamped, or
-        fully when its mean applied torque was at its limit (``torque_bound`` of it: the MPC keeps
-        its labels a margin inside the limits, so an arm too weak for its load is clamped by the
-        MPC's constraint rather than by the simulation).
-        """
+        True at the first stall."""
         if self.stall is not None:
             return False
-        q = data.qpos[self.robot.qpos_idx]
-        sat = np.asarray(info.saturated_joints, dtype=float) / max(self.substeps, 1)
-        if sat.shape != (self.robot.n,):
-            sat = np.zeros(self.robot.n)
-        if np.all(np.isfinite(info.torque)):
-            at_bound = np.abs(info.torque) >= self.detector.params.torque_bound * self.robot.torque_limit
-            sat = np.where(at_bound, 1.0, sat)
-        if self.detector.update(error, q, self.q_des, sat, solved):
+        q = data.qpos[self.robot.qpos_idx].tolist()
+        if self.detector.update(error, q, self._q_des, info.saturated_joints, info.torque, solved):
             reason, detail = self._diagnose(data)
             self.stall = StopReason(reason, detail, step)
             return True
         return False
 
     def _diagnose(self, data: mujoco.MjData) -> tuple[str, str]:
-        return diagnose(self.robot, data, self.q_des, self.ik_converged, self.ik_residual, self.detector)
+        return diagnose(self.robot, data, self.q_des, self.ik_converged, self.ik_residual, self.detector, self.substeps)
 
     def result(self, final_error: float, data: mujoco.MjData, failed: str | None = None) -> StopReason:
         """The episode's stop reason ('' when it ended inside the tolerance)."""
