@@ -4,10 +4,16 @@ config-saving callback (configs name them as ``mpc_clone.callbacks.MpcMLFlowLogg
 MLflow 3 refuses the plain ``./mlruns`` file store, so runs go to ``sqlite:///mlruns/mlflow.db``
 with artifacts under ``mlruns/artifacts`` (both inside the design card's ``mlruns/`` folder).
 Browse them with ``mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --host 127.0.0.1``.
+
+Every experiment the project creates or writes into is tagged ``mlflow.experimentKind =
+custom_model_development`` (MLflow 3's UI otherwise opens it on its GenAI view: traces, prompts),
+and every ``fit`` run logs its dataset as an MLflow input (name, fingerprint as digest, path as
+source, the per-step HDF5 schema), which fills the runs table's Dataset column.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -16,8 +22,13 @@ import lightning.pytorch as L
 import yaml
 from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.loggers.logger import rank_zero_experiment
+
+from mpc_clone.core.errors import InputError
 
 DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"  # read by MLflow 3's UI to choose the experiment's view
+MODEL_TRAINING_KIND = "custom_model_development"  # the UI's "Machine learning" kind: runs, charts
 
 
 def default_tracking_uri() -> str:
@@ -31,6 +42,35 @@ def artifact_location_for(tracking_uri: str) -> str | None:
         db.parent.mkdir(parents=True, exist_ok=True)
         return (db.parent.resolve() / "artifacts").as_uri()
     return None
+
+
+def tag_model_training(client, experiment) -> None:
+    """Tag an experiment as model training, unless someone chose its kind explicitly (the UI writes
+    ``*_inferred`` / ``no_inferred_type`` values of its own guesses: those are replaced)."""
+    kind = experiment.tags.get(EXPERIMENT_KIND_TAG, "")
+    if not kind or kind.endswith("_inferred") or kind == "no_inferred_type":
+        client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING_KIND)
+
+
+def ensure_experiment(client, name: str, artifact_location: str | None = None) -> str:
+    """The id of the MLflow experiment ``name``, created if missing, tagged as model training."""
+    from mlflow.exceptions import MlflowException
+
+    exp = client.get_experiment_by_name(name)
+    if exp is None:
+        try:
+            return client.create_experiment(name, artifact_location, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING_KIND})
+        except MlflowException:  # created meanwhile by a concurrent run (parallel trials): use it
+            exp = client.get_experiment_by_name(name)
+            if exp is None:
+                raise
+    if exp.lifecycle_stage == "deleted":
+        raise InputError(
+            f"MLflow experiment {name!r} is deleted: restore it (mlflow experiments restore --experiment-id"
+            f" {exp.experiment_id}) or choose another experiment name"
+        )
+    tag_model_training(client, exp)
+    return exp.experiment_id
 
 
 class MpcMLFlowLogger(MLFlowLogger):
@@ -68,6 +108,24 @@ class MpcMLFlowLogger(MLFlowLogger):
             run_id=run_id,
         )
         self.attached = run_id is not None
+        self._kind_tagged = False
+
+    @property
+    @rank_zero_experiment
+    def experiment(self):
+        """The ``MlflowClient``; on first use the experiment is created (or found) and tagged as
+        model training, so the UI opens it on runs and charts (for a reused run: its experiment)."""
+        if not self._initialized and self._run_id is None and self._experiment_id is None:
+            import mlflow
+
+            mlflow.set_tracking_uri(self._tracking_uri)
+            self._experiment_id = ensure_experiment(self._mlflow_client, self._experiment_name, self._artifact_location)
+            self._kind_tagged = True
+        client = super().experiment
+        if not self._kind_tagged:
+            tag_model_training(client, client.get_experiment(self._experiment_id))
+            self._kind_tagged = True
+        return client
 
     def log_hyperparams(self, params: Any) -> None:
         """Log hparams on a new run only: a run reused by ``test``/``validate`` keeps the fit's
@@ -90,13 +148,65 @@ def flatten(tree: Any, prefix: str = "") -> dict[str, str]:
     return out
 
 
+def _dataset_name(paths: list[Path], given: Any) -> str:
+    if isinstance(given, (str, Path)):
+        return Path(given).stem or str(given)
+    return paths[0].stem if len(paths) == 1 else f"{paths[0].stem}+{len(paths) - 1}"
+
+
+def dataset_input(dm: Any):
+    """The dataset of a DataModule as an MLflow ``DatasetInput`` (context ``training``): name (the
+    file or directory stem), digest = the dataset fingerprint, source = its path(s), schema = the
+    per-step arrays of an episode (``mlflow_tensorspec``: labels as targets, the rest as features),
+    profile = episodes, samples and origins."""
+    import numpy as np
+    from mlflow.data.schema import TensorDatasetSchema
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+    from mlflow.types import Schema, TensorSpec
+
+    from mpc_clone.core.dataset import STEP_FIELDS
+
+    info, n = dm.info, int(dm.n_joints)
+    given = dm.path
+    paths = [Path(p).resolve() for p in info.paths]
+    source: dict[str, Any] = {"uri": str(Path(given).resolve()) if isinstance(given, (str, Path)) else str(paths[0])}
+    if len(paths) > 1:
+        source["files"] = [str(p) for p in paths]
+
+    def spec(key: str) -> TensorSpec:
+        dtype, tail = STEP_FIELDS[key]
+        return TensorSpec(np.dtype(dtype), (-1, *tail(n)), key)
+
+    schema = TensorDatasetSchema(
+        features=Schema([spec(k) for k in STEP_FIELDS if k != "actions"]), targets=Schema([spec("actions")])
+    )
+    profile = {
+        "episodes": info.episodes,
+        "samples": info.samples,
+        "valid_samples": info.valid_samples,
+        "files": len(paths),
+        "origins": info.origins,
+        "n_joints": n,
+    }
+    dataset = Dataset(
+        name=_dataset_name(paths, given),
+        digest=str(dm.fingerprint),
+        source_type="local",
+        source=json.dumps(source),
+        schema=json.dumps(schema.to_dict()),
+        profile=json.dumps(profile),
+    )
+    return DatasetInput(dataset=dataset, tags=[InputTag(key="mlflow.data.context", value="training")])
+
+
 class MLflowSaveConfigCallback(SaveConfigCallback):
     """Logs the resolved config to the MLflow run instead of a log directory.
 
     With an SQLite store ``trainer.log_dir`` is None and the stock callback fails (Lightning
     issue #19441). On ``fit`` the full config becomes ``config.yaml`` and flat ``config/...``
-    params plus tags (model, view, loss, observation, dataset fingerprint); other subcommands log
-    ``config_<stage>.yaml`` only, so parameters of the ``fit`` are never overwritten.
+    params plus tags (model, view, loss, observation, dataset fingerprint) and the dataset as an
+    MLflow input; other subcommands log ``config_<stage>.yaml`` only, so parameters of the ``fit``
+    are never overwritten.
     """
 
     def __init__(
@@ -115,7 +225,7 @@ class MLflowSaveConfigCallback(SaveConfigCallback):
         if not isinstance(logger, MLFlowLogger):
             return
         stage = str(getattr(stage, "value", stage))  # TrainerFn enum -> "fit", "test", ...
-        text = self.parser.dump(self.config, skip_none=False)
+        text = self.parser.dump(self.config, skip_unset=False)  # keep explicit nulls (jsonargparse >= 4.49)
         client, run_id = logger.experiment, logger.run_id
         if stage == "fit":
             client.log_text(run_id, text, self.config_filename)
@@ -128,6 +238,8 @@ class MLflowSaveConfigCallback(SaveConfigCallback):
             client.log_text(run_id, text, f"config_{stage}.yaml")
         hp = dict(pl_module.hparams)
         dm = trainer.datamodule
+        if stage == "fit" and getattr(dm, "info", None) is not None:
+            client.log_inputs(run_id, datasets=[dataset_input(dm)])
         tags = {
             # the architecture (the injected net's class: MLP, GRUNet); the view tells flat from window
             "model": getattr(pl_module, "arch", type(pl_module).__name__),

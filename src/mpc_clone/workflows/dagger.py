@@ -104,12 +104,12 @@ class ParentRun:
     def __init__(self, s: DaggerSettings):
         import mlflow
 
-        from mpc_clone.callbacks.tracking import artifact_location_for, default_tracking_uri
+        from mpc_clone.callbacks.tracking import artifact_location_for, default_tracking_uri, ensure_experiment
 
         uri = s.tracking_uri or default_tracking_uri()
         self.client = mlflow.MlflowClient(uri)
-        exp = self.client.get_experiment_by_name(s.experiment)
-        exp_id = exp.experiment_id if exp else self.client.create_experiment(s.experiment, artifact_location_for(uri))
+        # created (or found) and tagged as a model-training experiment, as the rounds' fits do
+        exp_id = ensure_experiment(self.client, s.experiment, artifact_location_for(uri))
         run = self.client.create_run(exp_id, run_name="dagger", tags={"kind": "dagger"})
         self.run_id = run.info.run_id
         for key, value in {
