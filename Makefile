@@ -12,11 +12,13 @@ PYTEST_ARGS ?=
 
 setup: $(VENV)/.installed
 
+# The editable build's one output is setuptools' "Editable installation" notice (an InformationOnly
+# warning about this package-dir mapping, not a problem): that message alone is ignored.
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==$(TORCH_VERSION) $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(PY) -m pip install --quiet -e '.[dev]'
+	PYTHONWARNINGS='ignore:Editable installation' $(PY) -m pip install --quiet -e '.[dev]'
 	touch $@
 
 demo: setup

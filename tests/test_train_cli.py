@@ -251,6 +251,8 @@ def test_print_config_round_trips(config, tiny_dataset, tmp_path, capsys):
     cli = cli_main(
         ["fit", "--config", str(dumped), "--trainer.fast_dev_run", "true"]
         + ["--trainer.logger.init_args.tracking_uri", _uri(tmp_path), "--checkpoint.root", str(tmp_path)]
+        # fast_dev_run drops the logger, so checkpoints go to the default root: keep them out of the checkout
+        + ["--trainer.default_root_dir", str(tmp_path)]
     )
     assert cli.model.input_dim == cli.datamodule.obs_dim and cli.model.window == cli.datamodule.window
     assert cli.model.view == cli.datamodule.view

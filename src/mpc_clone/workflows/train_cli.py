@@ -4,21 +4,75 @@ Configs compose left to right (``--config a.yaml --config b.yaml``: b overrides 
 packaged ``configs/base.yaml`` (trainer, logger, closed-loop callback, data, optimiser) is always
 loaded first, as the parser's default config: ``--config configs/mlp_deep.yaml`` alone is
 ``--config configs/base.yaml --config configs/mlp_deep.yaml``.
+
+``validate``, ``test`` and ``predict`` with ``--ckpt_path`` run only on the data and split of the
+checkpoint's ``fit`` (its dataset fingerprint, split seed and fractions travel in the checkpoint):
+on other data the held-out episodes may be training episodes of the checkpoint, so the CLI
+refuses with one message unless ``--force_data true``.
 """
 
 from __future__ import annotations
 
+import logging
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib.resources import files
+from typing import Any
 
-from lightning.pytorch.callbacks import RichModelSummary, RichProgressBar
+from jsonargparse import Namespace
+from lightning.pytorch import Trainer
+from lightning.pytorch.callbacks import RichProgressBar
 from lightning.pytorch.cli import ArgsType, LightningCLI
 
 from mpc_clone.callbacks import MLflowSaveConfigCallback, RunCheckpoint
+from mpc_clone.core.errors import InputError
 from mpc_clone.datamodules import MPCDataModule
 from mpc_clone.lightning_modules import BCPolicy
-from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+from mpc_clone.lightning_modules.closed_loop import CKPT_KEY, read_checkpoint
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
+HELD_OUT_STAGES = ("validate", "test", "predict")  # stages that must see the fit's held-out episodes
+
+
+class DataMismatchError(InputError):
+    """A checkpoint is evaluated on data or a split other than its ``fit``'s."""
+
+
+# (message regex, category, module) of the warnings that Lightning 2.6 itself causes on every run
+LIGHTNING_OWN_WARNINGS: list[tuple[str, type[Warning], str]] = [
+    # torch >= 2.10 deprecates isinstance(spec, LeafSpec); Lightning's _pytree.py still does it per fit
+    (r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning, r"lightning\.pytorch\.utilities\._pytree"),
+    # jsonargparse >= 4.49 deprecations of the API that LightningCLI calls (shown under pytest)
+    (r"\s*``instantiate_classes`` was deprecated", DeprecationWarning, r"lightning\.pytorch\.cli"),
+    (r"\s*``ArgumentParser\.add_instantiator`` was deprecated", DeprecationWarning, r"lightning\.pytorch\.cli"),
+    (r"\s*skip_none parameter was deprecated", DeprecationWarning, r"lightning\.pytorch\.cli"),
+    (r"\s*By default only one JsonargparseDeprecationWarning", Warning, r"lightning\.pytorch\.cli"),
+]
+
+
+def _no_litlogger_tip(record: logging.LogRecord) -> bool:
+    message = record.getMessage()
+    return not (message.startswith("💡 Tip:") and "litlogger" in message)
+
+
+@contextmanager
+def lightning_notices_filtered() -> Iterator[None]:
+    """Silence, while the CLI runs, what Lightning prints on every run that is not about the user's
+    run: the warnings of :data:`LIGHTNING_OWN_WARNINGS` (each its exact message, category and the
+    Lightning module that raises it) and the "💡 Tip: ... litlogger" advertisement (an INFO record
+    of Lightning's rank-zero logger). Every other warning and log line still prints."""
+    loggers = [logging.getLogger(f"lightning.{pkg}.utilities.rank_zero") for pkg in ("pytorch", "fabric")]
+    with warnings.catch_warnings():
+        for message, category, module in LIGHTNING_OWN_WARNINGS:
+            warnings.filterwarnings("ignore", message=message, category=category, module=module)
+        for logger in loggers:
+            logger.addFilter(_no_litlogger_tip)
+        try:
+            yield
+        finally:
+            for logger in loggers:
+                logger.removeFilter(_no_litlogger_tip)
 
 
 def config_path(name: str) -> str:
@@ -33,7 +87,23 @@ def config_path(name: str) -> str:
 class MpcCLI(LightningCLI):
     """LightningCLI of the project: links, forced checkpointing, the fit's MLflow run reused."""
 
+    def parse_arguments(self, parser, args: ArgsType) -> None:
+        """As LightningCLI, without its warning about ``args`` next to a command line: ``args`` come
+        from the project's own callers (``mpc-clone demo``, ``dagger``), whose ``sys.argv`` belongs
+        to ``mpc-clone``'s parser, not to this one. ``args=None`` still reads ``sys.argv``."""
+        if args is None:
+            super().parse_arguments(parser, args)
+        else:
+            self.config = parser.parse_object(args) if isinstance(args, (dict, Namespace)) else parser.parse_args(args)
+
     def add_arguments_to_parser(self, parser) -> None:
+        parser.add_argument(
+            "--force_data",
+            type=bool,
+            default=False,
+            help="validate/test/predict a --ckpt_path on a dataset or split other than its fit's (its held-out"
+            " episodes may then include the checkpoint's training episodes)",
+        )
         net = "model.init_args.net.init_args"
         parser.link_arguments("data.obs_dim", f"{net}.input_dim", apply_on="instantiate")
         parser.link_arguments("data.act_dim", f"{net}.output_dim", apply_on="instantiate")
@@ -49,10 +119,14 @@ class MpcCLI(LightningCLI):
             self.trainer_defaults["callbacks"] = [
                 c for c in self.trainer_defaults.get("callbacks", []) if not isinstance(c, RichProgressBar)
             ]
+        self._fit_data: dict[str, Any] | None = None
         ckpt_path = cfg.get("ckpt_path")
         if sub is None or not ckpt_path or ckpt_path in ("best", "last"):
             return
-        meta = checkpoint_meta(ckpt_path)  # a bad path fails here, before a Trainer or a run exists
+        ckpt = read_checkpoint(ckpt_path)  # a bad path fails here, before a Trainer or a run exists
+        meta = dict(ckpt.get(CKPT_KEY, {}))
+        if sub in HELD_OUT_STAGES and not cfg.get("force_data"):
+            self._fit_data = {"ckpt_path": str(ckpt_path), **ckpt.get("datamodule_hyper_parameters", {}), **meta}
         logger = cfg.get("trainer", {}).get("logger")
         run_id = meta.get("mlflow_run_id")
         if sub != "fit" and run_id and logger is not None and hasattr(logger, "init_args"):
@@ -61,21 +135,47 @@ class MpcCLI(LightningCLI):
             if meta.get("mlflow_tracking_uri") and not logger.init_args.get("tracking_uri"):
                 logger.init_args.tracking_uri = meta["mlflow_tracking_uri"]
 
+    def instantiate_trainer(self, **kwargs: Any) -> Trainer:
+        # the DataModule exists (and has validated its data) here; the Trainer and the run do not yet
+        self._check_fit_data()
+        return super().instantiate_trainer(**kwargs)
+
+    def _check_fit_data(self) -> None:
+        """Refuse held-out stages of a checkpoint on data or a split other than its fit's."""
+        fit, dm = getattr(self, "_fit_data", None), self.datamodule
+        if not fit or dm is None:
+            return
+        differences = []
+        if fit.get("fingerprint") and fit["fingerprint"] != dm.fingerprint:
+            differences.append(
+                f"dataset {dm.fingerprint} ({dm.path}) is not the fit's {fit['fingerprint']} ({fit.get('path', '?')})"
+            )
+        for key in ("split_seed", "val_fraction", "test_fraction"):
+            if key in fit and fit[key] != getattr(dm, key):
+                differences.append(f"--data.{key} {getattr(dm, key)} is not the fit's {fit[key]}")
+        if differences:
+            raise DataMismatchError(
+                f"{self.subcommand} of {fit['ckpt_path']} refused: {'; '.join(differences)}. Its held-out episodes"
+                " could be episodes it was trained on. Use the fit's data and split, or pass --force_data true."
+            )
+
 
 def cli_main(args: ArgsType = None, run: bool = True) -> MpcCLI:
     """Build (and by default run) the CLI; ``args`` as a list for Python callers and tests."""
     base = {"default_config_files": [config_path("base")]}
     # run=False has no subcommand: the main parser then holds the trainer/model/data arguments
     parser_kwargs = {"prog": "mpc-clone", **(base if not run else {sub: dict(base) for sub in SUBCOMMANDS})}
-    return MpcCLI(
-        BCPolicy,
-        MPCDataModule,
-        subclass_mode_model=True,
-        auto_configure_optimizers=False,  # the optimiser and scheduler are the model's own arguments
-        save_config_callback=MLflowSaveConfigCallback,
-        trainer_defaults={"callbacks": [RichProgressBar(), RichModelSummary(max_depth=1)]},
-        seed_everything_default=0,
-        args=args,
-        run=run,
-        parser_kwargs=parser_kwargs,
-    )
+    with lightning_notices_filtered():
+        return MpcCLI(
+            BCPolicy,
+            MPCDataModule,
+            subclass_mode_model=True,
+            auto_configure_optimizers=False,  # the optimiser and scheduler are the model's own arguments
+            save_config_callback=MLflowSaveConfigCallback,
+            # the model summary is Lightning's default (RichModelSummary when rich is installed)
+            trainer_defaults={"callbacks": [RichProgressBar()]},
+            seed_everything_default=0,
+            args=args,
+            run=run,
+            parser_kwargs=parser_kwargs,
+        )
