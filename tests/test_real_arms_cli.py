@@ -35,5 +35,6 @@ def test_bad_region_and_joint_names_are_one_clear_error(tmp_path, capsys):
     assert main(["generate", "--out", out, "--episodes", "1", "--seed", "0", "--region", "box:1,2"]) == 2
     assert "box takes X0,X1,Y0,Y1,Z0,Z1" in capsys.readouterr().out
     servo = str(asset_path("servo6dof/arm.xml"))
-    assert main(["generate", "--robot", servo, "--joints", "elbow", "--out", out, "--episodes", "1", "--seed", "0"]) == 2
+    args = ["generate", "--robot", servo, "--joints", "elbow", "--out", out, "--episodes", "1", "--seed", "0"]
+    assert main(args) == 2
     assert "no joint named 'elbow'" in capsys.readouterr().out
