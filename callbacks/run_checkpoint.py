@@ -91,10 +91,12 @@ class RunCheckpoint(ModelCheckpoint):
         self.root = root
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        if self.dirpath is None and isinstance(trainer.logger, MLFlowLogger):
-            run_id = trainer.logger.run_id if trainer.is_global_zero else None
-            run_id = trainer.strategy.broadcast(run_id)
-            self.dirpath = str(Path(self.root) / str(run_id))
+        if self.dirpath is None:
+            if isinstance(trainer.logger, MLFlowLogger):
+                run_id = trainer.logger.run_id if trainer.is_global_zero else None
+                self.dirpath = str(Path(self.root) / str(trainer.strategy.broadcast(run_id)))
+            else:  # no MLflow run (fast_dev_run, logger: false): still under root, never ./checkpoints
+                self.dirpath = str(Path(self.root) / "no-run")
         super().setup(trainer, pl_module, stage)
 
     def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict) -> None:

@@ -14,7 +14,7 @@ CONFIG = config_path("mlp_small")
 
 TINY_FIT = ["--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1"]
 TINY_FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
-TINY_FIT += ["--trainer.callbacks.every_n_epochs", "null"]
+TINY_FIT += ["--trainer.callbacks.every_n_epochs", "null", "--checkpoint.monitor", "val/loss"]
 
 
 def _checkpoint(tiny_dataset, tmp_path, uri):

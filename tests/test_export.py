@@ -17,6 +17,7 @@ from mpc_clone.workflows.train_cli import cli_main, config_path
 
 FIT = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "3", "--trainer.limit_val_batches", "1"]
 FIT += ["--trainer.callbacks.every_n_epochs", "null", "--trainer.callbacks.episodes", "2"]
+FIT += ["--checkpoint.monitor", "val/loss"]
 FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
 
 

@@ -82,10 +82,7 @@ class CollectConfig:
         params = {k: v for k, v in asdict(self).items() if k not in ("expert", "workers", "batch")}
         return {
             "schema_version": SCHEMA_VERSION,
-            "robot_mjcf": robot.xml,
-            "robot_sha256": robot.sha256,
-            "site": robot.site_name,
-            "n_joints": robot.n,
+            **robot.header_attrs(),
             "actuation": self.expert.actuation,
             "control_period": self.expert.control_period,
             "expert_params": self.expert.to_json(),

@@ -151,7 +151,7 @@ def relabel(
 
     info = validate(source)
     head = info.header
-    robot = Robot(xml=str(head["robot_mjcf"]), site=str(head["site"]))
+    robot = Robot.from_header(head)
     spec = ExpertSpec.from_header(head)
     recs = [r for r in iter_episodes(source, check=False) if r.key[0] in cfg.sources]
     if not recs:
@@ -159,10 +159,7 @@ def relabel(
     params = {k: v for k, v in asdict(cfg).items() if k != "workers"}
     header = {
         "schema_version": SCHEMA_VERSION,
-        "robot_mjcf": robot.xml,
-        "robot_sha256": robot.sha256,
-        "site": robot.site_name,
-        "n_joints": robot.n,
+        **robot.header_attrs(),
         "actuation": spec.actuation,
         "control_period": spec.control_period,
         "expert_params": spec.to_json(),

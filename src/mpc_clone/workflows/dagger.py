@@ -153,7 +153,7 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
     head = info.header
     if meta.get("robot_sha256") and meta["robot_sha256"] != head["robot_sha256"]:
         raise InputError(f"{s.checkpoint} was trained on another robot than {s.data}")
-    robot = Robot(xml=str(head["robot_mjcf"]), site=str(head["site"]))
+    robot = Robot.from_header(head)
     spec = ExpertSpec.from_header(head)
     observation = str(meta.get("observation", "cartesian"))
     labels = info.valid_samples

@@ -64,9 +64,12 @@ def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
     render_table(console, callback.result.summary, callback.expert)
     total = time.perf_counter() - t0
     run_id = cli.trainer.logger.run_id
+    exp_id = cli.trainer.logger.experiment_id
+    uri = s.tracking_uri or "sqlite:///mlruns/mlflow.db"
     console.print(
         f"demo done in {total:.0f} s (data {t_data:.0f} s, fit + evaluation {t_fit:.0f} s); MLflow run {run_id}"
-        f" in experiment '{s.experiment}'.\nBrowse: mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db"
-        " --host 127.0.0.1"
+        f" in experiment '{s.experiment}'.\nBrowse: mlflow ui --backend-store-uri {uri} --host 127.0.0.1, then"
+        f" http://127.0.0.1:5000/#/experiments/{exp_id}?workflowType=machine_learning (MLflow 3 opens on its"
+        " GenAI view otherwise: or click 'Model training' once)"
     )
     return {"summary": callback.result.summary, "expert": callback.expert, "run_id": run_id, "wall_time_s": total}

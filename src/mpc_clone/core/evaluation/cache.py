@@ -16,13 +16,17 @@ from mpc_clone.core.evaluation.rollout import evaluate
 from mpc_clone.core.robot import Robot
 
 
+# bumped whenever what a cached result holds changes within one package version
+CACHE_FORMAT = 2  # 2: per-episode costs, stop reasons and target rejections
+
+
 def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
     """Everything the expert's result depends on: episodes, robot, the expert's spec, version."""
     from mpc_clone import __version__
 
     key = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker", "record_qpos", "expert")}
     key.pop("record_trajectories", None)
-    key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__)
+    key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__, format=CACHE_FORMAT)
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
 
 
