@@ -73,7 +73,9 @@ def test_an_exported_policy_evaluates_like_its_checkpoint(checkpoints, tmp_path,
     for fmt in ("numpy", "onnx", "torchscript"):
         res = evaluate(paper_robot, partial(load_exported, tmp_path / "x", fmt), cfg, latency_decisions=0)
         assert res.summary["success_rate"] == ckpt.summary["success_rate"], fmt
-        np.testing.assert_allclose([e.final_error for e in res.episodes], [e.final_error for e in ckpt.episodes], atol=1e-4)
+        np.testing.assert_allclose(
+            [e.final_error for e in res.episodes], [e.final_error for e in ckpt.episodes], atol=1e-4
+        )
     assert "action_bound_steps" in ckpt.summary
 
 

@@ -15,7 +15,6 @@ from mpc_clone.core.evaluation.latency import measure_latency
 from mpc_clone.core.evaluation.rollout import evaluate
 from mpc_clone.core.robot import Robot
 
-
 # bumped whenever what a cached result holds changes within one package version
 CACHE_FORMAT = 2  # 2: per-episode costs, stop reasons and target rejections
 
