@@ -10,14 +10,17 @@ class Normalizer(nn.Module):
     """``normalize(x) = (x - mean) / std`` and its inverse, with ``mean``/``std`` as buffers.
 
     Starts as the identity (mean 0, std 1). ``std`` is clamped to at least ``eps`` so constant
-    features (zero variance in the training split) do not blow up.
+    features (zero variance in the training split, e.g. the height of a planar arm's target) do
+    not blow up: 1e-3 is far below every real feature's spread (angles, velocities, metres) and
+    keeps the normalisation foldable into float32 weights (exported policies) without
+    cancellation.
 
     Args:
         dim: Size of the last axis of the tensors to normalise.
         eps: Lower bound applied to ``std``.
     """
 
-    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+    def __init__(self, dim: int, eps: float = 1e-3) -> None:
         super().__init__()
         self.dim = dim
         self.eps = eps

@@ -56,7 +56,7 @@ def test_normalizer_round_trip_and_std_clamp():
     torch.testing.assert_close(norm.normalize(x), x)  # identity by default
     norm.set_stats(torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64), torch.tensor([2.0, 0.0, 0.1]))
     assert norm.mean.dtype == torch.float32
-    assert norm.std[1].item() == pytest.approx(1e-6)
+    assert norm.std[1].item() == pytest.approx(1e-3)
     torch.testing.assert_close(norm.normalize(x)[:, 0], (x[:, 0] - 1.0) / 2.0)
     torch.testing.assert_close(norm.denormalize(norm.normalize(x)), x, atol=1e-5, rtol=1e-5)
     assert set(norm.state_dict()) == {"mean", "std"}

@@ -47,7 +47,7 @@ def write_npz(arrays: dict[str, Any], path: Path) -> None:
 
 
 def _n_layers(arrays: dict[str, Any], kind: str) -> int:
-    if kind == "mlp":
+    if kind in ("mlp", "composed"):
         return sum(1 for k in arrays if k.startswith("w") and k[1:].isdigit())
     return sum(1 for k in arrays if k.endswith("_w_ih"))
 
@@ -67,21 +67,21 @@ def onnx_model(arrays: dict[str, Any], opset: int = 17):
 
     low, high = const("action_low", arrays["action_low"]), const("action_high", arrays["action_high"])
     n_out = int(np.asarray(arrays["action_low"]).shape[0])
-    if kind == "mlp":
-        layers = _n_layers(arrays, kind)
-        d = int(np.asarray(arrays["w0"]).shape[0])
+    if kind in ("mlp", "composed"):
         act = str(arrays["activation"])
-        if act not in ONNX_ACTIVATIONS:
-            raise ExportError(f"activation {act!r} has no exact ONNX form here (use one of {sorted(ONNX_ACTIVATIONS)})")
-        x = "obs"
-        for i in range(layers):
-            w, b = const(f"w{i}", arrays[f"w{i}"]), const(f"b{i}", arrays[f"b{i}"])
-            nodes += [helper.make_node("MatMul", [x, w], [f"mm{i}"]), helper.make_node("Add", [f"mm{i}", b], [f"z{i}"])]
-            x = f"z{i}"
-            if i < layers - 1:
-                kwargs = {"alpha": 0.01} if act == "leaky_relu" else {}
-                nodes.append(helper.make_node(ONNX_ACTIVATIONS[act], [x], [f"a{i}"], **kwargs))
-                x = f"a{i}"
+        for name in {act, str(arrays.get("ik_activation", act))}:
+            if name not in ONNX_ACTIVATIONS:
+                raise ExportError(
+                    f"activation {name!r} has no exact ONNX form here (use one of {sorted(ONNX_ACTIVATIONS)})"
+                )
+        if kind == "composed":
+            n = len(np.asarray(arrays["ik_cols"]))
+            d = 2 * n + 3
+            x = _composed_input_nodes(helper, nodes, inits, const, arrays, n)
+        else:
+            d = int(np.asarray(arrays["w0"]).shape[0])
+            x = "obs"
+        x = _mlp_nodes(helper, nodes, const, arrays, "", x, act)
         nodes += clamp_nodes(helper, x, low, high)
         inputs = [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["B", d])]
         outputs = [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["B", n_out])]
@@ -132,6 +132,96 @@ def onnx_model(arrays: dict[str, Any], opset: int = 17):
     return model
 
 
+def _mlp_nodes(helper, nodes: list, const, arrays: dict, prefix: str, x: str, act: str) -> str:
+    """Nodes of ``x @ w_i + b_i`` with the activation between layers; returns the output name."""
+    layers = sum(1 for k in arrays if k.startswith(f"{prefix}w") and k[len(prefix) + 1 :].isdigit())
+    for i in range(layers):
+        w, b = const(f"{prefix}w{i}", arrays[f"{prefix}w{i}"]), const(f"{prefix}b{i}", arrays[f"{prefix}b{i}"])
+        mm, z = f"{prefix}mm{i}", f"{prefix}z{i}"
+        nodes += [helper.make_node("MatMul", [x, w], [mm]), helper.make_node("Add", [mm, b], [z])]
+        x = z
+        if i < layers - 1:
+            kwargs = {"alpha": 0.01} if act == "leaky_relu" else {}
+            nodes.append(helper.make_node(ONNX_ACTIVATIONS[act], [x], [f"{prefix}a{i}"], **kwargs))
+            x = f"{prefix}a{i}"
+    return x
+
+
+def _atan2_nodes(helper, nodes: list, const, y: str, x: str, out: str) -> None:
+    """``atan2(y, x)`` from ONNX's ``Atan`` (ONNX has no Atan2): quadrant by ``Where``."""
+    pi, half, zero = (
+        const(f"{out}_pi", np.float32(np.pi)),
+        const(f"{out}_half", np.float32(np.pi / 2)),
+        const(f"{out}_zero", np.float32(0.0)),
+    )
+    nodes += [
+        helper.make_node("Div", [y, x], [f"{out}_r"]),
+        helper.make_node("Atan", [f"{out}_r"], [f"{out}_a"]),
+        helper.make_node("Less", [x, zero], [f"{out}_xneg"]),
+        helper.make_node("Less", [y, zero], [f"{out}_yneg"]),
+        helper.make_node("Neg", [pi], [f"{out}_mpi"]),
+        helper.make_node("Where", [f"{out}_yneg", f"{out}_mpi", pi], [f"{out}_shift"]),
+        helper.make_node("Add", [f"{out}_a", f"{out}_shift"], [f"{out}_left"]),
+        helper.make_node("Where", [f"{out}_xneg", f"{out}_left", f"{out}_a"], [f"{out}_nz"]),
+        helper.make_node("Equal", [x, zero], [f"{out}_x0"]),
+        helper.make_node("Neg", [half], [f"{out}_mhalf"]),
+        helper.make_node("Where", [f"{out}_yneg", f"{out}_mhalf", half], [f"{out}_vert"]),
+        helper.make_node("Where", [f"{out}_x0", f"{out}_vert", f"{out}_nz"], [out]),
+    ]
+
+
+def _composed_input_nodes(helper, nodes: list, inits: list, const, arrays: dict, n: int) -> str:
+    """``[q, qd, p_des]`` -> the joint policy's input ``[q, qd, q_hat - q]`` (or ``q_hat``)."""
+    act = str(arrays["ik_activation"])
+
+    def cols(name: str, start: int, stop: int, src: str = "obs") -> str:
+        nodes.append(
+            helper.make_node(
+                "Slice",
+                [
+                    src,
+                    const_i64(inits, f"{name}_s", [start]),
+                    const_i64(inits, f"{name}_e", [stop]),
+                    const_i64(inits, f"{name}_ax", [1]),
+                ],  # fmt: skip
+                [name],
+            )
+        )
+        return name
+
+    q, qd, p = cols("in_q", 0, n), cols("in_qd", n, 2 * n), cols("in_p", 2 * n, 2 * n + 3)
+    gate = _mlp_nodes(helper, nodes, const, arrays, "ik_gate_", p, act)
+    nodes.append(helper.make_node("ArgMax", [gate], ["branch"], axis=1, keepdims=1))
+    heads = sum(1 for k in arrays if k.startswith("ik_head") and k.endswith("_w0"))
+    picked = []
+    for k in range(heads):  # exact selection: the chosen head times 1, the others times 0
+        y = _mlp_nodes(helper, nodes, const, arrays, f"ik_head{k}_", p, act)
+        nodes += [
+            helper.make_node("Equal", ["branch", const_i64(inits, f"branch{k}", [k])], [f"is{k}"]),
+            helper.make_node("Cast", [f"is{k}"], [f"isf{k}"], to=1),
+            helper.make_node("Mul", [y, f"isf{k}"], [f"pick{k}"]),
+        ]
+        picked.append(f"pick{k}")
+    nodes.append(helper.make_node("Sum", picked, ["y_ik"]))
+    angles = []
+    for j, (c, w) in enumerate(zip(np.asarray(arrays["ik_cols"]), np.asarray(arrays["ik_wrap"]), strict=True)):
+        if w:
+            s_, c_ = cols(f"ik_s{j}", int(c), int(c) + 1, "y_ik"), cols(f"ik_c{j}", int(c) + 1, int(c) + 2, "y_ik")
+            _atan2_nodes(helper, nodes, const, s_, c_, f"ik_q{j}")
+            angles.append(f"ik_q{j}")
+        else:
+            angles.append(cols(f"ik_q{j}", int(c), int(c) + 1, "y_ik"))
+    nodes.append(helper.make_node("Concat", angles, ["q_raw"], axis=1))
+    lo, hi = const("ik_lower", arrays["ik_lower"]), const("ik_upper", arrays["ik_upper"])
+    nodes += [helper.make_node("Min", ["q_raw", hi], ["q_min"]), helper.make_node("Max", ["q_min", lo], ["q_hat"])]
+    goal = "q_hat"
+    if str(arrays["goal"]) == "joint_error":
+        nodes.append(helper.make_node("Sub", ["q_hat", q], ["q_err"]))
+        goal = "q_err"
+    nodes.append(helper.make_node("Concat", [q, qd, goal], ["policy_in"], axis=1))
+    return "policy_in"
+
+
 def clamp_nodes(helper, x: str, low: str, high: str) -> list:
     """Per-joint clamp (ONNX ``Clip`` takes scalar bounds only): ``max(min(x, high), low)``."""
     return [
@@ -166,20 +256,51 @@ def torch_module(arrays: dict[str, Any]):
         def forward(self, y: torch.Tensor) -> torch.Tensor:
             return torch.maximum(torch.minimum(y, self.high), self.low)
 
-    if kind == "mlp":
+    def sequential(prefix: str, activation: str) -> nn.Sequential:
         mods: list[nn.Module] = []
-        layers = _n_layers(arrays, kind)
+        layers = sum(1 for k in t if k.startswith(f"{prefix}w") and k[len(prefix) + 1 :].isdigit())
         for i in range(layers):
-            w = t[f"w{i}"]
+            w = t[f"{prefix}w{i}"]
             lin = nn.Linear(w.shape[0], w.shape[1])
             with torch.no_grad():
                 lin.weight.copy_(w.T)
-                lin.bias.copy_(t[f"b{i}"])
+                lin.bias.copy_(t[f"{prefix}b{i}"])
             mods.append(lin)
             if i < layers - 1:
-                mods.append(acts[str(arrays["activation"])]())
-        mods.append(Clamp())
-        return nn.Sequential(*mods).eval()
+                mods.append(acts[activation]())
+        return nn.Sequential(*mods)
+
+    if kind == "mlp":
+        return nn.Sequential(sequential("", str(arrays["activation"])), Clamp()).eval()
+    if kind == "composed":
+        ik_act = str(arrays["ik_activation"])
+        heads = sum(1 for k in arrays if k.startswith("ik_head") and k.endswith("_w0"))
+        cols = [int(c) for c in np.asarray(arrays["ik_cols"])]
+        wrap = [bool(w) for w in np.asarray(arrays["ik_wrap"])]
+        joint_error = str(arrays["goal"]) == "joint_error"
+
+        class Composed(nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.gate = sequential("ik_gate_", ik_act)
+                self.heads = nn.ModuleList(sequential(f"ik_head{k}_", ik_act) for k in range(heads))
+                self.policy = sequential("", str(arrays["activation"]))
+                self.clamp = Clamp()
+                self.register_buffer("ik_lower", t["ik_lower"])
+                self.register_buffer("ik_upper", t["ik_upper"])
+
+            def forward(self, obs: torch.Tensor) -> torch.Tensor:
+                n = len(cols)
+                q, qd, p = obs[:, :n], obs[:, n : 2 * n], obs[:, 2 * n : 2 * n + 3]
+                branch = self.gate(p).argmax(1, keepdim=True)
+                ys = torch.stack([h(p) for h in self.heads], 1)
+                y = torch.gather(ys, 1, branch.unsqueeze(2).expand(-1, 1, ys.shape[2])).squeeze(1)
+                angles = [torch.atan2(y[:, c], y[:, c + 1]) if w else y[:, c] for c, w in zip(cols, wrap, strict=True)]
+                q_hat = torch.maximum(torch.minimum(torch.stack(angles, 1), self.ik_upper), self.ik_lower)
+                goal = q_hat - q if joint_error else q_hat
+                return self.clamp(self.policy(torch.cat([q, qd, goal], 1)))
+
+        return Composed().eval()
 
     layers = _n_layers(arrays, kind)
     hid, d = t["gru0_w_hh"].shape[0], t["gru0_w_ih"].shape[0]
@@ -239,7 +360,11 @@ def write_formats(arrays: dict[str, Any], out: Path, formats: tuple[str, ...] = 
         import torch
 
         module = torch_module(arrays)
-        d = int(np.asarray(arrays["w0" if str(arrays["kind"]) == "mlp" else "gru0_w_ih"]).shape[0])
+        kind = str(arrays["kind"])
+        if kind == "composed":
+            d = 2 * len(np.asarray(arrays["ik_cols"])) + 3
+        else:
+            d = int(np.asarray(arrays["w0" if kind == "mlp" else "gru0_w_ih"]).shape[0])
         example: tuple = (torch.zeros(1, d),)
         if str(arrays["kind"]) == "gru":
             example += (torch.zeros(_n_layers(arrays, "gru"), 1, int(np.asarray(arrays["gru0_w_hh"]).shape[0])),)

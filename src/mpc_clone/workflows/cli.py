@@ -183,6 +183,18 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--parity-decisions", type=int, default=10_000, help="in-distribution inputs of the parity check")
     exp.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
 
+    com = sub.add_parser(
+        "compose", help="a Cartesian-goal policy: a learned IK feeding a joint-goal checkpoint, exported as one"
+    )
+    com.add_argument("checkpoint", help="a joint_error or joint_target checkpoint written by fit")
+    com.add_argument("--out", required=True, help="directory to write (must not exist or be empty)")
+    com.add_argument("--ik-samples", type=int, default=20_000, help="IK solutions the learned IK trains on")
+    com.add_argument("--ik-epochs", type=int, default=60)
+    com.add_argument("--seed", type=int, default=0)
+    com.add_argument("--workers", type=int, default=2)
+    com.add_argument("--formats", default="numpy,onnx,torchscript")
+    com.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
+
     chk = sub.add_parser("check", help="validate a dataset (file, list of files or shard directory)")
     chk.add_argument("paths", nargs="+")
 
@@ -339,6 +351,24 @@ def main(argv: list[str] | None = None) -> int:
                 args.checkpoint, args.out, formats, args.parity_decisions, log_to_mlflow=not args.no_mlflow
             )
             render_export(console, manifest, args.out)
+        elif args.command == "compose":
+            from mpc_clone.workflows.compose import compose
+            from mpc_clone.workflows.export import render_export
+
+            if args.ik_samples < 100 or args.ik_epochs < 1 or args.workers < 1:
+                raise InputError("--ik-samples must be >= 100, --ik-epochs and --workers >= 1")
+            formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+            manifest = compose(
+                args.checkpoint, args.out, args.ik_samples, args.ik_epochs, args.seed, args.workers, formats,
+                log_to_mlflow=not args.no_mlflow, console=console,
+            )  # fmt: skip
+            render_export(console, manifest, args.out)
+            ik = manifest["ik"]["held_out_fk_error_m"]
+            console.print(
+                f"learned IK: {manifest['ik']['branches']} branches, held-out FK error median"
+                f" {100 * ik['median']:.2f} cm, max {100 * ik['max']:.2f} cm"
+                f" ({manifest['ik']['held_out_targets']} targets)"
+            )
         elif args.command == "check":
             from mpc_clone.core.dataset import validate
             from mpc_clone.workflows.data_cli import render_check

@@ -1,0 +1,100 @@
+"""Cartesian-goal policies: branches found in the IK data, a learned IK, and the composition
+exported as one policy that the evaluator runs on the paper's Cartesian input."""
+
+from dataclasses import replace
+from functools import partial
+
+import numpy as np
+import pytest
+import torch
+
+from mpc_clone.core.evaluation import EvalConfig, evaluate
+from mpc_clone.core.exported import load_exported
+from mpc_clone.core.generation import PROFILES, generate
+from mpc_clone.core.ik_data import ik_pairs
+from mpc_clone.lightning_modules.components.ik_head import discover_branches, fit_branch_ik
+from mpc_clone.workflows.compose import compose
+from mpc_clone.workflows.train_cli import cli_main, config_path
+
+
+def test_branches_are_the_components_where_the_ik_solution_jumps():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-1, 1, (3000, 3))
+    q = np.stack([p[:, 0], p[:, 1], p[:, 2]], 1)
+    q[p[:, 0] < 0, 1] += 2.0  # a second branch: the solution jumps across the plane x = 0
+    labels = discover_branches(p, q)
+    assert set(labels) == {0, 1}
+    assert np.all(labels[p[:, 0] < -0.05] == labels[np.argmin(p[:, 0])])
+    assert np.all(labels[p[:, 0] > 0.05] != labels[np.argmin(p[:, 0])])
+    assert set(discover_branches(p, np.stack([p[:, 0]] * 3, 1))) == {0}  # smooth everywhere: one branch
+
+
+def test_the_learned_ik_reaches_on_the_paper_arm(paper_robot):
+    p, q, solves = ik_pairs(paper_robot, 1000, seed=0)
+    assert solves >= 1000 and q.shape == (1000, 3)
+    again, _, _ = ik_pairs(paper_robot, 600, seed=0, workers=2)
+    np.testing.assert_array_equal(p[:600], again)  # the same pairs for any worker count
+    net, info = fit_branch_ik(p, q, paper_robot.lower, paper_robot.upper, epochs=8)
+    assert info["branches"] == 2  # the forward and backward shoulder branches of the paper's IK
+    test_p, _, _ = ik_pairs(paper_robot, 100, seed=1)
+    with torch.no_grad():
+        q_hat = net(torch.as_tensor(test_p, dtype=torch.float32)).numpy().astype(float)
+    err = np.array([np.linalg.norm(paper_robot.fk(a) - b) for a, b in zip(q_hat, test_p, strict=True)])
+    # a few epochs on 1000 pairs: centimetres, not the tens of centimetres of averaged branches
+    assert np.median(err) < 0.06 and err.max() < 0.2
+    assert paper_robot.within_limits(q_hat.max(0)) and paper_robot.within_limits(q_hat.min(0))
+
+
+@pytest.fixture(scope="module")
+def two_link_checkpoint(two_link_path, tmp_path_factory):
+    from mpc_clone.core.robot import Robot
+
+    root = tmp_path_factory.mktemp("compose")
+    data = root / "two_link.h5"
+    robot = Robot(two_link_path, site="tip")
+    generate(data, 12, seed=0, robot=robot, profile=replace(PROFILES["coverage"], steps=40))
+    args = ["fit", "--config", config_path("mlp_small"), "--data.path", str(data), "--trainer.max_epochs", "2"]
+    args += ["--trainer.limit_val_batches", "1", "--trainer.callbacks.every_n_epochs", "null"]
+    args += ["--trainer.callbacks.episodes", "2", "--trainer.callbacks.workers", "1"]
+    args += ["--trainer.callbacks.latency_decisions", "0", "--checkpoint.monitor", "val/loss"]
+    args += ["--checkpoint.root", str(root / "ck"), "--trainer.logger.init_args.tracking_uri", f"sqlite:///{root}/m.db"]
+    return cli_main(args).trainer.checkpoint_callback.best_model_path, robot
+
+
+def test_compose_exports_one_cartesian_policy_on_a_second_arm(two_link_checkpoint, tmp_path):
+    ckpt, robot = two_link_checkpoint
+    manifest = compose(ckpt, tmp_path / "c", ik_samples=400, ik_epochs=3, workers=1, parity_decisions=200)
+    assert manifest["observation"] == "cartesian" and manifest["input_dim"] == 2 * 2 + 3
+    assert manifest["kind"] == "composed" and not manifest["needs_ik_target"]
+    assert max(manifest["parity"]["max_abs_diff"].values()) <= 1e-5
+    assert manifest["ik"]["samples"] == 400 and manifest["ik"]["branches"] >= 1
+    cfg = EvalConfig(episodes=3, steps=20)
+    results = [
+        evaluate(robot, partial(load_exported, tmp_path / "c", fmt), cfg, latency_decisions=0)
+        for fmt in ("numpy", "onnx", "torchscript")
+    ]
+    assert all(r.summary["observation"] == "cartesian" and r.summary["failed_episodes"] == 0 for r in results)
+    finals = [[e.final_error for e in r.episodes] for r in results]
+    np.testing.assert_allclose(finals[0], finals[1], atol=1e-5)
+    np.testing.assert_allclose(finals[0], finals[2], atol=1e-5)
+
+
+def test_compose_refuses_a_cartesian_policy(tmp_path, tiny_dataset):
+    from mpc_clone.core.exported import ExportError
+
+    args = ["fit", "--config", config_path("mlp_small"), "--data.path", str(tiny_dataset), "--trainer.max_epochs", "1"]
+    args += [
+        "--data.observation",
+        "cartesian",
+        "--trainer.limit_train_batches",
+        "1",
+        "--trainer.limit_val_batches",
+        "1",
+    ]
+    args += ["--trainer.callbacks.every_n_epochs", "null", "--trainer.callbacks.episodes", "1"]
+    args += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
+    args += ["--checkpoint.monitor", "val/loss", "--checkpoint.root", str(tmp_path / "ck")]
+    args += ["--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp_path}/m.db"]
+    ckpt = cli_main(args).trainer.checkpoint_callback.best_model_path
+    with pytest.raises(ExportError, match="joint-goal policy"):
+        compose(ckpt, tmp_path / "c", ik_samples=100, ik_epochs=1, workers=1)
