@@ -202,6 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     _robot_args(demo)
     demo.add_argument("--data", default="data/demo.h5", help="dataset to make (reused/resumed if present)")
     demo.add_argument("--episodes", type=int, default=400, help="expert episodes of the dataset")
+    demo.add_argument("--dart-noise", type=float, default=1.0, help="DART noise of the data (0: plain expert)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--max-epochs", type=int, default=15)
@@ -378,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
             from mpc_clone.workflows.demo import DemoSettings, run_demo
 
             settings = DemoSettings(
-                data=args.data, episodes=args.episodes, seed=args.seed, workers=args.workers,
+                data=args.data, episodes=args.episodes, dart_noise=args.dart_noise, seed=args.seed,
+                workers=args.workers,
                 max_epochs=args.max_epochs, eval_episodes=args.eval_episodes, experiment=args.experiment,
                 observation=args.observation,
                 tracking_uri=args.tracking_uri,

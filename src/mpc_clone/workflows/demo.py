@@ -1,6 +1,6 @@
 """`mpc-clone demo`: the whole pipeline on an embedded default, in minutes, with no server.
 
-1. generate a modest coverage dataset of expert demonstrations (resumed/reused if present);
+1. generate a modest coverage dataset of expert demonstrations with DART noise (resumed/reused if present);
 2. fit MLP_Deep with LightningCLI (the packaged configs/mlp_deep.yaml), logged to MLflow;
 3. the ClosedLoopEvalCallback evaluates the best checkpoint in closed loop beside the expert;
 4. print the summary table against the paper's numbers.
@@ -9,11 +9,12 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from rich.console import Console
 
+from mpc_clone.core.generation import PROFILES
 from mpc_clone.core.robot import Robot
 from mpc_clone.workflows.data_cli import run_generate
 
@@ -24,6 +25,9 @@ class DemoSettings:
 
     data: str = "data/demo.h5"
     episodes: int = 400  # 60,000 labelled steps
+    # DART: noise on the executed action (rad/s^2), the label the MPC's clean action at the visited
+    # state; measured with the recipe below: 0.99-1.01x the expert's mean final error
+    dart_noise: float = 1.0
     seed: int = 0
     workers: int = 2
     max_epochs: int = 15
@@ -44,7 +48,11 @@ def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
     t0 = time.perf_counter()
     console.rule("[bold]1/3 expert demonstrations")
     path = Path(s.data)
-    run_generate(console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers, resume=path.exists())
+    profile = replace(PROFILES["coverage"], dart_noise=s.dart_noise)
+    run_generate(
+        console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers, resume=path.exists(),
+        profile=profile,
+    )  # fmt: skip
     t_data = time.perf_counter() - t0
 
     console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
