@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -192,7 +193,7 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
             table.add_row("[dim]  lower 95 % bound[/dim]", *(f"[dim]{pct(lower.get(t))}[/dim]" for t in tols))
 
     label = policy["controller"] + (f" ({policy['observation']})" if policy.get("observation") else "")
-    row(f"[bold]{label}[/bold]", policy)
+    row(f"[bold]{escape(label)}[/bold]", policy)  # names like "mlp [onnx]" are not rich markup
     if policy["controller"] != "expert":
         row("expert (same episodes)", expert)
     for ref in paper.CLOSED_LOOP:
