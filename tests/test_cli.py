@@ -28,7 +28,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
     args += ["--eval-episodes", "4", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db", "--workers", "1"]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "paper: MPC expert" in out and "MLP (joint_target)" in out and "expert (same episodes)" in out
+    assert "paper: MPC expert" in out and "MLP (joint_error)" in out and "expert (same episodes)" in out
     assert (tmp_path / "demo.h5").is_file()
 
 
