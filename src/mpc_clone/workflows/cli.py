@@ -145,6 +145,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="DART: std of Gaussian noise on the executed action (action units); labels stay the clean MPC action",
     )
     gen.add_argument("--mpc", choices=MPC_KINDS, default="fast", help=argparse.SUPPRESS)
+    gen.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="'ray': the episodes split into Ray tasks, each writing one shard file into the directory --out"
+        " (local Ray sized to the machine, or --address)",
+    )
+    gen.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: local Ray)")
+    gen.add_argument("--tasks", type=int, default=None, help="--backend ray: shards/tasks (default 2 x cluster CPUs)")
 
     rel = sub.add_parser(
         "relabel", help="perturbed copies of demonstration states, labelled by the expert at the perturbed state"
@@ -163,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     dag.add_argument("--config", required=True, help="training config of every round (e.g. configs/mlp_deep.yaml)")
     dag.add_argument("--out", default="data/dagger", help="directory of the round files (resumed if present)")
     dag.add_argument("--rounds", type=int, default=3)
-    dag.add_argument("--episodes", type=int, default=200, help="rollouts per round")
+    dag.add_argument("--episodes", type=int, default=400, help="rollouts per round")
     dag.add_argument("--betas", default="0.5,0.25,0", help="beta per round (the last repeats)")
     dag.add_argument("--seed", type=int, default=0, help="seed of the rollouts' targets, starts and mixture")
     dag.add_argument("--max-epochs", type=int, default=15)
@@ -315,6 +324,15 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 if v is not None
             }
+            if args.backend == "ray":
+                from mpc_clone.workflows.study.data import run_generate_ray
+
+                run_generate_ray(
+                    console, robot, out=args.out, episodes=args.episodes, seed=args.seed, tasks=args.tasks,
+                    resume=args.resume, profile=replace(PROFILES[args.profile], **overrides),
+                    expert=_expert_spec(args), address=args.address,
+                )  # fmt: skip
+                return 0
             run_generate(
                 console,
                 robot,

@@ -47,7 +47,7 @@ class DaggerSettings:
     config: str
     out: str = "data/dagger"
     rounds: int = 3
-    episodes: int = 200
+    episodes: int = 400
     betas: list[float] = field(default_factory=lambda: [0.5, 0.25, 0.0])
     seed: int = 0
     max_epochs: int = 15
