@@ -204,6 +204,23 @@ def build_parser() -> argparse.ArgumentParser:
     com.add_argument("--formats", default="numpy,onnx,torchscript")
     com.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
 
+    st = sub.add_parser("study", help="the paper's whole study on Ray Tune, beside the paper's numbers (docs/RESULTS.md)")
+    st.add_argument(
+        "--parts",
+        default="baselines,loss,architectures,scale,online,latency,fidelity",
+        help="comma-separated subset of baselines,loss,architectures,scale,online,latency,fidelity",
+    )
+    st.add_argument("--quick", action="store_true", help="the smoke budget (minutes)")
+    st.add_argument("--runs", type=int, default=None, help="runs (seeds) per config (default 5, 2 with --quick)")
+    st.add_argument("--out", default="docs", help="directory of RESULTS.md and figures/")
+    st.add_argument("--work", default=None, help="datasets, checkpoints, Tune state (default data/study[-quick])")
+    st.add_argument("--address", default=None, help="Ray cluster address (default: local Ray sized to this machine)")
+    st.add_argument("--resume", action="store_true", help="continue a killed study from --work (Tune's restore)")
+    st.add_argument("--experiment", default=None, help="MLflow experiment (default study / study-quick)")
+    st.add_argument("--tracking-uri", default=None, help="MLflow store (default sqlite:///mlruns/mlflow.db)")
+    st.add_argument("--max-concurrent", type=int, default=None, help="trials at once (default: CPUs, <= 4 on SQLite)")
+    st.add_argument("--configs", default=None, help="subset of the 12 Table III configs (default: all)")
+
     chk = sub.add_parser("check", help="validate a dataset (file, list of files or shard directory)")
     chk.add_argument("paths", nargs="+")
 
@@ -388,6 +405,10 @@ def main(argv: list[str] | None = None) -> int:
                 f" {100 * ik['median']:.2f} cm, max {100 * ik['max']:.2f} cm"
                 f" ({manifest['ik']['held_out_targets']} targets)"
             )
+        elif args.command == "study":
+            from mpc_clone.workflows.study.run import run_study, settings_from_args
+
+            run_study(settings_from_args(args, None if from_command_line else argv), console)
         elif args.command == "check":
             from mpc_clone.core.dataset import validate
             from mpc_clone.workflows.data_cli import render_check

@@ -1,0 +1,194 @@
+"""The study's settings (every field a flag of ``mpc-clone study``) and its two budgets."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from mpc_clone.core.errors import InputError
+
+PARTS = ("baselines", "loss", "architectures", "scale", "online", "latency", "fidelity")
+# the paper's Table III: the 12 configs shipped in configs/
+ARCHITECTURES = (
+    "mlp_small",
+    "mlp_medium",
+    "mlp_deep",
+    "mlp_deep_scaled",
+    "win5_mlp_small",
+    "win5_mlp_medium",
+    "win5_mlp_deep",
+    "win5_mlp_deep_scaled",
+    "gru_shallow",
+    "gru_medium",
+    "gru_deep",
+    "gru_wide",
+)
+# Fig. 8's models evaluated on the full set of targets (every other model on a prefix of them)
+HEADLINE = ("mlp_deep", "mlp_deep_scaled", "gru_deep")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How big each part is. ``FULL`` is the committed study, ``QUICK`` the smoke run.
+
+    Args:
+        paper_episodes: episodes of the paper-profile dataset (Tables I-III, Figs. 5, 7-9).
+        coverage_episodes: episodes of each fidelity dataset (plain expert, DART).
+        epochs: epochs of the study's training recipe (the paper recipe otherwise).
+        paper_epochs: epochs of the paper's own recipe, run on MLP_Deep for the comparison.
+        recipe_runs: runs of that comparison.
+        batch_size: batch of the flat and window views (sequence batches stay 16 episodes).
+        eval_big: closed-loop episodes of the expert and the headline models (Fig. 8).
+        eval_small: closed-loop episodes of every other model (the first ones of the same targets).
+        eval_fidelity: closed-loop episodes of the fidelity policies and of their expert.
+        baseline_rows: training rows of the scikit-learn baselines (the paper: 35,000 samples).
+        svr_rbf_rows: rows an RBF SVR is fitted on (O(n^2) kernel: the limit stated in the report).
+        scale_sizes: training samples of Fig. 5 (``0``: the whole training split).
+        scale_runs: runs per point of Fig. 5.
+        obs_runs: runs of each observation mode of MLP_Deep and GRU_Deep.
+        dagger_rounds: DAgger rounds.
+        dagger_episodes: rollouts per DAgger round.
+        fidelity_fractions: fractions of the fidelity data for the BC and DART label-efficiency points.
+        compose_ik_samples: IK solutions the composed policy's learned IK trains on.
+        compose_ik_epochs: its epochs.
+        latency_decisions: decisions timed per implementation (Fig. 9).
+    """
+
+    paper_episodes: int = 1715
+    coverage_episodes: int = 400
+    epochs: int = 15
+    paper_epochs: int = 50
+    recipe_runs: int = 2
+    batch_size: int = 256
+    eval_big: int = 1000
+    eval_small: int = 200
+    eval_fidelity: int = 500
+    baseline_rows: int = 35_000
+    svr_rbf_rows: int = 5_000
+    scale_sizes: tuple[int, ...] = (1_000, 3_000, 10_000, 30_000, 0)
+    scale_runs: int = 3
+    obs_runs: int = 2
+    dagger_rounds: int = 3
+    dagger_episodes: int = 200
+    fidelity_fractions: tuple[float, ...] = (0.25, 0.5, 1.0)
+    compose_ik_samples: int = 20_000
+    compose_ik_epochs: int = 60
+    latency_decisions: int = 5_000
+
+
+FULL = Budget()
+QUICK = Budget(
+    paper_episodes=150,
+    coverage_episodes=40,
+    epochs=2,
+    paper_epochs=4,
+    recipe_runs=1,
+    eval_big=40,
+    eval_small=20,
+    eval_fidelity=30,
+    baseline_rows=3_000,
+    svr_rbf_rows=800,
+    scale_sizes=(500, 1_500, 0),
+    scale_runs=1,
+    obs_runs=1,
+    dagger_rounds=1,
+    dagger_episodes=10,
+    fidelity_fractions=(0.5, 1.0),
+    compose_ik_samples=600,
+    compose_ik_epochs=4,
+    latency_decisions=400,
+)
+
+
+@dataclass
+class StudySettings:
+    """Every field has a flag (``mpc-clone study --help``).
+
+    Args:
+        parts: the parts to run (:data:`PARTS`).
+        quick: the smoke budget (:data:`QUICK`) instead of the full one.
+        runs: runs (seeds) per config; the paper's 5 by default (2 with ``quick``).
+        out: where RESULTS.md and figures/ are written.
+        work: the study's datasets, checkpoints, Tune state and study.json.
+        address: Ray cluster address (default: a local Ray sized to this machine).
+        resume: continue a killed study from work/ (Tune's restore; finished MLflow runs are kept).
+        experiment: MLflow experiment.
+        tracking_uri: MLflow store (absolute; a relative sqlite path is made absolute).
+        max_concurrent: trials at once (default: the cluster's CPUs; at most 4 on a SQLite store).
+        configs: subset of the Table III configs (default: all 12).
+        budget: explicit budget (tests); overrides ``quick``.
+        command: the command line, for the report.
+    """
+
+    parts: tuple[str, ...] = PARTS
+    quick: bool = False
+    runs: int | None = None
+    out: str = "docs"
+    work: str | None = None
+    address: str | None = None
+    resume: bool = False
+    experiment: str | None = None
+    tracking_uri: str | None = None
+    max_concurrent: int | None = None
+    configs: tuple[str, ...] = ARCHITECTURES
+    budget: Budget | None = None
+    command: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        bad = [p for p in self.parts if p not in PARTS]
+        if bad or not self.parts:
+            raise InputError(f"--parts must be a comma-separated subset of {','.join(PARTS)}; got {bad or 'nothing'}")
+        unknown = [c for c in self.configs if c not in ARCHITECTURES]
+        if unknown:
+            raise InputError(f"--configs must be among {','.join(ARCHITECTURES)}; got {unknown}")
+        if self.runs is not None and self.runs < 1:
+            raise InputError(f"--runs must be >= 1, got {self.runs}")
+
+    @property
+    def n_runs(self) -> int:
+        return self.runs if self.runs is not None else (2 if self.quick else 5)
+
+    @property
+    def plan_budget(self) -> Budget:
+        return self.budget or (QUICK if self.quick else FULL)
+
+    @property
+    def work_dir(self) -> Path:
+        default = "data/study-quick" if self.quick else "data/study"
+        return Path(self.work or default).resolve()
+
+    @property
+    def experiment_name(self) -> str:
+        return self.experiment or ("study-quick" if self.quick else "study")
+
+    @property
+    def uri(self) -> str:
+        return absolute_uri(self.tracking_uri)
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["budget"] = asdict(self.plan_budget)
+        return json.dumps(d, indent=2, default=list)
+
+    @classmethod
+    def from_json(cls, text: str, **overrides) -> StudySettings:
+        d = json.loads(text)
+        d["budget"] = Budget(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["budget"].items()})
+        names = {f.name for f in fields(cls)}
+        d = {k: (tuple(v) if k in ("parts", "configs") else v) for k, v in d.items() if k in names}
+        return replace(cls(**d), **overrides)
+
+
+def absolute_uri(uri: str | None) -> str:
+    """The tracking URI with a relative ``sqlite:///`` path made absolute: Ray workers (and Tune's
+    trial directories) must all reach the same file."""
+    from mpc_clone.callbacks.tracking import default_tracking_uri
+
+    uri = uri or default_tracking_uri()
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        path = Path(uri[len("sqlite:///") :]).resolve()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return f"sqlite:///{path}"
+    return uri
