@@ -277,3 +277,11 @@ def test_files_from_different_experts_are_not_mixed(one_worker_file, tmp_path, p
     generate(other, 2, seed=9, robot=paper_robot, profile=SHORT, expert=ExpertSpec(torque_margin=0.2))
     with pytest.raises(DatasetError, match="expert_params"):
         validate([one_worker_file, other])
+
+
+def test_dart_episodes_run_to_the_horizon(tmp_path, paper_robot):
+    """Noise that keeps the arm jittering near its target is no stall with a cause: the episode
+    keeps its holding steps (a stall without a cause used to cut DART episodes short)."""
+    path = tmp_path / "dart_full.h5"
+    generate(path, 4, seed=1, robot=paper_robot, profile=replace(PROFILES["coverage"], steps=120, dart_noise=1.0))
+    assert [len(r) for r in iter_episodes(path)] == [120] * 4

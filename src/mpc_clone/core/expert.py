@@ -231,8 +231,10 @@ def run_expert_episode(
         ik: an IK answer already computed for ``target`` (the samplers compute one).
         executed_noise: ``(steps, n)`` added to the action the simulation executes (DART); the
             recorded action stays the expert's clean action at the visited state.
-        stall: a stall (no progress for ``stall.window`` steps outside ``stall.tol``) ends the
-            episode with its diagnosed reason; ``None`` runs on whatever happens.
+        stall: a stall (no progress for ``stall.window`` steps outside ``stall.tol``) with a
+            diagnosed cause (contact, joint limit, torque saturation, IK, MPC) ends the episode
+            with that reason; one without a cause (``no_progress``: e.g. DART noise holding the
+            arm near its target) runs on to the horizon; ``None`` runs on whatever happens.
     """
     n = expert.robot.n
     target = np.asarray(target, dtype=float)
@@ -267,8 +269,11 @@ def run_expert_episode(
             t += 1
             break
         if monitor.update(t, err, sim.data, info, dec.solved) and stall is not None:
-            t += 1
-            break
+            if monitor.stall is not None and monitor.stall.reason != "no_progress":
+                t += 1  # blocked for a reason (contact, a joint limit, saturation, IK, MPC): stop here
+                break
+            # no progress and no cause (e.g. DART noise keeping the arm near the target): the
+            # episode goes on to the horizon, holding data is what it is for
     else:
         t = steps
     final = sim.ee_pos()
