@@ -120,41 +120,33 @@ def runtime_outputs(policy: Any, episodes: list[np.ndarray]) -> list[np.ndarray]
     return outs
 
 
-def export(
-    checkpoint: str | Path,
-    out: str | Path,
-    formats: tuple[str, ...] = tuple(FILES),
-    parity_decisions: int = 10_000,
-    tolerance: float = PARITY_TOLERANCE,
-    log_to_mlflow: bool = True,
-) -> dict[str, Any]:
-    """Write the exported policy of ``checkpoint`` into ``out``; returns the manifest."""
-    t0 = time.perf_counter()
-    out = Path(out)
+def open_checkpoint(checkpoint: str | Path, out: Path) -> tuple[dict[str, Any], BCPolicy, Robot, ExpertSpec]:
+    """The checkpoint's metadata, module, robot and expert, after refusing a non-empty ``out``."""
     if out.exists() and any(out.iterdir()):
         raise ExportError(f"{out} exists and is not empty: choose another --out")
     meta = checkpoint_meta(checkpoint)
     module = load_module(checkpoint).eval()
     if not meta.get("robot_mjcf"):
         raise ExportError(f"{checkpoint} does not record its robot (not written by `mpc-clone fit`)")
-    robot = Robot.from_header(meta)
-    spec = ExpertSpec(
-        actuation=str(meta.get("actuation", "computed_torque")), control_period=float(meta["control_period"])
-    )
-    arrays = module_arrays(module)
-    write_formats(arrays, out, formats)
-    (out / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
-    observation = str(module.hparams.observation)
-    manifest: dict[str, Any] = {
-        "name": Path(checkpoint).stem,
+    return meta, module, Robot.from_header(meta), ExpertSpec.from_header(meta)
+
+
+def base_manifest(
+    name: str, arrays: dict[str, Any], observation: str, window: int, robot: Robot, spec: ExpertSpec,
+    meta: dict[str, Any], checkpoint: str | Path, formats: tuple[str, ...],
+) -> dict[str, Any]:  # fmt: skip
+    """What every manifest states: input layout, units, clamp, files, robot, plant, provenance."""
+    joints = [j.name for j in robot.joints]
+    return {
+        "name": name,
         "kind": str(arrays["kind"]),
         "activation": str(arrays["activation"]),
         "observation": observation,
-        "window": module.window,
-        "input_dim": module.input_dim,
-        "output_dim": module.output_dim,
-        "input_names": input_layout(observation, [j.name for j in robot.joints], module.window),
-        "output_names": [f"u[{j.name}]" for j in robot.joints],
+        "window": window,
+        "input_dim": len(input_layout(observation, joints, window)),
+        "output_dim": robot.n,
+        "input_names": input_layout(observation, joints, window),
+        "output_names": [f"u[{j}]" for j in joints],
         "action_units": "rad/s^2 (joint acceleration)"
         if spec.actuation == "computed_torque"
         else "N*m (beyond qfrc_bias)",
@@ -167,7 +159,7 @@ def export(
         | {"robot": ROBOT_FILE},
         "robot_sha256": robot.sha256,
         "site": robot.site_name,
-        "joints": [j.name for j in robot.joints],
+        "joints": joints,
         "actuation": spec.actuation,
         "control_period": spec.control_period,
         "mlflow_run_id": meta.get("mlflow_run_id"),
@@ -175,21 +167,26 @@ def export(
         "checkpoint": str(checkpoint),
         "package_version": __version__,
     }
-    if module.recurrent:
-        manifest.update(layers=int(module.net.gru.num_layers), hidden=int(module.net.gru.hidden_size))
-        manifest["hidden_state"] = "ONNX: inputs obs, h_in [layers, B, hidden]; outputs action, h_out"
-    episodes = parity_episodes(robot, spec, module, parity_decisions)
-    reference = module_outputs(module, episodes)
+
+
+def write_and_check(
+    out: Path, arrays: dict[str, Any], robot: Robot, manifest: dict[str, Any], episodes: list[np.ndarray],
+    expected: list[np.ndarray], against: str, tolerance: float, meta: dict[str, Any], log_to_mlflow: bool, t0: float,
+) -> dict[str, Any]:  # fmt: skip
+    """Write the formats, the robot and the manifest; run every format on ``episodes`` against the
+    ``expected`` outputs; refuse the export above ``tolerance``; log it to the checkpoint's run."""
+    formats = tuple(f for f in FILES if f in manifest["files"])
+    write_formats(arrays, out, formats)
+    (out / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2))  # the loaders read it
     parity = {}
     for fmt in formats:
         got = runtime_outputs(load_exported(out, fmt), episodes)
-        parity[fmt] = float(max(np.abs(a - b).max() for a, b in zip(got, reference, strict=True)))
+        parity[fmt] = float(max(np.abs(a - b).max() for a, b in zip(got, expected, strict=True)))
     manifest["parity"] = {
         "max_abs_diff": parity,
         "inputs": int(sum(len(e) for e in episodes)),
-        "against": "BCPolicy.step on expert episodes of the validation seed"
-        + (", stepwise" if module.recurrent else ""),
+        "against": against,
         "tolerance": tolerance,
     }
     manifest["export_seconds"] = time.perf_counter() - t0
@@ -200,6 +197,34 @@ def export(
     if log_to_mlflow and meta.get("mlflow_run_id") and meta.get("mlflow_tracking_uri"):
         log_export(meta, out)
     return manifest
+
+
+def export(
+    checkpoint: str | Path,
+    out: str | Path,
+    formats: tuple[str, ...] = tuple(FILES),
+    parity_decisions: int = 10_000,
+    tolerance: float = PARITY_TOLERANCE,
+    log_to_mlflow: bool = True,
+) -> dict[str, Any]:
+    """Write the exported policy of ``checkpoint`` into ``out``; returns the manifest."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    meta, module, robot, spec = open_checkpoint(checkpoint, out)
+    arrays = module_arrays(module)
+    observation = str(module.hparams.observation)
+    manifest = base_manifest(
+        Path(checkpoint).stem, arrays, observation, module.window, robot, spec, meta, checkpoint, formats
+    )
+    if module.recurrent:
+        manifest.update(layers=int(module.net.gru.num_layers), hidden=int(module.net.gru.hidden_size))
+        manifest["hidden_state"] = "ONNX: inputs obs, h_in [layers, B, hidden]; outputs action, h_out"
+    episodes = parity_episodes(robot, spec, module, parity_decisions)
+    against = "BCPolicy.step on expert episodes of the validation seed" + (", stepwise" if module.recurrent else "")
+    expected = module_outputs(module, episodes)
+    return write_and_check(
+        out, arrays, robot, manifest, episodes, expected, against, tolerance, meta, log_to_mlflow, t0
+    )
 
 
 def log_export(meta: dict[str, Any], out: Path) -> None:
