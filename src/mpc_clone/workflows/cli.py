@@ -204,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     com.add_argument("--formats", default="numpy,onnx,torchscript")
     com.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
 
-    st = sub.add_parser("study", help="the paper's whole study on Ray Tune, beside the paper's numbers (docs/RESULTS.md)")
+    st = sub.add_parser("study", help="the paper's whole study on Ray Tune, beside its numbers (docs/RESULTS.md)")
     st.add_argument(
         "--parts",
         default="baselines,loss,architectures,scale,online,latency,fidelity",
@@ -220,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--tracking-uri", default=None, help="MLflow store (default sqlite:///mlruns/mlflow.db)")
     st.add_argument("--max-concurrent", type=int, default=None, help="trials at once (default: CPUs, <= 4 on SQLite)")
     st.add_argument("--configs", default=None, help="subset of the 12 Table III configs (default: all)")
+    st.add_argument("--budget-json", default=None, help=argparse.SUPPRESS)  # tests: budget fields as JSON
 
     chk = sub.add_parser("check", help="validate a dataset (file, list of files or shard directory)")
     chk.add_argument("paths", nargs="+")

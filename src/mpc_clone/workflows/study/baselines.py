@@ -90,7 +90,8 @@ def offline_metrics(pred: np.ndarray, target: np.ndarray, prefix: str = "test/")
     from mpc_clone.lightning_modules.metrics import make_metrics
 
     metrics = make_metrics(target.shape[1], prefix)
-    metrics.update(torch.as_tensor(pred, dtype=torch.float32), torch.as_tensor(target, dtype=torch.float32))
+    pred, target = (torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)) for a in (pred, target))
+    metrics.update(pred, target)
     return {k: float(v) for k, v in metrics.compute().items()}
 
 

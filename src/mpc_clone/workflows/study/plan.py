@@ -73,12 +73,26 @@ def independent(s: StudySettings, data: dict[str, str], parent: str, fidelity_si
         seeds = range(runs) if model in full else range(1) if "latency" in parts and model == "mlp_deep" else ()
         for seed in seeds:
             specs.append(_arch(s, b, model, seed, data=paper))
-    if "architectures" in parts:
+    if "architectures" in parts and "mlp_deep" in s.configs:
         # the paper's own recipe on one config, for the measured comparison with the study's recipe
         for seed in range(min(runs, b.recipe_runs)):
-            specs.append(_arch(s, b, "mlp_deep", seed, data=paper, recipe="paper", epochs=b.paper_epochs,
-                               batch_size=None, group="recipe", variant="paper-recipe", eval_episodes=b.eval_big))  # fmt: skip
-        for model in ("mlp_deep", "gru_deep"):
+            specs.append(
+                _arch(
+                    s,
+                    b,
+                    "mlp_deep",
+                    seed,
+                    data=paper,
+                    recipe="paper",
+                    epochs=b.paper_epochs,
+                    batch_size=None,
+                    group="recipe",
+                    variant="paper-recipe",
+                    eval_episodes=b.eval_big,
+                )
+            )
+    if "architectures" in parts:
+        for model in (m for m in ("mlp_deep", "gru_deep") if m in s.configs):
             for obs in OBS_SWEEP:
                 for seed in range(min(runs, b.obs_runs)):
                     specs.append(_arch(s, b, model, seed, obs, data=paper, group="obs"))
@@ -97,14 +111,37 @@ def independent(s: StudySettings, data: dict[str, str], parent: str, fidelity_si
         for size in b.scale_sizes:
             label = str(size) if size else "all"
             for seed in range(min(runs, b.scale_runs)):
-                specs.append(_arch(s, b, "mlp_deep", seed, data=paper, group="scale", variant=f"n{label}",
-                                   part="scale", max_samples=size or None, eval_episodes=1,
-                                   tags={"samples": label, "seed": seed, "config": "mlp_deep"}))  # fmt: skip
+                specs.append(
+                    _arch(
+                        s,
+                        b,
+                        "mlp_deep",
+                        seed,
+                        data=paper,
+                        group="scale",
+                        variant=f"n{label}",
+                        part="scale",
+                        max_samples=size or None,
+                        eval_episodes=1,
+                        tags={"samples": label, "seed": seed, "config": "mlp_deep"},
+                    )
+                )
                 models = ["mlp_regressor", "svr_linear"] + (["svr_rbf"] if 0 < size <= b.svr_rbf_rows else [])
                 for name in models:
-                    specs.append(_sk(s, b, name, seed, data=paper, key=f"scale/{name}/n{label}/s{seed}", part="scale",
-                                     rows=size, eval_episodes=0, tags={"samples": label, "seed": seed,
-                                                                       "config": name}))  # fmt: skip
+                    specs.append(
+                        _sk(
+                            s,
+                            b,
+                            name,
+                            seed,
+                            data=paper,
+                            key=f"scale/{name}/n{label}/s{seed}",
+                            part="scale",
+                            rows=size,
+                            eval_episodes=0,
+                            tags={"samples": label, "seed": seed, "config": name},
+                        )
+                    )
     if "fidelity" in parts:
         for method, name, obs in (("bc", "coverage", "joint_error"), ("dart", "dart", "joint_error")):
             for frac in b.fidelity_fractions:

@@ -97,28 +97,65 @@ def section_baselines(recs: list[Record], ours_mlp: list[Record]) -> str:
         p = paper.TABLE_I.get(name)
         joints = [metric_stat(rs, f"test/mse_joint{j}").mean for j in range(3)]
         cl = summary_of(rs)
-        rows.append([
-            LABELS[name], metric_stat(rs, "test/mse").fmt("ci"), f"{p.mse} ± {p.mse_spread}" if p else "—",
-            metric_stat(rs, "test/mae").fmt("ci"), f"{p.mae} ± {p.mae_spread}" if p else "—",
-            _num(metric_stat(rs, "test/explained_variance").mean), _num(p.explained_variance) if p else "—",
-            _num(metric_stat(rs, "test/direction_accuracy").mean), _num(p.direction_accuracy) if p else "—",
-            "[" + ", ".join(_num(j, 2) for j in joints) + "]",
-            "[" + ", ".join(str(v) for v in p.mse_per_joint) + "]" if p else "—",
-            cl["success0.02"].pct(), cl["paper0.02"].pct(), cl["paper0.05"].pct(), str(len(rs)),
-        ])  # fmt: skip
+        rows.append(
+            [
+                LABELS[name],
+                metric_stat(rs, "test/mse").fmt("ci"),
+                f"{p.mse} ± {p.mse_spread}" if p else "—",
+                metric_stat(rs, "test/mae").fmt("ci"),
+                f"{p.mae} ± {p.mae_spread}" if p else "—",
+                _num(metric_stat(rs, "test/explained_variance").mean),
+                _num(p.explained_variance) if p else "—",
+                _num(metric_stat(rs, "test/direction_accuracy").mean),
+                _num(p.direction_accuracy) if p else "—",
+                "[" + ", ".join(_num(j, 2) for j in joints) + "]",
+                "[" + ", ".join(str(v) for v in p.mse_per_joint) + "]" if p else "—",
+                cl["success0.02"].pct(),
+                cl["paper0.02"].pct(),
+                cl["paper0.05"].pct(),
+                str(len(rs)),
+            ]
+        )
     if ours_mlp:
         cl = summary_of(ours_mlp)
-        rows.append([
-            "ours: MLP_Deep (Lightning)", metric_stat(ours_mlp, "test/mse").fmt("ci"), "0.064",
-            metric_stat(ours_mlp, "test/mae").fmt("ci"), "—", _num(metric_stat(ours_mlp, "test/explained_variance").mean),
-            "—", _num(metric_stat(ours_mlp, "test/direction_accuracy").mean), "—",
-            "[" + ", ".join(_num(metric_stat(ours_mlp, f"test/mse_joint{j}").mean, 2) for j in range(3)) + "]", "—",
-            cl["success0.02"].pct(), cl["paper0.02"].pct(), cl["paper0.05"].pct(), str(len(ours_mlp)),
-        ])  # fmt: skip
+        rows.append(
+            [
+                "ours: MLP_Deep (Lightning)",
+                metric_stat(ours_mlp, "test/mse").fmt("ci"),
+                "0.064",
+                metric_stat(ours_mlp, "test/mae").fmt("ci"),
+                "—",
+                _num(metric_stat(ours_mlp, "test/explained_variance").mean),
+                "—",
+                _num(metric_stat(ours_mlp, "test/direction_accuracy").mean),
+                "—",
+                "[" + ", ".join(_num(metric_stat(ours_mlp, f"test/mse_joint{j}").mean, 2) for j in range(3)) + "]",
+                "—",
+                cl["success0.02"].pct(),
+                cl["paper0.02"].pct(),
+                cl["paper0.05"].pct(),
+                str(len(ours_mlp)),
+            ]
+        )
     eps = {int(r.get("data/train_samples", 0)) for r in select(recs, "baseline", "ridge")}
     rbf = {int(r.get("data/train_samples", 0)) for r in select(recs, "baseline", "svr_rbf")}
-    head = ["model", "MSE ± 95 % CI", "paper", "MAE ± 95 % CI", "paper", "expl. var.", "paper", "dir. acc.", "paper",
-            "MSE per joint", "paper", "success 2 cm %", "paper-def. 2 cm %", "paper-def. 5 cm %", "runs"]  # fmt: skip
+    head = [
+        "model",
+        "MSE ± 95 % CI",
+        "paper",
+        "MAE ± 95 % CI",
+        "paper",
+        "expl. var.",
+        "paper",
+        "dir. acc.",
+        "paper",
+        "MSE per joint",
+        "paper",
+        "success 2 cm %",
+        "paper-def. 2 cm %",
+        "paper-def. 5 cm %",
+        "runs",
+    ]
     sk = paper.SKLEARN_MLP.success
     return "\n".join(
         [
@@ -126,20 +163,20 @@ def section_baselines(recs: list[Record], ours_mlp: list[Record]) -> str:
             "",
             f"Training rows per run: {sorted(eps)} (a seeded subset of the training episodes' steps; the paper: 35,000"
             f" rows); the RBF SVR is fitted on at most {sorted(rbf)} rows (its O(n²) kernel: the limit of what it"
-            " handles here in the budget); test: every step of the held-out test episodes (10 % of the episodes, the same"
+            " handles here in the budget); test: every step of the held-out test episodes (10 % of the episodes, the same"  # noqa: E501
             " for every model). MSE in (N·m)², torque labels of the paper profile. Closed loop: the regressor as a"
             " controller through the same evaluator, on the first episodes of the Fig. 8 targets.",
             "",
             _table(head, rows),
             "",
-            f"The paper's closed loop for its MLPRegressor: {_pct(sk['0.02'])} / {_pct(sk['0.03'])} / {_pct(sk['0.05'])} %"
-            " at 2 / 3 / 5 cm. Gradient boosting is scikit-learn's HistGradientBoostingRegressor (one per joint): the same"
+            f"The paper's closed loop for its MLPRegressor: {_pct(sk['0.02'])} / {_pct(sk['0.03'])} / {_pct(sk['0.05'])} %"  # noqa: E501
+            " at 2 / 3 / 5 cm. Gradient boosting is scikit-learn's HistGradientBoostingRegressor (one per joint): the same"  # noqa: E501
             " family as the paper's GradientBoostingRegressor, many times faster on 35k rows.",
             "",
-            "Why the numbers differ: the paper split rows inside episodes (SPEC 5.12), so its test rows were neighbours of"
+            "Why the numbers differ: the paper split rows inside episodes (SPEC 5.12), so its test rows were neighbours of"  # noqa: E501
             " training rows (an easy interpolation that favours KNN and forests); here whole episodes are held out. Its"
-            " labels were unclipped MPC outputs far beyond the actuators (5.5), and its per-joint spread follows from that;"
-            " our paper-profile labels keep the paper's |u| ≤ 50 constraint set too, so the scales are comparable, but the"
+            " labels were unclipped MPC outputs far beyond the actuators (5.5), and its per-joint spread follows from that;"  # noqa: E501
+            " our paper-profile labels keep the paper's |u| ≤ 50 constraint set too, so the scales are comparable, but the"  # noqa: E501
             " episodes are shorter (our expert reaches 2 cm faster, 5.6), which changes the share of large transients.",
         ]
     )
@@ -151,11 +188,17 @@ def section_loss(recs: list[Record]) -> str:
         for loss in ("mse", "mae"):
             rs = select(recs, "arch", model, "cartesian") if loss == "mse" else select(recs, "loss", model)
             p = paper.TABLE_II[(net, loss)]
-            rows.append([
-                f"{net.upper()}_{loss}", metric_stat(rs, "test/mse").fmt("std"), f"{p.mse} ± {p.mse_spread}",
-                metric_stat(rs, "test/mae").fmt("std"), f"{p.mae} ± {p.mae_spread}",
-                summary_of(rs)["success0.02"].pct("std"), str(len(rs)),
-            ])  # fmt: skip
+            rows.append(
+                [
+                    f"{net.upper()}_{loss}",
+                    metric_stat(rs, "test/mse").fmt("std"),
+                    f"{p.mse} ± {p.mse_spread}",
+                    metric_stat(rs, "test/mae").fmt("std"),
+                    f"{p.mae} ± {p.mae_spread}",
+                    summary_of(rs)["success0.02"].pct("std"),
+                    str(len(rs)),
+                ]
+            )
     return "\n".join(
         [
             "## Table II: MSE vs MAE loss (MLP_Deep and GRU_Deep, mean ± std over runs)",
@@ -163,7 +206,7 @@ def section_loss(recs: list[Record]) -> str:
             _table(["config", "test MSE", "paper", "test MAE", "paper", "success 2 cm %", "runs"], rows),
             "",
             "As in the paper, each loss wins on its own metric (MAE training lowers the MAE and raises the MSE). Our"
-            " GRUs are far better than the paper's because the hidden state is carried through whole episodes in training"
+            " GRUs are far better than the paper's because the hidden state is carried through whole episodes in training"  # noqa: E501
             " and in closed loop, inputs and outputs are normalised, and batches are 16 episodes (SPEC 5.1, 5.4).",
         ]
     )
@@ -176,11 +219,19 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
         mse = metric_stat(rs, "test/mse")
         cl = summary_of(rs)
         p = paper.TABLE_III_MSE.get(model)
-        rows.append([
-            NAMES[model], mse.fmt("std"), _num(p) if p else "—", _ratio_note(mse.mean, p) if p else "",
-            cl["success0.02"].pct("std"), cl["first0.02"].pct("std"), cl["paper0.05"].pct("std"),
-            _num(100 * cl["final"].mean, 3), str(len(rs)),
-        ])  # fmt: skip
+        rows.append(
+            [
+                NAMES[model],
+                mse.fmt("std"),
+                _num(p) if p else "—",
+                _ratio_note(mse.mean, p) if p else "",
+                cl["success0.02"].pct("std"),
+                cl["first0.02"].pct("std"),
+                cl["paper0.05"].pct("std"),
+                _num(100 * cl["final"].mean, 3),
+                str(len(rs)),
+            ]
+        )
         labels.append(NAMES[model])
         means.append(mse.mean)
         errs.append(mse.std)
@@ -210,7 +261,7 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
                 "runs",
             ],
             rows,
-        ),  # fmt: skip
+        ),
         "",
         "![Fig. 7](figures/fig7_architectures.png)",
     ]
@@ -221,11 +272,19 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
         rows = []
         for label, rs, epochs in (("study recipe", ours, b.epochs), ("paper recipe", rec, b.paper_epochs)):
             cl = summary_of(rs)
-            rows.append([
-                label, str(epochs), metric_stat(rs, "test/mse").fmt("std"), cl["success0.02"].pct("std"),
-                cl["first0.02"].pct("std"), cl["paper0.05"].pct("std"), _num(100 * cl["final"].mean, 3),
-                _num(metric_stat(rs, "trial_seconds").mean, 3), str(len(rs)),
-            ])  # fmt: skip
+            rows.append(
+                [
+                    label,
+                    str(epochs),
+                    metric_stat(rs, "test/mse").fmt("std"),
+                    cl["success0.02"].pct("std"),
+                    cl["first0.02"].pct("std"),
+                    cl["paper0.05"].pct("std"),
+                    _num(100 * cl["final"].mean, 3),
+                    _num(metric_stat(rs, "trial_seconds").mean, 3),
+                    str(len(rs)),
+                ]
+            )
         text += [
             "",
             "### The recipe, measured on MLP_Deep (same seeds, same data)",
@@ -243,9 +302,9 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
                     "runs",
                 ],
                 rows,
-            ),  # fmt: skip
+            ),
             "",
-            "The study recipe is what lets 12 configs × the runs fit the time budget on 2 cores; the table shows what it"
+            "The study recipe is what lets 12 configs × the runs fit the time budget on 2 cores; the table shows what it"  # noqa: E501
             " costs in offline and closed-loop terms on the paper's headline config.",
         ]
     # observation modes
@@ -258,11 +317,18 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
             if not rs:
                 continue
             cl = summary_of(rs)
-            rows.append([
-                NAMES[model], obs, metric_stat(rs, "test/mse").fmt("std"), cl["success0.01"].pct("std"),
-                cl["success0.02"].pct("std"), cl["first0.02"].pct("std"), _num(100 * cl["final"].mean, 3),
-                str(len(rs)),
-            ])  # fmt: skip
+            rows.append(
+                [
+                    NAMES[model],
+                    obs,
+                    metric_stat(rs, "test/mse").fmt("std"),
+                    cl["success0.01"].pct("std"),
+                    cl["success0.02"].pct("std"),
+                    cl["first0.02"].pct("std"),
+                    _num(100 * cl["final"].mean, 3),
+                    str(len(rs)),
+                ]
+            )
     if rows:
         text += [
             "",
@@ -280,7 +346,7 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
                     "runs",
                 ],
                 rows,
-            ),  # fmt: skip
+            ),
             "",
             "The goal part of the input decides the closed-loop precision far more than the architecture: a joint-space"
             " goal (`q_des` from the IK, once per target) gives the network the error the MPC acts on.",
@@ -290,8 +356,12 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
 
 def section_scale(recs: list[Record], figdir: Path) -> str:
     curves = {}
-    for model, label in (("mlp_deep", "our MLP_Deep (Lightning)"), ("mlp_regressor", "MLPRegressor"),
-                         ("svr_linear", "SVR (linear)"), ("svr_rbf", "SVR (RBF)")):  # fmt: skip
+    for model, label in (
+        ("mlp_deep", "our MLP_Deep (Lightning)"),
+        ("mlp_regressor", "MLPRegressor"),
+        ("svr_linear", "SVR (linear)"),
+        ("svr_rbf", "SVR (RBF)"),
+    ):
         rs = select(recs, "scale", model)
         by: dict[int, list[float]] = {}
         for r in rs:
@@ -310,15 +380,15 @@ def section_scale(recs: list[Record], figdir: Path) -> str:
         [
             "## Fig. 5: test MSE against training samples",
             "",
-            "Our MLP takes whole training episodes up to the sample count (`--data.max_samples`); the scikit-learn models"
-            " a seeded row subset of the training episodes; the RBF SVR only up to its row limit. Test set: the held-out"
+            "Our MLP takes whole training episodes up to the sample count (`--data.max_samples`); the scikit-learn models"  # noqa: E501
+            " a seeded row subset of the training episodes; the RBF SVR only up to its row limit. Test set: the held-out"  # noqa: E501
             " episodes.",
             "",
             _table(["model", "training samples: test MSE (mean over runs)"], rows),
             "",
             "![Fig. 5](figures/fig5_scale.png)",
             "",
-            "The paper saw a plateau after about 30,000 samples for its scikit-learn models; the curves above say whether"
+            "The paper saw a plateau after about 30,000 samples for its scikit-learn models; the curves above say whether"  # noqa: E501
             " that holds when the test episodes are truly unseen.",
         ]
     )
@@ -343,26 +413,66 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
     rows = []
     if ex:
         pt = ex.get("paper_tiers", {})
-        rows.append(["MPC expert", str(ex["episodes"]), *(_pct(ex["success_rate"][t]) for t in tiers),
-                     *(_pct(ex["first_passage_rate"][t]) for t in tiers), *(_pct(pt.get(f"eval/paper_success{t}"))
-                                                                            for t in tiers),
-                     _num(100 * ex["mean_final_error_m"], 3), "1",
-                     f"{_pct(paper.EXPERT.success['0.02'])} / {_pct(paper.EXPERT.success['0.05'])}"])  # fmt: skip
-    ref = {"MLP_Deep": paper.MLP_DEEP, "MLP_Deep_Scaled": paper.MLP_DEEP_SCALED, "MLP Regressor": paper.SKLEARN_MLP,
-           "GRU_Deep": paper.GRU, "GRU_Shallow": paper.GRU, "GRU_Medium": paper.GRU, "GRU_Wide": paper.GRU}  # fmt: skip
+        rows.append(
+            [
+                "MPC expert",
+                str(ex["episodes"]),
+                *(_pct(ex["success_rate"][t]) for t in tiers),
+                *(_pct(ex["first_passage_rate"][t]) for t in tiers),
+                *(_pct(pt.get(f"eval/paper_success{t}")) for t in tiers),
+                _num(100 * ex["mean_final_error_m"], 3),
+                "1",
+                f"{_pct(paper.EXPERT.success['0.02'])} / {_pct(paper.EXPERT.success['0.05'])}",
+            ]
+        )
+    ref = {
+        "MLP_Deep": paper.MLP_DEEP,
+        "MLP_Deep_Scaled": paper.MLP_DEEP_SCALED,
+        "MLP Regressor": paper.SKLEARN_MLP,
+        "GRU_Deep": paper.GRU,
+        "GRU_Shallow": paper.GRU,
+        "GRU_Medium": paper.GRU,
+        "GRU_Wide": paper.GRU,
+    }
     big = {NAMES[m] for m in HEADLINE} | {LABELS["mlp_regressor"]}
     for label, rs in models:
         cl = summary_of(rs)
         p = ref.get(label)
-        rows.append([label, str(b.eval_big if label in big else b.eval_small), *(cl[f"success{t}"].pct() for t in tiers), *(cl[f"first{t}"].pct() for t in tiers),
-                     *(cl[f"paper{t}"].pct() for t in tiers), _num(100 * cl["final"].mean, 3), str(len(rs)),
-                     f"{_pct(p.success['0.02'])} / {_pct(p.success['0.05'])}" if p else "—"])  # fmt: skip
+        rows.append(
+            [
+                label,
+                str(b.eval_big if label in big else b.eval_small),
+                *(cl[f"success{t}"].pct() for t in tiers),
+                *(cl[f"first{t}"].pct() for t in tiers),
+                *(cl[f"paper{t}"].pct() for t in tiers),
+                _num(100 * cl["final"].mean, 3),
+                str(len(rs)),
+                f"{_pct(p.success['0.02'])} / {_pct(p.success['0.05'])}" if p else "—",
+            ]
+        )
         fig_rows.append((label, [cl[f"success{t}"].mean for t in tiers], [cl[f"success{t}"].ci95 for t in tiers]))
-    fg.grouped_success(figdir / "fig8_success.png", fig_rows, [f"{float(t) * 100:g} cm" for t in tiers],
-                       "Fig. 8: closed-loop success (final error), mean ± 95 % CI over runs")  # fmt: skip
-    head = ["controller", "episodes", "2 cm %", "3 cm %", "5 cm %", "first 2 cm %", "first 3 cm %", "first 5 cm %",
-            "paper-def. 2 cm %", "paper-def. 3 cm %", "paper-def. 5 cm %", "mean final error cm", "runs",
-            "paper 2 / 5 cm %"]  # fmt: skip
+    fg.grouped_success(
+        figdir / "fig8_success.png",
+        fig_rows,
+        [f"{float(t) * 100:g} cm" for t in tiers],
+        "Fig. 8: closed-loop success (final error), mean ± 95 % CI over runs",
+    )
+    head = [
+        "controller",
+        "episodes",
+        "2 cm %",
+        "3 cm %",
+        "5 cm %",
+        "first 2 cm %",
+        "first 3 cm %",
+        "first 5 cm %",
+        "paper-def. 2 cm %",
+        "paper-def. 3 cm %",
+        "paper-def. 5 cm %",
+        "mean final error cm",
+        "runs",
+        "paper 2 / 5 cm %",
+    ]
     mlp = summary_of(select(recs, "arch", "mlp_deep", "cartesian"))
     verdict = ""
     if mlp["paper0.02"].n:
@@ -386,11 +496,11 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
         [
             "## Fig. 8: closed-loop success per tier, every model and the expert on the same targets",
             "",
-            f"Targets: seed 0 of the evaluation stream, paper protocol (q = 0 start, 150 steps, bias actuation); the expert"
-            f" and the headline models on all {b.eval_big}, the other models on the first {b.eval_small} (a prefix of the same"
-            " targets). Mean over runs ± 95 % CI (Student t). Definitions: **success** = the error after the last of the"
+            f"Targets: seed 0 of the evaluation stream, paper protocol (q = 0 start, 150 steps, bias actuation); the expert"  # noqa: E501
+            f" and the headline models on all {b.eval_big}, the other models on the first {b.eval_small} (a prefix of the same"  # noqa: E501
+            " targets). Mean over runs ± 95 % CI (Student t). Definitions: **success** = the error after the last of the"  # noqa: E501
             " 150 steps is below ε (ours, every tier the same event); **first passage** = inside ε at some step;"
-            " **paper-def.** = the paper's own (SPEC 5.9): an episode counts at every tier once it entered 2 cm (its early"
+            " **paper-def.** = the paper's own (SPEC 5.9): an episode counts at every tier once it entered 2 cm (its early"  # noqa: E501
             " termination), otherwise when its last error is below the tier.",
             "",
             _table(head, rows),
@@ -408,8 +518,10 @@ def section_latency(lat: dict | None, figdir: Path) -> str:
     if not lat:
         return ""
     fg.latency(figdir / "fig9_latency.png", lat["rows"])
-    rows = [[r["label"], _num(r["p50"], 4), _num(r["p95"], 4), _num(r["p99"], 4), _num(r["mean"], 4), _num(r["std"], 4)]
-            for r in lat["rows"].values()]  # fmt: skip
+    rows = [
+        [r["label"], _num(r["p50"], 4), _num(r["p95"], 4), _num(r["p99"], 4), _num(r["mean"], 4), _num(r["std"], 4)]
+        for r in lat["rows"].values()
+    ]
     pm, fast = lat["rows"]["paper_mpc"], lat["rows"]["fast_mpc"]
     best = min(("numpy", "onnx", "torchscript"), key=lambda k: lat["rows"][k]["p50"])
     return "\n".join(
@@ -423,9 +535,9 @@ def section_latency(lat: dict | None, figdir: Path) -> str:
             _table(["implementation", "p50 µs", "p95 µs", "p99 µs", "mean µs", "std µs"], rows),
             "",
             f"Paper: MPC 3160 ± 2660 µs, MLP_Deep 1102 ± 614 µs (3×). Here the paper's MPC formulation takes"
-            f" {_num(pm['mean'], 4)} µs on average, our fast MPC (the expert) {_num(fast['mean'], 4)} µs, the fastest export"
-            f" ({best}) {_num(lat['rows'][best]['mean'], 3)} µs: {pm['p50'] / lat['rows'][best]['p50']:.0f}× the paper's MPC"
-            f" and {fast['p50'] / lat['rows'][best]['p50']:.0f}× our expert's at p50. The paper timed with `time.time()`, the"
+            f" {_num(pm['mean'], 4)} µs on average, our fast MPC (the expert) {_num(fast['mean'], 4)} µs, the fastest export"  # noqa: E501
+            f" ({best}) {_num(lat['rows'][best]['mean'], 3)} µs: {pm['p50'] / lat['rows'][best]['p50']:.0f}× the paper's MPC"  # noqa: E501
+            f" and {fast['p50'] / lat['rows'][best]['p50']:.0f}× our expert's at p50. The paper timed with `time.time()`, the"  # noqa: E501
             " MPC sequentially and the networks in a process pool with unlimited threads (SPEC 5.10).",
             "",
             "![Fig. 9](figures/fig9_latency.png)",
@@ -441,21 +553,31 @@ def section_fidelity(recs: list[Record], experts: dict, s: StudySettings, figdir
     ex = experts.get("coverage", {}).get(b.eval_fidelity)
     series: dict[str, list[tuple[float, float, float]]] = {}
     rows = []
-    order = [("bc", "joint_error", "BC (plain expert data)"), ("dart", "joint_error", "DART (σ = 1)"),
-             ("bc", "cartesian_error", "BC, cartesian_error (DAgger's start)"),
-             ("dagger", "cartesian_error", "DAgger (selected round)"),
-             ("compose", "joint_error", "composed: learned IK + DART joint_error")]  # fmt: skip
+    order = [
+        ("bc", "joint_error", "BC (plain expert data)"),
+        ("dart", "joint_error", "DART (σ = 1)"),
+        ("bc", "cartesian_error", "BC, cartesian_error (DAgger's start)"),
+        ("dagger", "cartesian_error", "DAgger (selected round)"),
+        ("compose", "joint_error", "composed: learned IK + DART joint_error"),
+    ]
     for method, obs, label in order:
         rs = select([r for r in fid if r.model == method], "fid", method, obs)
         for r in sorted(rs, key=lambda r: r.get("data/train_samples", 0)):
             frac = r.tags.get("fraction", "1")
             ik = r.get("ik/solves")
-            rows.append([
-                label + (f", {frac} of the data" if frac != "1" else ""), obs, _num(r.get("data/train_samples"), 6),
-                _num(ik, 5) if math.isfinite(ik) else "—", _pct(r.get("eval/success0.01")), _pct(r.get("eval/success0.02")),
-                _pct(r.get("eval/first_passage0.02")), _num(100 * r.get("eval/mean_final_error_m"), 3),
-                _num(r.get("eval/cost_ratio_median"), 3),
-            ])  # fmt: skip
+            rows.append(
+                [
+                    label + (f", {frac} of the data" if frac != "1" else ""),
+                    obs,
+                    _num(r.get("data/train_samples"), 6),
+                    _num(ik, 5) if math.isfinite(ik) else "—",
+                    _pct(r.get("eval/success0.01")),
+                    _pct(r.get("eval/success0.02")),
+                    _pct(r.get("eval/first_passage0.02")),
+                    _num(100 * r.get("eval/mean_final_error_m"), 3),
+                    _num(r.get("eval/cost_ratio_median"), 3),
+                ]
+            )
             name = {"bc": "BC", "dart": "DART", "compose": "composed (+ IK solves)"}.get(method)
             if method == "bc" and obs == "cartesian_error":
                 continue
@@ -472,18 +594,29 @@ def section_fidelity(recs: list[Record], experts: dict, s: StudySettings, figdir
     expert_rates = {}
     if ex:
         expert_rates = {"1 cm": ex["success_rate"]["0.01"], "2 cm": ex["success_rate"]["0.02"]}
-        rows.insert(0, ["MPC expert (the labeller)", "—", "—", "—", _pct(ex["success_rate"]["0.01"]),
-                        _pct(ex["success_rate"]["0.02"]), _pct(ex["first_passage_rate"]["0.02"]),
-                        _num(100 * ex["mean_final_error_m"], 3), "1"])  # fmt: skip
+        rows.insert(
+            0,
+            [
+                "MPC expert (the labeller)",
+                "—",
+                "—",
+                "—",
+                _pct(ex["success_rate"]["0.01"]),
+                _pct(ex["success_rate"]["0.02"]),
+                _pct(ex["first_passage_rate"]["0.02"]),
+                _num(100 * ex["mean_final_error_m"], 3),
+                "1",
+            ],
+        )
     fg.label_efficiency(figdir / "label_efficiency.png", series, expert_rates)
     return "\n".join(
         [
             "## Fidelity: BC vs DART vs DAgger vs the composed Cartesian-goal policy",
             "",
             f"Coverage data (random starts, full 150 steps, computed-torque plant), MLP_Deep with the measured recipe"
-            f" (configs/base.yaml: 15 epochs, cosine decay, checkpoint by closed-loop final error on the validation seed);"
+            f" (configs/base.yaml: 15 epochs, cosine decay, checkpoint by closed-loop final error on the validation seed);"  # noqa: E501
             f" evaluated on {b.eval_fidelity} paper-protocol episodes against the expert on the same episodes. **Expert"
-            " labels** = the training split's valid steps, plus every DAgger round's labels; the composed policy also spends"
+            " labels** = the training split's valid steps, plus every DAgger round's labels; the composed policy also spends"  # noqa: E501
             " IK solutions to train its learned IK (reported apart). Cost ratio: closed-loop cost on the MPC's own"
             " objective over the expert's, median over episodes.",
             "",
@@ -500,15 +633,53 @@ def section_fidelity(recs: list[Record], experts: dict, s: StudySettings, figdir
                     "cost ratio (median)",
                 ],
                 rows,
-            ),  # fmt: skip
+            ),
             "",
             "![label efficiency](figures/label_efficiency.png)",
         ]
     )
 
 
-def write_report(s: StudySettings, parent: str, data: dict, experts: dict, latency: dict | None, elapsed: float,
-                 failed: list[str], console: Console) -> str:  # fmt: skip
+NOTES = """## How this was run, and how to run it bigger
+
+* Every (config, seed) training is a Ray Tune trial (`tune.with_resources`: one CPU per trial, the trial's
+  closed-loop evaluator runs one worker inside it, so trials never oversubscribe the machine) that runs
+  `mpc-clone fit` through `cli_main` and logs its own MLflow run through the project's logger (tags
+  `mlflow.parentRunId`, `study_key`); the scikit-learn baselines, DAgger and the composed policy are trials too.
+  Per-epoch metrics go to Tune from a Lightning callback (`ray.tune.report`).
+* Trials stay in the driver's working directory (`RAY_CHDIR_TO_TRIAL_DIR=0`) and get absolute paths only (data,
+  checkpoints, `sqlite:////abs/...`): a relative `sqlite:///mlruns/...` would otherwise land in a trial folder.
+* SQLite takes one writer at a time: on one machine the study bounds concurrent trials (at most 4, the CPUs by
+  default) and retries on a lock. On a cluster, start a tracking server with a database backend and point the
+  study at it, with the project installed on every node:
+
+  ```bash
+  mlflow server --backend-store-uri postgresql://USER@DBHOST/mlflow --artifacts-destination s3://BUCKET/mlflow \\
+      --host 0.0.0.0 --port 5000
+  ray start --head            # then `ray start --address HEAD:6379` on each worker node
+  mpc-clone study --address HEAD:6379 --tracking-uri http://MLFLOW_HOST:5000 --runs 10
+  ```
+
+  (`--max-concurrent` then defaults to the cluster's CPUs; the expert's cached evaluation is per node.)
+* `--resume` continues a killed study from its work directory: Tune's `Tuner.restore` re-runs unfinished and
+  errored trials, and each trial first looks for a finished MLflow child run of its key (`study_done`): a finished
+  trial is never run twice, a killed attempt's run is deleted before its trial runs again.
+* `generate --backend ray --out DIR [--address A] [--tasks N] [--resume]` splits the episodes into N Ray tasks,
+  each writing one shard with `generate(shard=(i, N))` and its own expert; the per-step arrays equal a local run's
+  of the same seed (tested), and `mpc-clone check DIR` reads the directory as one dataset.
+"""
+
+
+def write_report(
+    s: StudySettings,
+    parent: str,
+    data: dict,
+    experts: dict,
+    latency: dict | None,
+    elapsed: float,
+    failed: list[str],
+    console: Console,
+) -> str:
     out = Path(s.out)
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
@@ -516,8 +687,16 @@ def write_report(s: StudySettings, parent: str, data: dict, experts: dict, laten
     parts = set(s.parts)
     arch_text, fig7 = section_architectures(recs, s) if parts & {"architectures", "online", "loss"} else ("", None)
     if fig7 and fig7["labels"]:
-        fg.bars(figdir / "fig7_architectures.png", fig7["labels"], fig7["means"], fig7["errs"],
-                "Fig. 7: test MSE per config (mean ± std over runs)", "test MSE (N·m)²", fig7["paper"], log=True)  # fmt: skip
+        fg.bars(
+            figdir / "fig7_architectures.png",
+            fig7["labels"],
+            fig7["means"],
+            fig7["errs"],
+            "Fig. 7: test MSE per config (mean ± std over runs)",
+            "test MSE (N·m)²",
+            fig7["paper"],
+            log=True,
+        )
     sections = []
     if "baselines" in parts:
         sections.append(section_baselines(recs, select(recs, "arch", "mlp_deep", "cartesian")))
@@ -550,7 +729,7 @@ def write_report(s: StudySettings, parent: str, data: dict, experts: dict, laten
     ]
     if failed:
         head += ["", f"**Failed trials ({len(failed)}):** {', '.join(failed)} (their rows are missing or partial)."]
-    text = "\n\n".join([*[h for h in head if h], *[x for x in sections if x]]) + "\n"
+    text = "\n\n".join([*[h for h in head if h], *[x for x in sections if x], NOTES.strip()]) + "\n"
     (out / "RESULTS.md").write_text(text)
     console.print(f"wrote {out / 'RESULTS.md'} and {len(list(figdir.glob('*.png')))} figures in {figdir}")
     return text

@@ -26,8 +26,13 @@ def _load_state(s: StudySettings) -> tuple[StudySettings, dict[str, Any] | None]
         raise InputError(f"--resume: no study to resume in {s.work_dir} (no {STATE}); run without --resume")
     state = json.loads(path.read_text())
     # the stored plan wins (same trials, same parent run); where to run may change
-    stored = StudySettings.from_json(json.dumps(state["settings"]), resume=True, address=s.address,
-                                     max_concurrent=s.max_concurrent, command=s.command or "")  # fmt: skip
+    stored = StudySettings.from_json(
+        json.dumps(state["settings"]),
+        resume=True,
+        address=s.address,
+        max_concurrent=s.max_concurrent,
+        command=s.command or "",
+    )
     return stored, state
 
 
@@ -70,10 +75,17 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
             key = f"expert/{name}/n{n}"
             if n > 1 and tr.finished_run(s.uri, s.experiment_name, parent, key) is None:
                 metrics = eval_metrics(summary) | summary["paper_tiers"]
-                tr.log_child(s.uri, s.experiment_name, parent, key, "online", metrics,
-                             params={"episodes": n, "actuation": spec.actuation},
-                             tags={"model": "expert", "config": "expert"},
-                             texts={"eval/expert.json": tr.dumps(summary)})  # fmt: skip
+                tr.log_child(
+                    s.uri,
+                    s.experiment_name,
+                    parent,
+                    key,
+                    "online",
+                    metrics,
+                    params={"episodes": n, "actuation": spec.actuation},
+                    tags={"model": "expert", "config": "expert"},
+                    texts={"eval/expert.json": tr.dumps(summary)},
+                )
     return out
 
 
@@ -106,8 +118,16 @@ def _latency(s: StudySettings, parent: str, console: Console) -> dict[str, Any] 
     with console.status("latency: every implementation, one process, one thread, round robin"):
         res = latency_samples(src.data.tags["best_checkpoint"], decisions=s.plan_budget.latency_decisions)
     metrics = {f"latency/{n}_{k}_us": r[k] for n, r in res["rows"].items() for k in ("p50", "p95", "p99", "mean")}
-    tr.log_child(s.uri, s.experiment_name, parent, key, "latency", metrics, tags={"model": "MLP", "config": "mlp_deep"},
-                 texts={"study/latency.json": json.dumps(res)})  # fmt: skip
+    tr.log_child(
+        s.uri,
+        s.experiment_name,
+        parent,
+        key,
+        "latency",
+        metrics,
+        tags={"model": "MLP", "config": "mlp_deep"},
+        texts={"study/latency.json": json.dumps(res)},
+    )
     return res
 
 
@@ -135,8 +155,10 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
         parent = state["parent_run_id"]
         console.print(f"resuming study {parent} from {work / STATE}")
     (work / STATE).write_text(json.dumps(state, indent=2))
-    console.rule(f"[bold]study {parent}: parts {','.join(s.parts)}, {s.n_runs} runs, Ray {int(resources.get('CPU', 0))}"
-                 f" CPUs, {limit} trials at once")  # fmt: skip
+    console.rule(
+        f"[bold]study {parent}: parts {','.join(s.parts)}, {s.n_runs} runs, Ray {int(resources.get('CPU', 0))}"
+        f" CPUs, {limit} trials at once"
+    )
     data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console)
     experts = _expert_runs(s, data, parent, console)
     sizes = _train_sizes(data) if "fidelity" in s.parts else {}
@@ -158,8 +180,10 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
             tr.retry(client.log_artifact, parent, str(path), "report" if path.suffix == ".md" else "report/figures")
     tr.retry(client.log_metric, parent, "wall_time_s", elapsed)
     tr.retry(client.set_terminated, parent, "FINISHED" if not failed else "FAILED")
-    console.print(f"study done in {elapsed / 60:.1f} min; report {out / 'RESULTS.md'}; MLflow parent run {parent}"
-                  f"{f'; {len(failed)} failed trials: {failed}' if failed else ''}")  # fmt: skip
+    console.print(
+        f"study done in {elapsed / 60:.1f} min; report {out / 'RESULTS.md'}; MLflow parent run {parent}"
+        f"{f'; {len(failed)} failed trials: {failed}' if failed else ''}"
+    )
     return {"parent_run_id": parent, "failed": failed, "elapsed_s": elapsed, "report": report, "settings": s}
 
 
@@ -168,9 +192,22 @@ def settings_from_args(args, argv: list[str] | None) -> StudySettings:
     configs = tuple(c.strip() for c in args.configs.split(",") if c.strip()) if args.configs else None
     extra = {} if configs is None else {"configs": configs}
     command = "mpc-clone " + " ".join(argv if argv is not None else os.sys.argv[1:])
+    if getattr(args, "budget_json", None):
+        from mpc_clone.workflows.study.settings import FULL, QUICK
+
+        fields = json.loads(args.budget_json)
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+        extra["budget"] = replace(QUICK if args.quick else FULL, **fields)
     return replace(
         StudySettings(parts=parts, **extra),
-        quick=args.quick, runs=args.runs, out=args.out, work=args.work, address=args.address, resume=args.resume,
-        experiment=args.experiment, tracking_uri=args.tracking_uri, max_concurrent=args.max_concurrent,
+        quick=args.quick,
+        runs=args.runs,
+        out=args.out,
+        work=args.work,
+        address=args.address,
+        resume=args.resume,
+        experiment=args.experiment,
+        tracking_uri=args.tracking_uri,
+        max_concurrent=args.max_concurrent,
         command=command,
-    )  # fmt: skip
+    )

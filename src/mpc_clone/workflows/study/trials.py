@@ -40,8 +40,9 @@ def run_trial(spec: dict[str, Any]) -> dict[str, Any]:
         return {"key": spec["key"], "run_id": done.info.run_id, "resumed": 1, **_brief(done.data.metrics)}
     _threads(spec.get("cpus", 1))
     kind = spec["kind"]
-    run_id = {"lightning": lightning_trial, "sklearn": sklearn_trial, "dagger": dagger_trial,
-              "compose": compose_trial}[kind](spec)  # fmt: skip
+    run_id = {"lightning": lightning_trial, "sklearn": sklearn_trial, "dagger": dagger_trial, "compose": compose_trial}[
+        kind
+    ](spec)
     client = tr.client_for(spec["uri"])
     tr.retry(client.log_metric, run_id, "trial_seconds", time.perf_counter() - t0)
     tr.mark_done(spec["uri"], run_id)
@@ -193,8 +194,12 @@ def _open_child(spec, metrics, params, tags, texts) -> str:
 
     client = tr.client_for(spec["uri"])
     exp = tr.experiment_id(spec["uri"], spec["experiment"])
-    run = tr.retry(client.create_run, exp, run_name=spec["key"],
-                   tags=tr.child_tags(spec["parent"], spec["key"], spec["part"], **tags))  # fmt: skip
+    run = tr.retry(
+        client.create_run,
+        exp,
+        run_name=spec["key"],
+        tags=tr.child_tags(spec["parent"], spec["key"], spec["part"], **tags),
+    )
     rid = run.info.run_id
     now = int(time.time() * 1000)
     ms = [Metric(k, v, now, 0) for k, v in tr.safe_metrics(metrics).items()]
@@ -225,11 +230,22 @@ def dagger_trial(spec: dict[str, Any]) -> str:
     extra += ["--trainer.logger.init_args.log_model", "false"]
     extra += ["--checkpoint.root", str(Path(spec["work"]) / "checkpoints")]
     settings = DaggerSettings(
-        checkpoint=ckpt, data=[spec["data"]], config=config_path("mlp_deep"), out=str(out),
-        rounds=spec["rounds"], episodes=spec["episodes"], seed=int(spec["seed"]), max_epochs=spec["epochs"],
-        val_episodes=spec["val_episodes"], workers=1, eval_episodes=spec["eval_episodes"],
-        patience=spec["rounds"], experiment=spec["experiment"], tracking_uri=spec["uri"], extra_args=extra,
-    )  # fmt: skip
+        checkpoint=ckpt,
+        data=[spec["data"]],
+        config=config_path("mlp_deep"),
+        out=str(out),
+        rounds=spec["rounds"],
+        episodes=spec["episodes"],
+        seed=int(spec["seed"]),
+        max_epochs=spec["epochs"],
+        val_episodes=spec["val_episodes"],
+        workers=1,
+        eval_episodes=spec["eval_episodes"],
+        patience=spec["rounds"],
+        experiment=spec["experiment"],
+        tracking_uri=spec["uri"],
+        extra_args=extra,
+    )
     result = run_dagger(Console(file=io.StringIO(), width=160), settings)
     rid = result["parent_run_id"]
     client = tr.client_for(spec["uri"])
@@ -238,15 +254,24 @@ def dagger_trial(spec: dict[str, Any]) -> str:
     # labels: the start policy's training samples plus the labels of every round so far
     base = int(bc_run.data.metrics.get("data/train_samples", 0))
     first = result["history"][0]["labels"]
-    rounds = tr.retry(client.search_runs, [client.get_run(rid).info.experiment_id],
-                      filter_string=f"tags.`mlflow.parentRunId` = '{rid}'")  # fmt: skip
+    rounds = tr.retry(
+        client.search_runs,
+        [client.get_run(rid).info.experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{rid}'",
+    )
     by_round = {int(r.data.tags.get("dagger_round", -1)): r for r in rounds}
     curve = []
     for row in result["history"]:
         r = row["round"]
         metrics = bc_run.data.metrics if r == 0 else by_round[r].data.metrics if r in by_round else {}
-        curve.append({"round": r, "labels": base + row["labels"] - first, "kept": row["kept"],
-                      **{k: v for k, v in metrics.items() if k.startswith("eval/")}})  # fmt: skip
+        curve.append(
+            {
+                "round": r,
+                "labels": base + row["labels"] - first,
+                "kept": row["kept"],
+                **{k: v for k, v in metrics.items() if k.startswith("eval/")},
+            }
+        )
     sel = next(c for c in curve if c["round"] == result["selected"]["round"])
     metrics = {k: v for k, v in sel.items() if k.startswith("eval/")}
     metrics.update({"data/train_samples": float(sel["labels"]), "dagger/selected_round": float(sel["round"])})
@@ -266,17 +291,21 @@ def compose_trial(spec: dict[str, Any]) -> str:
     ckpt, src = _checkpoint_of(spec, spec["from_key"])
     out = Path(spec["work"]) / "compose" / spec["key"].replace("/", "_")
     shutil.rmtree(out, ignore_errors=True)
-    manifest = compose(ckpt, out, spec["ik_samples"], spec["ik_epochs"], int(spec["seed"]), workers=1,
-                       log_to_mlflow=False)  # fmt: skip
+    manifest = compose(
+        ckpt, out, spec["ik_samples"], spec["ik_epochs"], int(spec["seed"]), workers=1, log_to_mlflow=False
+    )
     meta = checkpoint_meta(ckpt)
     res, metrics = _eval_policy(partial(load_exported, str(out), "numpy"), meta, spec["eval_episodes"], "composed")
     ik = manifest["ik"]
-    metrics.update({
-        "data/train_samples": float(src.data.metrics.get("data/train_samples", 0)),
-        "ik/solves": float(ik["ik_solves"]), "ik/samples": float(ik["samples"]),
-        "ik/held_out_fk_error_median_m": ik["held_out_fk_error_m"]["median"],
-        "ik/held_out_fk_error_p95_m": ik["held_out_fk_error_m"]["p95"],
-    })  # fmt: skip
+    metrics.update(
+        {
+            "data/train_samples": float(src.data.metrics.get("data/train_samples", 0)),
+            "ik/solves": float(ik["ik_solves"]),
+            "ik/samples": float(ik["samples"]),
+            "ik/held_out_fk_error_median_m": ik["held_out_fk_error_m"]["median"],
+            "ik/held_out_fk_error_p95_m": ik["held_out_fk_error_m"]["p95"],
+        }
+    )
     params = {"checkpoint": ckpt, "export": str(out), "ik_epochs": spec["ik_epochs"]}
     texts = {"eval/policy.json": res.to_json(with_episodes=False), "export/manifest.json": json.dumps(manifest)}
     return _open_child(spec, metrics, params, {"model": "composed", **spec.get("tags", {})}, texts)

@@ -1,0 +1,107 @@
+"""`mpc-clone study` on a local Ray: MLflow parent/child runs, 2 trials at once, kill and resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mpc_clone.workflows.cli import main
+
+# a tiny budget: a few episodes, one epoch, a handful of closed-loop episodes
+TINY = {"paper_episodes": 12, "epochs": 1, "eval_big": 2, "eval_small": 2, "eval_fidelity": 2, "batch_size": 64}
+
+
+def _args(tmp, configs: str, name: str) -> list[str]:
+    return [
+        "study", "--parts", "architectures", "--configs", configs, "--runs", "1", "--out", str(tmp / "docs"),
+        "--work", str(tmp / "work"), "--experiment", name, "--tracking-uri", f"sqlite:///{tmp}/mlflow.db",
+        "--budget-json", json.dumps(TINY),
+    ]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    import ray
+
+    from mpc_clone.core.ray_backend import init_ray
+
+    init_ray(num_cpus=2)
+    yield
+    ray.shutdown()
+
+
+def _children(tmp, name: str):
+    from mpc_clone.workflows.study import tracking as tr
+
+    state = json.loads((tmp / "work" / "study.json").read_text())
+    parent = state["parent_run_id"]
+    runs = [r for r in tr.children(f"sqlite:///{tmp}/mlflow.db", name, parent) if r.data.tags["study_part"] != "online"]
+    return parent, runs
+
+
+def test_tiny_study_two_trials_at_once_with_mlflow_children(ray_local, tmp_path):
+    import mlflow
+
+    assert main(_args(tmp_path, "mlp_small,mlp_medium", "tiny")) == 0
+    parent, runs = _children(tmp_path, "tiny")
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    assert client.get_run(parent).info.status == "FINISHED"
+    exp = client.get_experiment_by_name("tiny")
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    keys = sorted(r.data.tags["study_key"] for r in runs)
+    assert keys == ["arch/mlp_medium/cartesian/s0", "arch/mlp_small/cartesian/s0"]
+    assert len({r.info.run_id for r in runs}) == 2
+    for r in runs:
+        assert r.data.tags["mlflow.parentRunId"] == parent and r.data.tags["study_done"] == "1"
+        assert r.info.status == "FINISHED"
+        assert {"test/mse", "eval/success0.02", "eval/paper_success0.02", "data/train_samples"} <= set(r.data.metrics)
+    # both trials ran at the same time (2 CPUs, one per trial): their runs overlap in time
+    (a0, a1), (b0, b1) = ((r.info.start_time, r.info.end_time) for r in runs)
+    assert a0 < b1 and b0 < a1, "the two trials did not run concurrently"
+    # the expert is a child run too, and the report has the rows
+    experts = [
+        r for r in client.search_runs([exp.experiment_id]) if r.data.tags.get("study_key", "").startswith("expert/")
+    ]
+    assert experts and all(r.data.tags["mlflow.parentRunId"] == parent for r in experts)
+    text = (tmp_path / "docs" / "RESULTS.md").read_text()
+    assert "| MLP_Small |" in text and "| MLP_Medium |" in text and "Wall time" in text
+    assert (tmp_path / "docs" / "figures" / "fig7_architectures.png").is_file()
+
+
+def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_path):
+    configs = "mlp_small,mlp_medium,win5_mlp_small,gru_shallow"
+    cmd = [sys.executable, "-m", "mpc_clone.workflows.cli", *_args(tmp_path, configs, "killed")]
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=env)
+    first = None
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and first is None:
+            time.sleep(1)
+            if (tmp_path / "work" / "study.json").is_file() and (tmp_path / "mlflow.db").is_file():
+                try:
+                    _, runs = _children(tmp_path, "killed")
+                except Exception:  # the store is being created
+                    continue
+                done = [r for r in runs if r.data.tags.get("study_done") == "1"]
+                if done and len(runs) > len(done):  # one finished, another under way
+                    first = done[0]
+        assert first is not None, "no trial finished in time"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and everything in its session, mid-trial
+        proc.wait()
+    assert not (tmp_path / "docs" / "RESULTS.md").exists()
+    resume = _args(tmp_path, configs, "killed") + ["--resume"]
+    assert main(resume) == 0
+    _, runs = _children(tmp_path, "killed")
+    keys = [r.data.tags["study_key"] for r in runs]
+    assert sorted(keys) == sorted(f"arch/{c}/cartesian/s0" for c in configs.split(","))  # none lost, none twice
+    assert all(r.data.tags["study_done"] == "1" and r.info.status == "FINISHED" for r in runs)
+    assert first.info.run_id in {r.info.run_id for r in runs}  # the finished trial was not run again
+    assert (tmp_path / "docs" / "RESULTS.md").is_file()
