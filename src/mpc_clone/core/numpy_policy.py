@@ -77,13 +77,22 @@ class NumpyPolicy:
             self.gru = [tuple(self.arrays[f"gru{i}_{p}"] for p in ("w_ih", "w_hh", "b_ih", "b_hh")) for i in range(n)]
             self.hidden = self.gru[0][1].shape[0]
         self.h: list[np.ndarray] | None = None
+        self._ik_cache: tuple[np.ndarray, np.ndarray] | None = None
 
     def reset(self, batch_size: int = 1) -> None:
         """Start new episodes (a GRU's hidden state back to zero)."""
         self.h = None
 
     def ik(self, p: np.ndarray) -> np.ndarray:
-        """The learned IK of a composed policy: ``p_des (B, 3) -> q_hat (B, n)``."""
+        """The learned IK of a composed policy: ``p_des (B, 3) -> q_hat (B, n)``. The goal is constant
+        within an episode, so the answer for the last ``p_des`` is kept (exactly the same numbers)."""
+        if self._ik_cache is not None and self._ik_cache[0].shape == p.shape and np.array_equal(self._ik_cache[0], p):
+            return self._ik_cache[1]
+        q_hat = self._ik(p)
+        self._ik_cache = (p.copy(), q_hat)
+        return q_hat
+
+    def _ik(self, p: np.ndarray) -> np.ndarray:
         branch = _mlp(p, self.gate, self.ik_act).argmax(1)
         y = np.stack([_mlp(p, head, self.ik_act) for head in self.ik_heads], 1)[np.arange(len(p)), branch]
         q = np.array(
