@@ -35,7 +35,7 @@ def _arch(s: StudySettings, b: Budget, model: str, seed: int, obs: str = "cartes
         "seed": seed,
         "observation": obs,
         "loss": loss,
-        "epochs": b.epochs,
+        "epochs": b.gru_epochs if model.startswith("gru") else b.epochs,
         "batch_size": None if model.startswith("gru") else b.batch_size,
         "eval_episodes": b.eval_big if model in HEADLINE and obs == "cartesian" and loss == "mse" else b.eval_small,
         "tags": {"config": model, "seed": seed},
@@ -151,7 +151,18 @@ def independent(s: StudySettings, data: dict[str, str], parent: str, fidelity_si
     unique: dict[str, dict] = {}
     for spec in specs:
         unique.setdefault(spec["key"], {**common, **spec})
-    return list(unique.values())
+    # the longest trials first (Tune starts them in this order): the last ones to finish are short
+    return sorted(unique.values(), key=lambda t: -cost(t))
+
+
+def cost(spec: dict[str, Any]) -> float:
+    """A rough relative cost of a trial (for the order only): training steps and closed-loop episodes."""
+    if spec["kind"] != "lightning":
+        return 40.0 + spec.get("eval_episodes", 0) / 10
+    per_epoch = 10.0 if spec["model"].startswith("gru") else 8.0 if not spec.get("batch_size") else 2.0
+    if spec.get("max_samples"):
+        per_epoch *= 0.5
+    return spec["epochs"] * per_epoch + spec.get("eval_episodes", 0) / 12
 
 
 def _fid(s: StudySettings, b: Budget, method: str, data: str, obs: str, frac: float, train_samples: int) -> dict:

@@ -242,8 +242,9 @@ def section_architectures(recs: list[Record], s: StudySettings) -> tuple[str, di
         "## Table III / Fig. 7: the 12 configs (test MSE, mean ± std over runs) and their closed loop",
         "",
         f"Paper setting: paper-profile data, Cartesian input `[q, q̇, p_des]`, the paper's noise (0.01 / 0.005) and"
-        f" best-validation-loss checkpoint; **study recipe**: {b.epochs} epochs, cosine decay to the end, batch"
-        f" {b.batch_size} for the flat/window views (16 episodes for the GRUs) instead of the paper's 50 epochs at"
+        f" best-validation-loss checkpoint; **study recipe**: {b.epochs} epochs at batch {b.batch_size} for the"
+        f" flat/window views, {b.gru_epochs} epochs of 16-episode batches for the GRUs, cosine decay to the end,"
+        f" instead of the paper's 50 epochs at"
         f" batch 64 (measured comparison below). Closed loop on the paper protocol (q = 0 start, 150 steps); headline"
         f" configs ({', '.join(NAMES[h] for h in HEADLINE)}) on {b.eval_big} targets, the others on the first"
         f" {b.eval_small} of the same targets.",
@@ -398,6 +399,9 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
     b = s.plan_budget
     ex = experts.get("paper", {}).get(b.eval_big)
     models: list[tuple[str, list[Record]]] = []
+    rec = select(recs, "recipe", "mlp_deep")
+    if rec:
+        models.append(("MLP_Deep, paper recipe", rec))
     for m in ARCHITECTURES:
         rs = select(recs, "arch", m, "cartesian")
         if rs:
@@ -473,16 +477,23 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
         "runs",
         "paper 2 / 5 cm %",
     ]
-    mlp = summary_of(select(recs, "arch", "mlp_deep", "cartesian"))
-    verdict = ""
-    if mlp["paper0.02"].n:
+    verdict = []
+    for label, rs in (
+        ("the paper's recipe (configs/recipes/paper.yaml, 50 epochs)", rec),
+        ("the study recipe", select(recs, "arch", "mlp_deep", "cartesian")),
+    ):
+        mlp = summary_of(rs)
+        if not mlp["paper0.02"].n:
+            continue
         p2, p5 = mlp["paper0.02"].mean, mlp["paper0.05"].mean
         ok = p2 > paper.MLP_DEEP.success["0.02"] and p5 > paper.MLP_DEEP.success["0.05"]
-        verdict = (
-            f"**Headline (the paper's setting and definitions):** our MLP_Deep reaches {_pct(p2)} % at 2 cm and"
-            f" {_pct(p5)} % at 5 cm (paper: 64.16 % and 84.98 %): {'it beats both' if ok else 'it does NOT beat both'}."
-            f" On the stricter final-error definition it holds {mlp['success0.02'].pct()} % at 2 cm."
+        verdict.append(
+            f"**Headline (the paper's setting and definitions), MLP_Deep with {label}:** {_pct(p2)} % at 2 cm and"
+            f" {_pct(p5)} % at 5 cm over {mlp['paper0.02'].n} runs (paper: 64.16 % and 84.98 %):"
+            f" {'it beats both' if ok else 'it does NOT beat both'}. On the stricter final-error definition it holds"
+            f" {mlp['success0.02'].pct()} % at 2 cm ({mlp['success0.05'].pct()} % at 5 cm)."
         )
+    verdict = "\n\n".join(verdict)
     gru = summary_of(select(recs, "arch", "gru_deep", "cartesian"))
     gru_text = ""
     if gru["success0.02"].n:
@@ -640,6 +651,20 @@ def section_fidelity(recs: list[Record], experts: dict, s: StudySettings, figdir
     )
 
 
+LEFT_OUT = """## Deviations from the paper's protocol, and what is left out
+
+* **Splits**: by episode everywhere (the paper split Table I's rows inside episodes, SPEC 5.12), seeded and the same
+  test episodes for every model of the paper setting; validation and test are not swapped (5.3).
+* **Recipe**: Table III runs the study recipe (fewer epochs, cosine decay, larger flat batches) so that 12 configs ×
+  runs fit the time budget; the paper's own recipe runs on MLP_Deep beside it (the headline uses it).
+* **Gradient boosting** is HistGradientBoostingRegressor (per joint), the **RBF SVR** is fitted on a row subsample
+  (stated in Table I), **SVR (linear)** is LinearSVR on standardised inputs: the paper gave no SVR numbers.
+* **Runs**: the fidelity part, the observation sweep and the scale curve use fewer runs than the tables (stated in
+  each); CPU percentages (the paper's "25 % less CPU") are not reproduced: on one thread every controller is at
+  ~100 % of a core while it decides, which says nothing (the evaluation JSON keeps `cpu_percent`).
+* **Latency**: batch 1 on one thread in one process, round robin on the same states (not the paper's process pool).
+"""
+
 NOTES = """## How this was run, and how to run it bigger
 
 * Every (config, seed) training is a Ray Tune trial (`tune.with_resources`: one CPU per trial, the trial's
@@ -727,9 +752,22 @@ def write_report(
         + ", ".join(f"`{k}` {v}" for k, v in data.items())
         + f". Budget: {json.dumps({k: v for k, v in b.__dict__.items()})}.",
     ]
+    trial_s = sum(r.get("trial_seconds", 0.0) for r in recs if math.isfinite(r.get("trial_seconds", 0.0)))
+    scaled = sum(
+        r.get("trial_seconds", 0.0)
+        for r in recs
+        if r.group in ("arch", "loss", "baseline") and math.isfinite(r.get("trial_seconds", 0.0))
+    )
+    if recs and s.n_runs < 5:
+        extra = scaled * (5 / s.n_runs - 1) / max(1, os.cpu_count() or 1) / 60
+        head += [
+            f"Trials took {trial_s / 60:.0f} CPU-minutes in all. With the default `--runs 5`, the run-proportional"
+            f" trials (Tables I-III: {scaled / 60:.0f} CPU-minutes here) grow by 5/{s.n_runs}: about"
+            f" {elapsed / 60 + extra:.0f} min of wall time on this machine (measured per-trial times, extrapolated)."
+        ]
     if failed:
         head += ["", f"**Failed trials ({len(failed)}):** {', '.join(failed)} (their rows are missing or partial)."]
-    text = "\n\n".join([*[h for h in head if h], *[x for x in sections if x], NOTES.strip()]) + "\n"
+    text = "\n\n".join([*[h for h in head if h], *[x for x in sections if x], LEFT_OUT.strip(), NOTES.strip()]) + "\n"
     (out / "RESULTS.md").write_text(text)
     console.print(f"wrote {out / 'RESULTS.md'} and {len(list(figdir.glob('*.png')))} figures in {figdir}")
     return text

@@ -35,7 +35,8 @@ class Budget:
     Args:
         paper_episodes: episodes of the paper-profile dataset (Tables I-III, Figs. 5, 7-9).
         coverage_episodes: episodes of each fidelity dataset (plain expert, DART).
-        epochs: epochs of the study's training recipe (the paper recipe otherwise).
+        epochs: epochs of the study's training recipe for the flat and window views.
+        gru_epochs: epochs of the study's recipe for the GRUs (sequence view, 16 episodes a batch).
         paper_epochs: epochs of the paper's own recipe, run on MLP_Deep for the comparison.
         recipe_runs: runs of that comparison.
         batch_size: batch of the flat and window views (sequence batches stay 16 episodes).
@@ -58,20 +59,21 @@ class Budget:
     paper_episodes: int = 1715
     coverage_episodes: int = 400
     epochs: int = 15
+    gru_epochs: int = 10
     paper_epochs: int = 50
     recipe_runs: int = 2
     batch_size: int = 256
     eval_big: int = 1000
-    eval_small: int = 200
-    eval_fidelity: int = 500
+    eval_small: int = 100
+    eval_fidelity: int = 300
     baseline_rows: int = 35_000
     svr_rbf_rows: int = 5_000
-    scale_sizes: tuple[int, ...] = (1_000, 3_000, 10_000, 30_000, 0)
-    scale_runs: int = 3
-    obs_runs: int = 2
-    dagger_rounds: int = 3
+    scale_sizes: tuple[int, ...] = (1_000, 5_000, 20_000, 0)
+    scale_runs: int = 2
+    obs_runs: int = 1
+    dagger_rounds: int = 2
     dagger_episodes: int = 200
-    fidelity_fractions: tuple[float, ...] = (0.25, 0.5, 1.0)
+    fidelity_fractions: tuple[float, ...] = (0.25, 1.0)
     compose_ik_samples: int = 20_000
     compose_ik_epochs: int = 60
     latency_decisions: int = 5_000
@@ -82,6 +84,7 @@ QUICK = Budget(
     paper_episodes=150,
     coverage_episodes=40,
     epochs=2,
+    gru_epochs=2,
     paper_epochs=4,
     recipe_runs=1,
     eval_big=40,

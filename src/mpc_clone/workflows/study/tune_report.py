@@ -9,11 +9,21 @@ from lightning.pytorch.callbacks import Callback
 
 
 def in_tune_trial() -> bool:
+    import sys
+    import warnings
+
+    if "ray" not in sys.modules:  # a Tune trial's process has imported Ray long before the fit
+        return False
     try:
+        import ray
         from ray.tune import get_context
 
-        return get_context().get_trial_id() is not None
-    except Exception:  # Ray absent, or no Tune session in this process
+        if not ray.is_initialized():
+            return False
+        with warnings.catch_warnings():  # Ray warns when asked outside a trial: that is the question
+            warnings.simplefilter("ignore")
+            return get_context().get_trial_id() is not None
+    except Exception:  # no Tune session in this process
         return False
 
 
