@@ -63,20 +63,20 @@ class Budget:
     paper_epochs: int = 50
     recipe_runs: int = 2
     batch_size: int = 256
-    eval_big: int = 1000
+    eval_big: int = 500
     eval_small: int = 100
-    eval_fidelity: int = 300
+    eval_fidelity: int = 200
     baseline_rows: int = 35_000
     svr_rbf_rows: int = 5_000
     scale_sizes: tuple[int, ...] = (1_000, 5_000, 20_000, 0)
-    scale_runs: int = 2
+    scale_runs: int = 1
     obs_runs: int = 1
     dagger_rounds: int = 2
-    dagger_episodes: int = 200
+    dagger_episodes: int = 150
     fidelity_fractions: tuple[float, ...] = (0.25, 1.0)
-    compose_ik_samples: int = 20_000
-    compose_ik_epochs: int = 60
-    latency_decisions: int = 5_000
+    compose_ik_samples: int = 10_000
+    compose_ik_epochs: int = 40
+    latency_decisions: int = 3_000
 
 
 FULL = Budget()
