@@ -22,7 +22,9 @@ SKLEARN_MLP = PaperResult("paper: sklearn MLPRegressor", {"0.02": 0.228, "0.03":
 CLOSED_LOOP = (EXPERT, MLP_DEEP, SKLEARN_MLP)
 
 # The paper's other closed-loop rows (SPEC section 4): MLP_Deep_Scaled, and the GRUs (about 0 %, 45 cm)
-MLP_DEEP_SCALED = PaperResult("paper: MLP_Deep_Scaled", {"0.02": 0.6338, "0.03": 0.7132, "0.05": 0.8718}, 0.0291, 2020.0)
+MLP_DEEP_SCALED = PaperResult(
+    "paper: MLP_Deep_Scaled", {"0.02": 0.6338, "0.03": 0.7132, "0.05": 0.8718}, 0.0291, 2020.0
+)
 GRU = PaperResult("paper: GRU variants", {"0.02": 0.0, "0.03": 0.0, "0.05": 0.0}, 0.45, float("nan"))
 # MPC expert latency per step: mean 3.16 ms, std 2.66 ms; MLP_Deep 1.10 +- 0.61 ms (paper Fig. 9)
 LATENCY_STD_US = {"expert": 2660.0, "mlp_deep": 610.0}
