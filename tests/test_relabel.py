@@ -27,9 +27,7 @@ def test_copies_are_perturbed_labelled_at_the_new_state_and_deterministic(tiny_d
             expert.set_joint_target(rec.q_target)
             np.testing.assert_allclose(rec.actions[t], expert.act(sim).u, atol=2e-3)
         np.testing.assert_allclose(rec.ee_pos[5], paper_robot.fk(rec.states[5, :3].astype(float)), atol=1e-6)
-    relabel(
-        tiny_dataset, tmp_path / "b.h5", RelabelConfig(q_noise=0.05, qd_noise=0.1, copies=2, seed=3, workers=2)
-    )
+    relabel(tiny_dataset, tmp_path / "b.h5", RelabelConfig(q_noise=0.05, qd_noise=0.1, copies=2, seed=3, workers=2))
     b = {r.key: r for r in iter_episodes(tmp_path / "b.h5")}
     for rec in copies:
         np.testing.assert_array_equal(rec.states, b[rec.key].states)

@@ -123,9 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
         " |u|<=50 constraints (complete: reproduces the paper's data); 'coverage' = random starts, full 150 steps,"
         " every episode, computed_torque, labels inside the actuator limits",
     )
-    gen.add_argument(
-        "--actuation", choices=ACTUATION_MODES, default=None, help="override the profile's actuation mode"
-    )
+    gen.add_argument("--actuation", choices=ACTUATION_MODES, default=None, help="override the profile's actuation mode")
     gen.add_argument(
         "--constraints",
         choices=CONSTRAINTS,
