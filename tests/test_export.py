@@ -103,7 +103,8 @@ def test_broken_export_directory_is_one_clear_error(tmp_path, capsys):
 
 
 def test_latency_benchmark_has_every_row(checkpoints):
-    result = bench_latency(checkpoints["mlp_small"], decisions=50, warmup=10)
+    result = bench_latency(checkpoints["mlp_small"], decisions=50, warmup=10, block=7)  # a partial last block
+    assert result["block"] == 7 and all(np.isfinite(r["p99"]) and r["p99"] < 1.0e6 for r in result["rows"].values())
     assert set(result["rows"]) == {"paper_mpc", "fast_mpc", "eager", "torchscript", "onnx", "numpy"}
     row = result["rows"]["numpy"]
     assert row["p50"] > 0 and row["paper_mpc_over_this_p50"] == pytest.approx(

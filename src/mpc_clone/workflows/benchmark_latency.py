@@ -2,8 +2,11 @@
 every runtime, side by side in one process on one thread.
 
 Every implementation decides on the same states of real expert episodes (the validation seed),
-round robin: state ``i`` is decided by each implementation in turn before state ``i + 1``, so
-every row sees the same machine load. A decision is, for the MPCs, one solve of the QP the
+round robin in blocks: each implementation decides ``--block`` consecutive states (default 1000,
+warm caches, as a controller alone in its loop), then the next implementation the same states,
+and so on, so slow drift of the machine's load reaches every row alike. ``--block 1``
+interleaves every decision (each call after the others have evicted its caches: the cold figure).
+A decision is, for the MPCs, one solve of the QP the
 expert meets at that state (ours with the torque rows; the paper's ``Opti("conic")`` formulation
 with box bounds and OSQP's default settings, as it ran); for a policy, one call of the runtime
 on a prebuilt observation (``[1, d]`` float32). ``--batch B`` instead times ``B`` observations
@@ -12,6 +15,7 @@ per call and reports decisions per second (evaluation at scale).
 
 from __future__ import annotations
 
+import gc
 import json
 import tempfile
 import time
@@ -68,6 +72,7 @@ def bench_latency(
     decisions: int = 5000,
     warmup: int = 300,
     batch: int = 1,
+    block: int = 1000,
 ) -> dict[str, Any]:
     """Latencies (µs) and ratios; ``policy`` is a checkpoint or an exported directory (or None)."""
     import torch
@@ -125,14 +130,33 @@ def bench_latency(
             runtime = impls[name]
             runtime.reset(batch)
             impls[name] = (lambda r: lambda i: r(obs[i]))(runtime)
-    times = {name: np.empty(decisions + warmup) for name in impls}
-    for i in range(decisions + warmup):
-        for name, fn in impls.items():
-            t0 = time.perf_counter()
-            fn(i)
-            times[name][i] = time.perf_counter() - t0
-    result: dict[str, Any] = {"decisions": decisions, "batch": batch, "rows": {}, "states": "expert episodes, seed "
-                              f"{VALIDATION_SEED}", "policy": policy}  # fmt: skip
+    total = decisions + warmup
+    times = {name: np.empty(total) for name in impls}
+    # Blocks of ``block`` decisions per implementation, rotated: a controller runs alone in its
+    # loop (warm caches, as on a robot) while slow drift of the machine reaches every row alike.
+    # ``block=1`` interleaves every decision (each call after the others evicted its caches).
+    # The garbage collector is off while timing (as ``timeit`` does, and as a control loop would).
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        for start in range(0, total, block):
+            for name, fn in impls.items():
+                for i in range(start, min(start + block, total)):
+                    t0 = time.perf_counter()
+                    fn(i)
+                    times[name][i] = time.perf_counter() - t0
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    result: dict[str, Any] = {
+        "decisions": decisions,
+        "batch": batch,
+        "block": block,
+        "rows": {},
+        "states": f"expert episodes, seed {VALIDATION_SEED}",
+        "policy": policy,
+    }
     for name, t in times.items():
         t = t[warmup:]
         row = _percentiles(t) | {"label": ROWS[name]}
@@ -159,7 +183,7 @@ def render_latency(console, result: dict[str, Any]) -> None:
     batch = result["batch"]
     table = Table(
         title=f"decision latency, {result['decisions']} decisions at batch {batch}, 1 thread, one process,"
-        f" round robin on {result['states']}"
+        f" round robin in blocks of {result.get('block', 1)} on {result['states']}"
     )
     cols = ["implementation", "p50 µs", "p95 µs", "p99 µs", "mean µs"]
     cols += ["decisions/s"] if batch > 1 else ["paper MPC / this (p50)", "fast MPC / this (p50)"]

@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("policy", nargs="?", default=None, help="a checkpoint or an exported policy (optional)")
     bl.add_argument("--decisions", type=int, default=5000)
     bl.add_argument("--batch", type=int, default=1, help="observations per call (> 1: throughput, no MPC rows)")
+    bl.add_argument(
+        "--block", type=int, default=1000, help="consecutive decisions per implementation in the rotation (1: cold)"
+    )
     bl.add_argument("--out", default=None, help="write the result as JSON")
     bl.add_argument("--log-to-run", action="store_true", help="log the result to the checkpoint's MLflow run")
 
@@ -298,9 +301,11 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "benchmark" and args.what == "latency":
             from mpc_clone.workflows.benchmark_latency import bench_latency, log_latency, render_latency
 
-            if args.decisions < 1 or args.batch < 1:
-                raise InputError(f"--decisions and --batch must be >= 1, got {args.decisions} and {args.batch}")
-            result = bench_latency(args.policy, decisions=args.decisions, batch=args.batch)
+            if min(args.decisions, args.batch, args.block) < 1:
+                raise InputError(
+                    f"--decisions, --batch and --block must be >= 1, got {args.decisions}, {args.batch}, {args.block}"
+                )
+            result = bench_latency(args.policy, decisions=args.decisions, batch=args.batch, block=args.block)
             render_latency(console, result)
             if args.out:
                 Path(args.out).parent.mkdir(parents=True, exist_ok=True)
