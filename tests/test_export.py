@@ -112,3 +112,26 @@ def test_latency_benchmark_has_every_row(checkpoints):
     )
     batched = bench_latency(checkpoints["mlp_small"], decisions=20, warmup=5, batch=16)
     assert "paper_mpc" not in batched["rows"] and batched["rows"]["onnx"]["decisions_per_s"] > 0
+
+
+def test_evaluation_uses_the_expert_the_policy_was_trained_against(checkpoints, tmp_path):
+    """The plant and the comparison expert come from the checkpoint's header or the manifest,
+    every field of it (not only the actuation), and ``--actuation`` overrides just that."""
+    from mpc_clone.core.expert import ExpertSpec
+    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.workflows.evaluate_cli import resolve_controller
+
+    ckpt = checkpoints["mlp_small"]
+    header_spec = ExpertSpec.from_header(checkpoint_meta(ckpt))
+    assert resolve_controller(ckpt, None, "ee_site", None)[3] == header_spec
+    assert resolve_controller(ckpt, None, "ee_site", "bias")[3] == ExpertSpec.from_dict(
+        header_spec.to_dict() | {"actuation": "bias"}
+    )
+    out = tmp_path / "x"
+    export(ckpt, out, parity_decisions=50, log_to_mlflow=False)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert ExpertSpec.from_dict(manifest["expert"]) == header_spec
+    manifest["expert"] |= {"torque_constraint": False, "control_period": 0.04}  # a paper-constraint expert
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    spec = resolve_controller(str(out), None, "ee_site", None)[3]
+    assert spec.torque_constraint is False and spec.control_period == 0.04 and spec.mpc.dt == 0.04

@@ -100,7 +100,11 @@ def bench_latency(
             robot = Robot.from_header(json.loads((export_dir / "robot.json").read_text()))
         else:
             robot = Robot()
-    spec = ExpertSpec(**({} if manifest is None else {"actuation": manifest["actuation"]}))
+    if manifest is None:
+        spec = ExpertSpec()
+    else:  # the expert the policy was trained against (older manifests: only its plant)
+        plant = {k: manifest[k] for k in ("actuation", "control_period") if k in manifest}
+        spec = ExpertSpec.from_dict(manifest.get("expert", plant))
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
     states = expert_states(robot, cfg, decisions + warmup)
     problems = _problems(robot, spec, states)[: decisions + warmup]

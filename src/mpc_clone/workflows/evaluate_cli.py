@@ -16,6 +16,7 @@ from rich.table import Table
 from mpc_clone import paper
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import EvalConfig, EvalResult, cost_ratio, evaluate, expert_factory, expert_reference
+from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION
 
@@ -28,10 +29,15 @@ def resolve_controller(
     joints: list[str] | None = None,
     non_arm: str | None = None,
 ):
-    """(robot, factory, name, actuation, control period) for ``expert`` or a checkpoint path."""
+    """(robot, factory, name, expert or None) for ``expert``, a checkpoint or an exported policy.
+
+    ``expert`` is the plant and the expert the policy was trained against (from the checkpoint's
+    dataset header or the export's manifest): the evaluation runs on that plant and compares
+    with that expert. ``actuation`` overrides its actuation mode."""
     arm = {"joints": joints, "non_arm": non_arm or DEFAULT_NON_ARM}
-    if policy == "expert":
-        return Robot(robot_path, site=site, **arm), None, "expert", actuation or DEFAULT_ACTUATION, None
+    override = {"actuation": actuation} if actuation else {}
+    if policy == "expert":  # the caller's expert (EvalConfig.expert), with ``actuation`` if given
+        return Robot(robot_path, site=site, **arm), None, "expert", None
     path = Path(policy)
     from mpc_clone.core.exported import FORMAT_OF_SUFFIX, is_exported
 
@@ -49,13 +55,10 @@ def resolve_controller(
             robot = Robot(None, site=site, **arm)
         fmt = None if path.is_file() else "numpy"
         name = f"{manifest.get('name', folder.name)} [{'numpy' if fmt else path.suffix.lstrip('.')}]"
-        return (
-            robot,
-            partial(load_exported, str(path), fmt, name=name),
-            name,
-            actuation or manifest.get("actuation", DEFAULT_ACTUATION),
-            manifest.get("control_period"),
-        )
+        # manifests before the expert was recorded state only the plant
+        plant = {k: manifest[k] for k in ("actuation", "control_period") if k in manifest}
+        spec = ExpertSpec.from_dict(manifest.get("expert", plant) | override)
+        return robot, partial(load_exported, str(path), fmt, name=name), name, spec
     if path.suffix == ".ckpt" or path.is_file():
         from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
 
@@ -66,13 +69,11 @@ def resolve_controller(
             robot = Robot.from_header(meta, site=site)
         else:
             robot = Robot(None, site=site, **arm)
-        return (
-            robot,
-            partial(load_checkpoint_policy, str(path)),
-            path.stem,
-            actuation or meta.get("actuation", DEFAULT_ACTUATION),
-            meta.get("control_period"),
-        )
+        if "actuation" in meta and "control_period" in meta:
+            spec = ExpertSpec.from_dict(ExpertSpec.from_header(meta).to_dict() | override)
+        else:  # a checkpoint without its dataset header: the defaults
+            spec = ExpertSpec.from_dict({"actuation": actuation or DEFAULT_ACTUATION})
+        return robot, partial(load_checkpoint_policy, str(path)), path.stem, spec
     raise InputError(
         f"--policy must be 'expert', a checkpoint (.ckpt) or an exported policy (a directory written by"
         f" `mpc-clone export`, or its .npz/.onnx/.pt); not found: {policy}"
@@ -92,9 +93,10 @@ def run_evaluate(
     joints: list[str] | None = None,
     non_arm: str | None = None,
 ) -> tuple[EvalResult, dict[str, Any]]:
-    robot, factory, name, mode, period = resolve_controller(policy, robot_path, site, actuation, joints, non_arm)
-    plant = {"actuation": mode} | ({"control_period": float(period)} if period else {})
-    cfg = replace(cfg, expert=replace(cfg.expert, **plant), record_qpos=render)
+    robot, factory, name, spec = resolve_controller(policy, robot_path, site, actuation, joints, non_arm)
+    if spec is None:
+        spec = replace(cfg.expert, actuation=actuation) if actuation else cfg.expert
+    cfg = replace(cfg, expert=spec, record_qpos=render)
     if factory is None:  # the expert, on the plant being evaluated
         factory = expert_factory(cfg.expert)
     with Progress(

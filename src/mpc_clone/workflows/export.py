@@ -162,6 +162,7 @@ def base_manifest(
         "joints": joints,
         "actuation": spec.actuation,
         "control_period": spec.control_period,
+        "expert": spec.to_dict(),
         "mlflow_run_id": meta.get("mlflow_run_id"),
         "dataset": meta.get("fingerprint"),
         "checkpoint": str(checkpoint),
