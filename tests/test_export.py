@@ -103,8 +103,14 @@ def test_broken_export_directory_is_one_clear_error(tmp_path, capsys):
 
 
 def test_latency_benchmark_has_every_row(checkpoints):
-    result = bench_latency(checkpoints["mlp_small"], decisions=50, warmup=10, block=7)  # a partial last block
+    result = bench_latency(checkpoints["mlp_small"], decisions=50, warmup=10, block=7, samples=True)  # partial block
     assert result["block"] == 7 and all(np.isfinite(r["p99"]) and r["p99"] < 1.0e6 for r in result["rows"].values())
+    samples = np.array(result["rows"]["onnx"]["samples_us"])  # every timed decision, the warm-up left out
+    assert (
+        samples.shape == (50,)
+        and np.all(samples > 0)
+        and result["rows"]["onnx"]["p50"] == pytest.approx(np.median(samples), abs=0.01)
+    )
     assert set(result["rows"]) == {"paper_mpc", "fast_mpc", "eager", "torchscript", "onnx", "numpy"}
     row = result["rows"]["numpy"]
     assert row["p50"] > 0 and row["paper_mpc_over_this_p50"] == pytest.approx(

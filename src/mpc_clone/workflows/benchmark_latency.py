@@ -73,11 +73,23 @@ def bench_latency(
     warmup: int = 300,
     batch: int = 1,
     block: int = 1000,
+    samples: bool = False,
 ) -> dict[str, Any]:
-    """Latencies (µs) and ratios; ``policy`` is a checkpoint or an exported directory (or None)."""
+    """Latencies (µs) and ratios; ``policy`` is a checkpoint or an exported directory (or None).
+    ``samples`` also keeps every decision's time (``samples_us``) and the standard deviation."""
     import torch
 
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        return _bench(policy, robot, decisions, warmup, batch, block, samples)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _bench(
+    policy: str | None, robot: Robot | None, decisions: int, warmup: int, batch: int, block: int, samples: bool
+) -> dict[str, Any]:
     export_dir: Path | None = None
     eager = None
     tmp = None
@@ -164,6 +176,8 @@ def bench_latency(
     for name, t in times.items():
         t = t[warmup:]
         row = _percentiles(t) | {"label": ROWS[name]}
+        if samples:
+            row |= {"std": float(t.std() * 1e6), "samples_us": (t * 1e6).round(2).tolist()}
         if batch > 1:
             row["decisions_per_s"] = float(batch / t.mean())
         result["rows"][name] = row

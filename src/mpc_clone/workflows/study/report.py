@@ -540,7 +540,8 @@ def section_latency(lat: dict | None, figdir: Path) -> str:
             "## Fig. 9: per-decision latency distributions",
             "",
             f"{lat['decisions']} decisions per implementation on the states of real expert episodes (validation seed),"
-            " round robin in one process on one thread, batch 1, `perf_counter` (as `mpc-clone benchmark latency`). The"
+            f" in blocks of {lat.get('block', 1)} decisions per implementation, rotated, in one process on one thread,"
+            " batch 1, `perf_counter`, garbage collector off (as `mpc-clone benchmark latency`). The"
             " policy is MLP_Deep (run 0 of Table III), exported.",
             "",
             _table(["implementation", "p50 µs", "p95 µs", "p99 µs", "mean µs", "std µs"], rows),
@@ -662,7 +663,8 @@ LEFT_OUT = """## Deviations from the paper's protocol, and what is left out
 * **Runs**: the fidelity part, the observation sweep and the scale curve use fewer runs than the tables (stated in
   each); CPU percentages (the paper's "25 % less CPU") are not reproduced: on one thread every controller is at
   ~100 % of a core while it decides, which says nothing (the evaluation JSON keeps `cpu_percent`).
-* **Latency**: batch 1 on one thread in one process, round robin on the same states (not the paper's process pool).
+* **Latency**: batch 1, one thread, one process, the same states for every implementation, blocks rotated
+  (not the paper's process pool).
 """
 
 NOTES = """## How this was run, and how to run it bigger

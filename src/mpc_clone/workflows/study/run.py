@@ -115,7 +115,7 @@ def _latency(s: StudySettings, parent: str, console: Console) -> dict[str, Any] 
     if src is None or not src.data.tags.get("best_checkpoint"):
         console.print("[yellow]latency: no MLP_Deep checkpoint (its trial failed): skipped")
         return None
-    with console.status("latency: every implementation, one process, one thread, round robin"):
+    with console.status("latency: every implementation, one process, one thread, blocks rotated"):
         res = latency_samples(src.data.tags["best_checkpoint"], decisions=s.plan_budget.latency_decisions)
     metrics = {f"latency/{n}_{k}_us": r[k] for n, r in res["rows"].items() for k in ("p50", "p95", "p99", "mean")}
     tr.log_child(
