@@ -41,6 +41,8 @@ def test_every_format_matches_the_checkpoint(checkpoints, name, tmp_path):
     parity = manifest["parity"]
     assert set(parity["max_abs_diff"]) == {"numpy", "onnx", "torchscript"} and parity["inputs"] == 300
     assert max(parity["max_abs_diff"].values()) <= 1e-5
+    assert set(parity["max_scaled_diff"]) == set(parity["max_abs_diff"])
+    assert all(parity["max_scaled_diff"][f] <= parity["max_abs_diff"][f] for f in parity["max_abs_diff"])
     assert manifest["kind"] == ("gru" if name == "gru_shallow" else "mlp")
     assert len(manifest["input_names"]) == manifest["input_dim"]
     assert {"numpy_policy.py", "policy.npz", "policy.onnx", "policy.pt", "robot.json"} <= {
@@ -141,3 +143,9 @@ def test_evaluation_uses_the_expert_the_policy_was_trained_against(checkpoints, 
     (out / "manifest.json").write_text(json.dumps(manifest))
     spec = resolve_controller(str(out), None, "ee_site", None)[3]
     assert spec.torque_constraint is False and spec.control_period == 0.04 and spec.mpc.dt == 0.04
+
+
+def test_an_export_beyond_the_tolerance_is_refused(checkpoints, tmp_path):
+    """float32 runtimes differ from PyTorch in the last bits: a tolerance below that refuses."""
+    with pytest.raises(ExportError, match="not trustworthy"):
+        export(checkpoints["mlp_small"], tmp_path / "x", parity_decisions=50, tolerance=1e-12, log_to_mlflow=False)

@@ -6,7 +6,8 @@ training normalisation folded into the first and last layers and the output clam
 format is then run against the LightningModule (``step``, clamp included) on real
 in-distribution observations (expert episodes of the evaluation stream, built in the policy's own
 observation mode; whole episodes stepwise for a recurrent net), and the largest difference is
-written into the manifest. The export is refused when a format differs by more than ``tolerance``.
+written into the manifest. The export is refused when a format differs by more than ``tolerance``
+(absolute below 1, relative above: :data:`PARITY_CRITERION`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
 
 PARITY_TOLERANCE = 1e-5
+# float32 resolution grows with the magnitude (an N*m label of 50 has a spacing of 4e-6): absolute
+# below 1, relative above, as numpy.allclose with atol = rtol = tolerance
+PARITY_CRITERION = "|runtime - BCPolicy.step| <= tolerance * max(1, |BCPolicy.step|) for every output"
 ROBOT_FILE = "robot.json"  # Robot.header_attrs() of the arm the policy drives (MJCF and assets)
 
 
@@ -180,21 +184,27 @@ def write_and_check(
     write_formats(arrays, out, formats)
     (out / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2))  # the loaders read it
-    parity = {}
+    parity, scaled = {}, {}
     for fmt in formats:
         got = runtime_outputs(load_exported(out, fmt), episodes)
-        parity[fmt] = float(max(np.abs(a - b).max() for a, b in zip(got, expected, strict=True)))
+        diffs = [np.abs(a - b) for a, b in zip(got, expected, strict=True)]
+        parity[fmt] = float(max(d.max() for d in diffs))
+        scaled[fmt] = float(max((d / np.maximum(1.0, np.abs(b))).max() for d, b in zip(diffs, expected, strict=True)))
     manifest["parity"] = {
         "max_abs_diff": parity,
+        "max_scaled_diff": scaled,
         "inputs": int(sum(len(e) for e in episodes)),
         "against": against,
         "tolerance": tolerance,
+        "criterion": PARITY_CRITERION,
     }
     manifest["export_seconds"] = time.perf_counter() - t0
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2))
-    bad = {f: d for f, d in parity.items() if not d <= tolerance}
+    bad = {f: d for f, d in scaled.items() if not d <= tolerance}
     if bad:
-        raise ExportError(f"export parity above {tolerance:g} for {bad}: the files in {out} are not trustworthy")
+        raise ExportError(
+            f"export parity above {tolerance:g} ({PARITY_CRITERION}) for {bad}: the files in {out} are not trustworthy"
+        )
     if log_to_mlflow and meta.get("mlflow_run_id") and meta.get("mlflow_tracking_uri"):
         log_export(meta, out)
     return manifest
@@ -240,10 +250,13 @@ def render_export(console, manifest: dict[str, Any], out: str | Path) -> None:
     from rich.table import Table
 
     table = Table(title=f"exported {manifest['name']} ({manifest['kind']}, {manifest['observation']}) to {out}")
-    for col in ("format", "file", "max |diff| vs the checkpoint"):
+    for col in ("format", "file", "max |diff| vs the checkpoint", "max |diff| / max(1, |y|)"):
         table.add_column(col)
     parity = manifest["parity"]
+    scaled = parity.get("max_scaled_diff", {})
     for fmt, diff in parity["max_abs_diff"].items():
-        table.add_row(fmt, manifest["files"][fmt], f"{diff:.2e}")
-    table.caption = f"{parity['inputs']} inputs ({parity['against']}); tolerance {parity['tolerance']:g}"
+        table.add_row(fmt, manifest["files"][fmt], f"{diff:.2e}", f"{scaled.get(fmt, float('nan')):.2e}")
+    table.caption = (
+        f"{parity['inputs']} inputs ({parity['against']}); tolerance {parity['tolerance']:g} on the last column"
+    )
     console.print(table)
