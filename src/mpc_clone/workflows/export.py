@@ -7,7 +7,7 @@ format is then run against the LightningModule (``step``, clamp included) on rea
 in-distribution observations (expert episodes of the evaluation stream, built in the policy's own
 observation mode; whole episodes stepwise for a recurrent net), and the largest difference is
 written into the manifest. The export is refused when a format differs by more than ``tolerance``
-(absolute below 1, relative above: :data:`PARITY_CRITERION`).
+(against each output's scale, :data:`PARITY_CRITERION`).
 """
 
 from __future__ import annotations
@@ -31,9 +31,10 @@ from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
 
 PARITY_TOLERANCE = 1e-5
-# float32 resolution grows with the magnitude (an N*m label of 50 has a spacing of 4e-6): absolute
-# below 1, relative above, as numpy.allclose with atol = rtol = tolerance
-PARITY_CRITERION = "|runtime - BCPolicy.step| <= tolerance * max(1, |BCPolicy.step|) for every output"
+# float32 rounding grows with the magnitude of the terms summed: an output near 0 N*m can be the sum
+# of terms of +-50 N*m (the paper's labels). The difference is measured against each output's scale,
+# the half-range of its training labels (the clamp), and is absolute for a half-range below 1.
+PARITY_CRITERION = "|runtime - BCPolicy.step| <= tolerance * max(1, half-range of the output's training labels)"
 ROBOT_FILE = "robot.json"  # Robot.header_attrs() of the arm the policy drives (MJCF and assets)
 
 
@@ -184,12 +185,14 @@ def write_and_check(
     write_formats(arrays, out, formats)
     (out / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2))  # the loaders read it
+    bounds = manifest["action_bounds"]
+    scale = np.maximum(1.0, (np.asarray(bounds["high"]) - np.asarray(bounds["low"])) / 2.0)
     parity, scaled = {}, {}
     for fmt in formats:
         got = runtime_outputs(load_exported(out, fmt), episodes)
         diffs = [np.abs(a - b) for a, b in zip(got, expected, strict=True)]
         parity[fmt] = float(max(d.max() for d in diffs))
-        scaled[fmt] = float(max((d / np.maximum(1.0, np.abs(b))).max() for d, b in zip(diffs, expected, strict=True)))
+        scaled[fmt] = float(max((d / scale).max() for d in diffs))
     manifest["parity"] = {
         "max_abs_diff": parity,
         "max_scaled_diff": scaled,
@@ -250,7 +253,7 @@ def render_export(console, manifest: dict[str, Any], out: str | Path) -> None:
     from rich.table import Table
 
     table = Table(title=f"exported {manifest['name']} ({manifest['kind']}, {manifest['observation']}) to {out}")
-    for col in ("format", "file", "max |diff| vs the checkpoint", "max |diff| / max(1, |y|)"):
+    for col in ("format", "file", "max |diff| vs the checkpoint", "max |diff| / output scale"):
         table.add_column(col)
     parity = manifest["parity"]
     scaled = parity.get("max_scaled_diff", {})

@@ -706,6 +706,7 @@ def write_report(
     elapsed: float,
     failed: list[str],
     console: Console,
+    segments: int = 1,
 ) -> str:
     out = Path(s.out)
     figdir = out / "figures"
@@ -745,7 +746,9 @@ def write_report(
         "",
         f"Written by `{s.command or 'mpc-clone study'}` (code at commit {_commit()}) on {_machine()}.",
         "",
-        f"**Wall time: {elapsed / 60:.1f} min** for parts {', '.join(s.parts)} with {s.n_runs} runs per config"
+        f"**Wall time: {elapsed / 60:.1f} min**"
+        + (f" (in {segments} segments: the study was resumed {segments - 1} times)" if segments > 1 else "")
+        + f" for parts {', '.join(s.parts)} with {s.n_runs} runs per config"
         f" ({'quick budget' if s.quick else 'full budget'}); trials on Ray Tune, a local Ray sized to the machine,"
         f" one CPU per trial. MLflow: experiment `{s.experiment_name}`, parent run `{parent}` (every training and"
         f" evaluation is a child run): `mlflow ui --backend-store-uri {s.uri} --host 127.0.0.1`.",

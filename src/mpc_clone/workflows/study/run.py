@@ -159,20 +159,24 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
         f"[bold]study {parent}: parts {','.join(s.parts)}, {s.n_runs} runs, Ray {int(resources.get('CPU', 0))}"
         f" CPUs, {limit} trials at once"
     )
-    data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console)
-    experts = _expert_runs(s, data, parent, console)
-    sizes = _train_sizes(data) if "fidelity" in s.parts else {}
-    failed: list[str] = []
-    for phase, specs in (("phase1", plan.independent(s, data, parent, sizes)), ("phase2", None)):
-        if specs is None:
-            specs = plan.dependent(s, data, parent)
-        console.rule(f"[bold]{phase}: {len(specs)} trials on Ray Tune")
-        failed += run_trials(specs, phase, work / "tune", limit, s.resume, console)["_failed"]
-    latency = _latency(s, parent, console) if "latency" in s.parts else None
-    elapsed = state.get("elapsed_s", 0.0) + (time.time() - t0)
-    state["elapsed_s"] = elapsed
-    (work / STATE).write_text(json.dumps(state, indent=2))
-    report = write_report(s, parent, data, experts, latency, elapsed, failed, console)
+    try:  # the wall time of every segment of a killed, crashed or resumed study adds up in study.json
+        data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console)
+        experts = _expert_runs(s, data, parent, console)
+        sizes = _train_sizes(data) if "fidelity" in s.parts else {}
+        failed: list[str] = []
+        for phase, specs in (("phase1", plan.independent(s, data, parent, sizes)), ("phase2", None)):
+            if specs is None:
+                specs = plan.dependent(s, data, parent)
+            console.rule(f"[bold]{phase}: {len(specs)} trials on Ray Tune")
+            failed += run_trials(specs, phase, work / "tune", limit, s.resume, console)["_failed"]
+        latency = _latency(s, parent, console) if "latency" in s.parts else None
+    finally:
+        elapsed = state.get("elapsed_s", 0.0) + (time.time() - t0)
+        state["elapsed_s"] = elapsed
+        state.setdefault("segments_s", []).append(time.time() - t0)
+        (work / STATE).write_text(json.dumps(state, indent=2))
+    segments = len(state["segments_s"])
+    report = write_report(s, parent, data, experts, latency, elapsed, failed, console, segments=segments)
     client = tr.client_for(s.uri)
     out = Path(s.out)
     for path in [out / "RESULTS.md", *sorted((out / "figures").glob("*.png"))]:
