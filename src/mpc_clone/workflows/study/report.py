@@ -196,14 +196,20 @@ def section_loss(recs: list[Record]) -> str:
                     metric_stat(rs, "test/mae").fmt("std"),
                     f"{p.mae} ± {p.mae_spread}",
                     summary_of(rs)["success0.02"].pct("std"),
+                    summary_of(rs)["paper0.02"].pct("std"),
+                    summary_of(rs)["paper0.05"].pct("std"),
                     str(len(rs)),
                 ]
             )
+    head = ["config", "test MSE", "paper", "test MAE", "paper", "success 2 cm %", "paper-def. 2 cm %"]
+    head += ["paper-def. 5 cm %", "runs"]
     return "\n".join(
         [
             "## Table II: MSE vs MAE loss (MLP_Deep and GRU_Deep, mean ± std over runs)",
             "",
-            _table(["config", "test MSE", "paper", "test MAE", "paper", "success 2 cm %", "runs"], rows),
+            "Closed loop as in Fig. 8 (paper protocol; paper-def. = the paper's own success definition).",
+            "",
+            _table(head, rows),
             "",
             "As in the paper, each loss wins on its own metric (MAE training lowers the MAE and raises the MSE). Our"
             " GRUs are far better than the paper's because the hidden state is carried through whole episodes in training"  # noqa: E501
@@ -438,7 +444,7 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
         "GRU_Medium": paper.GRU,
         "GRU_Wide": paper.GRU,
     }
-    big = {NAMES[m] for m in HEADLINE} | {LABELS["mlp_regressor"]}
+    big = {NAMES[m] for m in HEADLINE} | {LABELS["mlp_regressor"], "MLP_Deep, paper recipe"}
     for label, rs in models:
         cl = summary_of(rs)
         p = ref.get(label)
@@ -478,9 +484,10 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
         "paper 2 / 5 cm %",
     ]
     verdict = []
-    for label, rs in (
-        ("the paper's recipe (configs/recipes/paper.yaml, 50 epochs)", rec),
-        ("the study recipe", select(recs, "arch", "mlp_deep", "cartesian")),
+    for label, rs, episodes in (
+        ("the paper's recipe (configs/recipes/paper.yaml, 50 epochs)", rec, b.eval_big),
+        ("the study recipe", select(recs, "arch", "mlp_deep", "cartesian"), b.eval_big),
+        ("the study recipe and the MAE loss (Table II)", select(recs, "loss", "mlp_deep"), b.eval_small),
     ):
         mlp = summary_of(rs)
         if not mlp["paper0.02"].n:
@@ -489,9 +496,15 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
         ok = p2 > paper.MLP_DEEP.success["0.02"] and p5 > paper.MLP_DEEP.success["0.05"]
         verdict.append(
             f"**Headline (the paper's setting and definitions), MLP_Deep with {label}:** {_pct(p2)} % at 2 cm and"
-            f" {_pct(p5)} % at 5 cm over {mlp['paper0.02'].n} runs (paper: 64.16 % and 84.98 %):"
+            f" {_pct(p5)} % at 5 cm over {mlp['paper0.02'].n} runs of {episodes} targets (paper: 64.16 % and 84.98 %):"
             f" {'it beats both' if ok else 'it does NOT beat both'}. On the stricter final-error definition it holds"
             f" {mlp['success0.02'].pct()} % at 2 cm ({mlp['success0.05'].pct()} % at 5 cm)."
+        )
+    if len(verdict) > 1:
+        verdict.append(
+            "Our reading of the loss gap: the paper's constraint set lets the labels reach |u| = 50 N·m in the first"
+            " steps of an episode (the actuators give 5); a squared loss spends the net on those transients, an"
+            " absolute one fits the typical action near the target, which is what reaching 2 cm takes."
         )
     verdict = "\n\n".join(verdict)
     gru = summary_of(select(recs, "arch", "gru_deep", "cartesian"))
@@ -657,7 +670,8 @@ LEFT_OUT = """## Deviations from the paper's protocol, and what is left out
 * **Splits**: by episode everywhere (the paper split Table I's rows inside episodes, SPEC 5.12), seeded and the same
   test episodes for every model of the paper setting; validation and test are not swapped (5.3).
 * **Recipe**: Table III runs the study recipe (fewer epochs, cosine decay, larger flat batches) so that 12 configs ×
-  runs fit the time budget; the paper's own recipe runs on MLP_Deep beside it (the headline uses it).
+  runs fit the time budget; the paper's own recipe runs on MLP_Deep beside it (the headline states both, and
+  the study recipe with Table II's MAE loss).
 * **Gradient boosting** is HistGradientBoostingRegressor (per joint), the **RBF SVR** is fitted on a row subsample
   (stated in Table I), **SVR (linear)** is LinearSVR on standardised inputs: the paper gave no SVR numbers.
 * **Runs**: the fidelity part, the observation sweep and the scale curve use fewer runs than the tables (stated in
