@@ -105,3 +105,24 @@ def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_pat
     assert all(r.data.tags["study_done"] == "1" and r.info.status == "FINISHED" for r in runs)
     assert first.info.run_id in {r.info.run_id for r in runs}  # the finished trial was not run again
     assert (tmp_path / "docs" / "RESULTS.md").is_file()
+
+
+def test_a_resumed_study_reads_its_finished_latency_from_its_own_store(tmp_path, monkeypatch):
+    """The latency part of a resumed study is read back from its finished MLflow run, in the
+    study's store: mlflow's process-wide default would open (and create) ./mlflow.db instead."""
+    from rich.console import Console
+
+    from mpc_clone.workflows.study import tracking as tr
+    from mpc_clone.workflows.study.run import _latency
+    from mpc_clone.workflows.study.settings import StudySettings
+
+    s = StudySettings(parts=("latency",), tracking_uri=f"sqlite:///{tmp_path}/store/mlflow.db", experiment="e")
+    parent = tr.create_parent(s.uri, "e", "study", {})
+    saved = {"rows": {"onnx": {"p50": 9.7}}, "block": 1000}
+    tr.log_child(s.uri, "e", parent, "latency/mlp_deep/cartesian/s0", "latency", {"latency/onnx_p50_us": 9.7},
+                 texts={"study/latency.json": json.dumps(saved)})  # fmt: skip
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    assert _latency(s, parent, Console(quiet=True)) == saved
+    assert not any(work.iterdir()), "a store was created in the working directory"

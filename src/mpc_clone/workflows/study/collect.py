@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -92,12 +93,18 @@ def metric_stat(recs: list[Record], name: str) -> Stat:
 
 
 def artifact_text(run_id: str, path: str, uri: str) -> str | None:
+    """A text artifact of a run in the store ``uri`` (None when it cannot be read); the client is
+    given the store explicitly: mlflow's process-wide default would open (and create) another."""
+    import tempfile
+
     import mlflow
+    from mlflow.exceptions import MlflowException
 
     try:
-        mlflow.set_tracking_uri(uri)
-        return mlflow.artifacts.load_text(f"runs:/{run_id}/{path}")
-    except Exception:
+        with tempfile.TemporaryDirectory() as tmp:
+            local = mlflow.MlflowClient(uri).download_artifacts(run_id, path, tmp)
+            return Path(local).read_text()
+    except (MlflowException, OSError):
         return None
 
 

@@ -108,9 +108,11 @@ def _latency(s: StudySettings, parent: str, console: Console) -> dict[str, Any] 
     key = "latency/mlp_deep/cartesian/s0"
     done = tr.finished_run(s.uri, s.experiment_name, parent, key)
     if done is not None:
-        import mlflow
+        from mpc_clone.workflows.study.collect import artifact_text
 
-        return json.loads(mlflow.artifacts.load_text(f"runs:/{done.info.run_id}/study/latency.json"))
+        text = artifact_text(done.info.run_id, "study/latency.json", s.uri)
+        if text is not None:
+            return json.loads(text)
     src = tr.finished_run(s.uri, s.experiment_name, parent, "arch/mlp_deep/cartesian/s0")
     if src is None or not src.data.tags.get("best_checkpoint"):
         console.print("[yellow]latency: no MLP_Deep checkpoint (its trial failed): skipped")
