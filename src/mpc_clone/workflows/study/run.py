@@ -25,13 +25,10 @@ def _load_state(s: StudySettings) -> tuple[StudySettings, dict[str, Any] | None]
     if not path.is_file():
         raise InputError(f"--resume: no study to resume in {s.work_dir} (no {STATE}); run without --resume")
     state = json.loads(path.read_text())
-    # the stored plan wins (same trials, same parent run); where to run may change
+    # the stored plan (and the command that started it) wins: same trials, same parent run; where
+    # to run may change
     stored = StudySettings.from_json(
-        json.dumps(state["settings"]),
-        resume=True,
-        address=s.address,
-        max_concurrent=s.max_concurrent,
-        command=s.command or "",
+        json.dumps(state["settings"]), resume=True, address=s.address, max_concurrent=s.max_concurrent
     )
     return stored, state
 
