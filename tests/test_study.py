@@ -126,3 +126,13 @@ def test_a_resumed_study_reads_its_finished_latency_from_its_own_store(tmp_path,
     monkeypatch.chdir(work)
     assert _latency(s, parent, Console(quiet=True)) == saved
     assert not any(work.iterdir()), "a store was created in the working directory"
+
+
+def test_a_quick_study_never_writes_over_the_committed_report(tmp_path):
+    from pathlib import Path
+
+    from mpc_clone.workflows.study.settings import StudySettings
+
+    assert StudySettings().out_dir == Path("docs")
+    assert StudySettings(quick=True, work=str(tmp_path)).out_dir == tmp_path.resolve() / "report"
+    assert StudySettings(quick=True, out=str(tmp_path / "x")).out_dir == tmp_path / "x"

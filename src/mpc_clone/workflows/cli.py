@@ -213,7 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     st.add_argument("--quick", action="store_true", help="the smoke budget (minutes)")
     st.add_argument("--runs", type=int, default=None, help="runs (seeds) per config (default 5, 2 with --quick)")
-    st.add_argument("--out", default="docs", help="directory of RESULTS.md and figures/")
+    st.add_argument(
+        "--out", default=None, help="directory of RESULTS.md and figures/ (default docs, or WORK/report with --quick)"
+    )
     st.add_argument("--work", default=None, help="datasets, checkpoints, Tune state (default data/study[-quick])")
     st.add_argument("--address", default=None, help="Ray cluster address (default: local Ray sized to this machine)")
     st.add_argument("--resume", action="store_true", help="continue a killed study from --work (Tune's restore)")

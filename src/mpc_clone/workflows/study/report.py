@@ -722,7 +722,7 @@ def write_report(
     console: Console,
     segments: int = 1,
 ) -> str:
-    out = Path(s.out)
+    out = s.out_dir
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
     recs = records(s.uri, s.experiment_name, parent)

@@ -6,7 +6,6 @@ import json
 import os
 import time
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -177,7 +176,7 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
     segments = len(state["segments_s"])
     report = write_report(s, parent, data, experts, latency, elapsed, failed, console, segments=segments)
     client = tr.client_for(s.uri)
-    out = Path(s.out)
+    out = s.out_dir
     for path in [out / "RESULTS.md", *sorted((out / "figures").glob("*.png"))]:
         if path.is_file():
             tr.retry(client.log_artifact, parent, str(path), "report" if path.suffix == ".md" else "report/figures")

@@ -112,7 +112,8 @@ class StudySettings:
         parts: the parts to run (:data:`PARTS`).
         quick: the smoke budget (:data:`QUICK`) instead of the full one.
         runs: runs (seeds) per config; the paper's 5 by default (2 with ``quick``).
-        out: where RESULTS.md and figures/ are written.
+        out: where RESULTS.md and figures/ are written (default ``docs``, the committed report; with
+            ``quick`` the work directory's ``report/``, so a smoke run never overwrites it).
         work: the study's datasets, checkpoints, Tune state and study.json.
         address: Ray cluster address (default: a local Ray sized to this machine).
         resume: continue a killed study from work/ (Tune's restore; finished MLflow runs are kept).
@@ -127,7 +128,7 @@ class StudySettings:
     parts: tuple[str, ...] = PARTS
     quick: bool = False
     runs: int | None = None
-    out: str = "docs"
+    out: str | None = None
     work: str | None = None
     address: str | None = None
     resume: bool = False
@@ -161,6 +162,12 @@ class StudySettings:
     def work_dir(self) -> Path:
         default = "data/study-quick" if self.quick else "data/study"
         return Path(self.work or default).resolve()
+
+    @property
+    def out_dir(self) -> Path:
+        if self.out:
+            return Path(self.out)
+        return self.work_dir / "report" if self.quick else Path("docs")
 
     @property
     def experiment_name(self) -> str:
