@@ -440,6 +440,8 @@ def test_hparams_and_defaults_for_cli():
         mlp_policy(input_window=0)
 
 
+@pytest.mark.filterwarnings("ignore:You defined a `validation_step` but have no `val_dataloader`")
+@pytest.mark.filterwarnings("ignore:BCPolicy. no normalization statistics")  # a bare loader, on purpose
 def test_cosine_to_end_follows_the_trainers_length():
     import lightning.pytorch as L
 
