@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import os
 import re
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from mpc_clone.core.errors import InputError
+from mpc_clone.core.generation import DEFAULT_PROFILE, PROFILES, GenerateResult, generate
 
 # what every Ray worker process must see: one BLAS/torch thread per CPU Ray hands out, and Tune
 # trials left in the driver's working directory (relative paths stay what they were)
@@ -62,8 +64,6 @@ def cluster_cpus() -> int:
 
 
 def _shard_task(out: str, episodes: int, seed: int, robot, shard: tuple[int, int], resume: bool, profile, expert):
-    from mpc_clone.core.generation import generate
-
     res = generate(out, episodes, seed, robot, workers=1, shard=shard, resume=resume, profile=profile, expert=expert)
     return {
         "shard": shard[0],
@@ -96,20 +96,11 @@ def _is_complete(path: Path) -> bool:
 
 
 @dataclass
-class RayGenerateResult:
-    path: Path
-    shards: int
-    written: int
-    skipped: int
-    already_done: int
-    samples: int
-    failures: int
-    elapsed_s: float
-    skipped_shards: int  # shard files that were complete already (no task ran)
+class RayGenerateResult(GenerateResult):
+    """A local run's result, summed over the shard tasks, and the split."""
 
-    @property
-    def samples_per_s(self) -> float:
-        return self.samples / self.elapsed_s if self.elapsed_s > 0 else 0.0
+    shards: int = 1
+    skipped_shards: int = 0  # shard files that were complete already (no task ran)
 
 
 def generate_ray(
@@ -141,8 +132,6 @@ def generate_ray(
         on_progress: ``(shards done, shards)`` after each finished task.
     """
     import time
-
-    from mpc_clone.core.generation import DEFAULT_PROFILE, PROFILES
 
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
@@ -186,5 +175,6 @@ def generate_ray(
         samples=sum(r["samples"] for r in results),
         failures=sum(r["failures"] for r in results),
         elapsed_s=time.perf_counter() - t0,
+        reasons=dict(sum((Counter(r["reasons"]) for r in results), Counter())),
         skipped_shards=skipped_shards,
     )
