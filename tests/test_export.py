@@ -149,3 +149,16 @@ def test_an_export_beyond_the_tolerance_is_refused(checkpoints, tmp_path):
     """float32 runtimes differ from PyTorch in the last bits: a tolerance below that refuses."""
     with pytest.raises(ExportError, match="not trustworthy"):
         export(checkpoints["mlp_small"], tmp_path / "x", parity_decisions=50, tolerance=1e-12, log_to_mlflow=False)
+
+
+def test_the_exported_clamp_is_the_one_step_applies_even_when_unbounded():
+    import torch
+
+    from mpc_clone.lightning_modules import MLP, BCPolicy
+    from mpc_clone.workflows.export import module_arrays
+
+    module = BCPolicy(MLP(4, 2, [8]))
+    module.act_low.copy_(torch.tensor([-1.0, -torch.inf]))  # one joint bounded, one not
+    arrays = module_arrays(module)
+    np.testing.assert_array_equal(arrays["action_low"], [-1.0, -np.inf])
+    np.testing.assert_array_equal(arrays["action_high"], [np.inf, np.inf])

@@ -46,10 +46,7 @@ def module_arrays(module: BCPolicy) -> dict[str, Any]:
     """The folded float32 arrays of a trained policy (see :mod:`mpc_clone.core.numpy_policy`)."""
     m, s = _np(module.obs_norm.mean), _np(module.obs_norm.std)
     am, ast = _np(module.act_norm.mean), _np(module.act_norm.std)
-    bounds = module.action_bounds
-    low, high = (_np(bounds[0]), _np(bounds[1])) if bounds is not None else (np.full(len(am), -np.inf),) * 2
-    if bounds is None:
-        high = np.full(len(am), np.inf)
+    low, high = _np(module.act_low), _np(module.act_high)  # the clamp BCPolicy.step applies (inf: none)
     arrays: dict[str, Any] = {"action_low": low.astype(np.float32), "action_high": high.astype(np.float32)}
     net = module.net
     if module.recurrent:
@@ -157,7 +154,10 @@ def base_manifest(
         else "N*m (beyond qfrc_bias)",
         "needs_ik_target": observation in JOINT_GOAL_MODES,
         "normalisation": "folded into the first and last layers: inputs raw SI, outputs raw action units",
-        "action_bounds": {"low": arrays["action_low"].tolist(), "high": arrays["action_high"].tolist()},
+        # JSON has no infinity: an unbounded output is null
+        "action_bounds": {
+            k: [float(v) if np.isfinite(v) else None for v in arrays[f"action_{k}"]] for k in ("low", "high")
+        },
         "clamp": "y = max(min(y, high), low), the same in every runtime and in BCPolicy.step",
         "files": {f: FILES[f] for f in formats}
         | ({"numpy_loader": "numpy_policy.py"} if "numpy" in formats else {})
@@ -185,8 +185,8 @@ def write_and_check(
     write_formats(arrays, out, formats)
     (out / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2))  # the loaders read it
-    bounds = manifest["action_bounds"]
-    scale = np.maximum(1.0, (np.asarray(bounds["high"]) - np.asarray(bounds["low"])) / 2.0)
+    half = (arrays["action_high"].astype(np.float64) - arrays["action_low"]) / 2.0
+    scale = np.where(np.isfinite(half), np.maximum(1.0, half), 1.0)  # unbounded outputs: absolute
     parity, scaled = {}, {}
     for fmt in formats:
         got = runtime_outputs(load_exported(out, fmt), episodes)
