@@ -51,6 +51,9 @@ def test_ray_generation_equals_local_and_resumes(ray_local, local_file, tmp_path
     assert validate(out).complete and main(["check", str(out)]) == 0
     # an existing shard directory is never overwritten without --resume
     assert main(["generate", "--backend", "ray", "--out", str(out), *GEN]) == 2
+    # nor resumed by another run: complete shards of seed 5 are not kept for seed 6
+    other = ["--episodes", "6", "--seed", "6", "--steps", "30"]
+    assert main(["generate", "--backend", "ray", "--out", str(out), "--resume", *other]) == 2
     # resume: a lost shard is rewritten, a partial one completed, complete ones skipped (the split is kept)
     (out / "shard-0001-of-0003.h5").unlink()
     partial = out / "shard-0002-of-0003.h5"

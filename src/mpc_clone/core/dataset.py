@@ -135,6 +135,21 @@ def describe_key(key: EpisodeKey) -> str:
 
 
 # ---------------------------------------------------------------------- writing
+# what a file must share with the run that resumes it
+RESUME_KEYS = ("schema_version", "robot_sha256", "seed", "origin", "round", "profile", "profile_params")
+RESUME_KEYS += ("actuation", "shard", "episodes_planned", "expert_params", "control_period", "site")
+
+
+def resume_mismatch(attrs, header: dict) -> str | None:
+    """Why a file with header ``attrs`` cannot be resumed by a run writing ``header`` (None: it can)."""
+    for key in RESUME_KEYS:
+        have = attrs.get(key, OPTIONAL_FILE_ATTRS.get(key))
+        want = header.get(key, OPTIONAL_FILE_ATTRS.get(key))
+        if have is None or str(have) != str(want):
+            return f"its {key} is {have} but this run asks for {want}"
+    return None
+
+
 class DatasetWriter:
     """Appends episodes to one HDF5 file, crash-safely.
 
@@ -172,14 +187,10 @@ class DatasetWriter:
             self._f.flush()
 
     def _check_resume_header(self, header: dict) -> None:
-        keys = ("schema_version", "robot_sha256", "seed", "origin", "round", "profile", "profile_params")
-        keys += ("actuation", "shard", "episodes_planned", "expert_params", "control_period", "site")
-        for key in keys:
-            have = self._f.attrs.get(key, OPTIONAL_FILE_ATTRS.get(key))
-            want = header.get(key, OPTIONAL_FILE_ATTRS.get(key))
-            if have is None or str(have) != str(want):
-                self._f.close()
-                raise DatasetError(f"cannot resume {self.path}: its {key} is {have} but this run asks for {want}")
+        why = resume_mismatch(self._f.attrs, header)
+        if why is not None:
+            self._f.close()
+            raise DatasetError(f"cannot resume {self.path}: {why}")
 
     def done_indices(self) -> set[int]:
         """Episode indices already written or skipped."""

@@ -194,6 +194,31 @@ class GenerateResult:
         return self.samples / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
 
+def run_expert(prof: Profile, expert: ExpertSpec | None) -> ExpertSpec:
+    """The expert of a run: the one given, else the profile's (:data:`PROFILE_EXPERTS`)."""
+    return expert or PROFILE_EXPERTS.get(prof.name, ExpertSpec())
+
+
+def run_header(robot: Robot, prof: Profile, spec: ExpertSpec, seed: int, episodes: int, shard: tuple[int, int]) -> dict:
+    """The header of the file a run writes (and that a resumed file must share, ``resume_mismatch``)."""
+    return {
+        "schema_version": SCHEMA_VERSION,
+        **robot.header_attrs(),
+        "actuation": spec.actuation,
+        "control_period": spec.control_period,
+        "expert_params": spec.to_json(),
+        "seed": seed,
+        "origin": prof.origin,
+        "round": 0,
+        "profile": prof.name,
+        "profile_params": prof.to_json(),
+        "episodes_planned": episodes,
+        "shard": f"{shard[0]}/{shard[1]}",
+        "package_version": __version__,
+        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
 def generate(
     out: str | Path,
     episodes: int,
@@ -222,7 +247,7 @@ def generate(
         on_progress: called after every episode.
     """
     prof = PROFILES[profile] if isinstance(profile, str) else profile
-    spec = expert or PROFILE_EXPERTS.get(prof.name, ExpertSpec())
+    spec = run_expert(prof, expert)
     if episodes < 1:
         raise InputError(f"--episodes must be >= 1, got {episodes}")
     if prof.steps < 1:
@@ -235,22 +260,7 @@ def generate(
     probe = EpisodeMaker(robot, seed, prof, spec)
     if len(indices):  # pre-flight: a target region this arm cannot reach fails before any file exists
         probe.sampler.sample(episode_rng(seed, indices[0]))
-    header = {
-        "schema_version": SCHEMA_VERSION,
-        **robot.header_attrs(),
-        "actuation": spec.actuation,
-        "control_period": spec.control_period,
-        "expert_params": spec.to_json(),
-        "seed": seed,
-        "origin": prof.origin,
-        "round": 0,
-        "profile": prof.name,
-        "profile_params": prof.to_json(),
-        "episodes_planned": episodes,
-        "shard": f"{shard[0]}/{shard[1]}",
-        "package_version": __version__,
-        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
+    header = run_header(robot, prof, spec, seed, episodes, shard)
     t0 = time.perf_counter()
     with DatasetWriter(out, header, resume=resume) as writer:
         done = writer.done_indices()

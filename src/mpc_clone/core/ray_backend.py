@@ -20,8 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mpc_clone.core.dataset import resume_mismatch
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.generation import DEFAULT_PROFILE, PROFILES, GenerateResult, generate
+from mpc_clone.core.generation import DEFAULT_PROFILE, PROFILES, GenerateResult, generate, run_expert, run_header
 
 # what every Ray worker process must see: one BLAS/torch thread per CPU Ray hands out, and Tune
 # trials left in the driver's working directory (relative paths stay what they were)
@@ -85,14 +86,21 @@ def existing_shards(directory: Path) -> int | None:
     return counts.pop() if counts else None
 
 
-def _is_complete(path: Path) -> bool:
+def _is_complete(path: Path, header: dict) -> bool:
+    """Whether the shard ``path`` is complete; a complete shard of another run is refused (the
+    check local ``generate --resume`` makes when it opens a file)."""
     import h5py
 
     try:
         with h5py.File(path, "r") as f:
-            return bool(f.attrs.get("complete", False))
+            if not f.attrs.get("complete", False):
+                return False
+            why = resume_mismatch(f.attrs, header)
     except OSError:
         return False
+    if why is not None:
+        raise InputError(f"cannot resume {path}: {why}")
+    return True
 
 
 @dataclass
@@ -152,10 +160,11 @@ def generate_ray(
         raise InputError(f"{out} holds a split into {have} shards; --tasks {tasks} differs")
     t0 = time.perf_counter()
     remote = ray.remote(num_cpus=1)(_shard_task)
+    spec = run_expert(prof, expert)
     refs, skipped_shards = [], 0
     for i in range(n):
         path = out / SHARD_NAME.format(i=i, n=n)
-        if path.exists() and _is_complete(path):
+        if path.exists() and _is_complete(path, run_header(robot, prof, spec, seed, episodes, (i, n))):
             skipped_shards += 1
             continue
         refs.append(remote.remote(str(path.resolve()), episodes, seed, robot, (i, n), path.exists(), prof, expert))
