@@ -98,3 +98,27 @@ def test_compose_refuses_a_cartesian_policy(tmp_path, tiny_dataset):
     ckpt = cli_main(args).trainer.checkpoint_callback.best_model_path
     with pytest.raises(ExportError, match="joint-goal policy"):
         compose(ckpt, tmp_path / "c", ik_samples=100, ik_epochs=1, workers=1)
+
+
+def test_compose_and_export_of_one_checkpoint_both_stay_in_its_mlflow_run(two_link_checkpoint, tmp_path):
+    import json
+    from pathlib import Path
+
+    import mlflow
+
+    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.workflows.export import export
+
+    ckpt, _ = two_link_checkpoint
+    export(ckpt, tmp_path / "e", parity_decisions=50)
+    compose(ckpt, tmp_path / "c", ik_samples=200, ik_epochs=1, workers=1, parity_decisions=50)
+    meta = checkpoint_meta(ckpt)
+    client = mlflow.MlflowClient(meta["mlflow_tracking_uri"])
+    for folder, kind in (("export", "mlp"), ("compose", "composed")):
+        names = {a.path for a in client.list_artifacts(meta["mlflow_run_id"], folder)}
+        assert f"{folder}/manifest.json" in names
+        text = mlflow.artifacts.download_artifacts(
+            run_id=meta["mlflow_run_id"], artifact_path=f"{folder}/manifest.json",
+            dst_path=str(tmp_path / folder), tracking_uri=meta["mlflow_tracking_uri"],
+        )  # fmt: skip
+        assert json.loads(Path(text).read_text())["kind"] == kind

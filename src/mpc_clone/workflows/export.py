@@ -209,7 +209,7 @@ def write_and_check(
             f"export parity above {tolerance:g} ({PARITY_CRITERION}) for {bad}: the files in {out} are not trustworthy"
         )
     if log_to_mlflow and meta.get("mlflow_run_id") and meta.get("mlflow_tracking_uri"):
-        log_export(meta, out)
+        log_export(meta, out, "compose" if manifest["kind"] == "composed" else "export")
     return manifest
 
 
@@ -241,12 +241,13 @@ def export(
     )
 
 
-def log_export(meta: dict[str, Any], out: Path) -> None:
-    """The export as artifacts of the checkpoint's MLflow run (``export/``)."""
+def log_export(meta: dict[str, Any], out: Path, artifact_path: str = "export") -> None:
+    """The export as artifacts of the checkpoint's MLflow run (``export/``; a composed policy, made
+    from the same checkpoint, under ``compose/``, so neither replaces the other)."""
     import mlflow
 
     client = mlflow.MlflowClient(meta["mlflow_tracking_uri"])
-    client.log_artifacts(meta["mlflow_run_id"], str(out), "export")
+    client.log_artifacts(meta["mlflow_run_id"], str(out), artifact_path)
 
 
 def render_export(console, manifest: dict[str, Any], out: str | Path) -> None:
