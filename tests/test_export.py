@@ -162,3 +162,10 @@ def test_the_exported_clamp_is_the_one_step_applies_even_when_unbounded():
     arrays = module_arrays(module)
     np.testing.assert_array_equal(arrays["action_low"], [-1.0, -np.inf])
     np.testing.assert_array_equal(arrays["action_high"], [np.inf, np.inf])
+
+
+@pytest.mark.parametrize("formats", [(), ("numpy", "tflite")])
+def test_unknown_or_no_formats_are_refused_before_any_work(checkpoints, tmp_path, formats):
+    with pytest.raises(ExportError, match="--formats must be a non-empty subset"):
+        export(checkpoints["mlp_small"], tmp_path / "x", formats=formats, log_to_mlflow=False)
+    assert not (tmp_path / "x").exists()

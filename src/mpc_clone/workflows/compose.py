@@ -100,7 +100,7 @@ def compose(
     """Train the learned IK for the checkpoint's arm and export the composed policy into ``out``."""
     t0 = time.perf_counter()
     out = Path(out)
-    meta, module, robot, spec = open_checkpoint(checkpoint, out)
+    meta, module, robot, spec = open_checkpoint(checkpoint, out, formats)
     observation = str(module.hparams.observation)
     if observation not in JOINT_GOAL_MODES or module.recurrent or module.window != 1:
         raise ExportError(

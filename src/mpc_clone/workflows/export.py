@@ -122,8 +122,14 @@ def runtime_outputs(policy: Any, episodes: list[np.ndarray]) -> list[np.ndarray]
     return outs
 
 
-def open_checkpoint(checkpoint: str | Path, out: Path) -> tuple[dict[str, Any], BCPolicy, Robot, ExpertSpec]:
-    """The checkpoint's metadata, module, robot and expert, after refusing a non-empty ``out``."""
+def open_checkpoint(
+    checkpoint: str | Path, out: Path, formats: tuple[str, ...]
+) -> tuple[dict[str, Any], BCPolicy, Robot, ExpertSpec]:
+    """The checkpoint's metadata, module, robot and expert, after refusing a non-empty ``out`` or
+    formats that are none or unknown (before any minutes of work)."""
+    unknown = [f for f in formats if f not in FILES]
+    if unknown or not formats:
+        raise ExportError(f"--formats must be a non-empty subset of {','.join(FILES)}; got {list(formats)}")
     if out.exists() and any(out.iterdir()):
         raise ExportError(f"{out} exists and is not empty: choose another --out")
     meta = checkpoint_meta(checkpoint)
@@ -224,7 +230,7 @@ def export(
     """Write the exported policy of ``checkpoint`` into ``out``; returns the manifest."""
     t0 = time.perf_counter()
     out = Path(out)
-    meta, module, robot, spec = open_checkpoint(checkpoint, out)
+    meta, module, robot, spec = open_checkpoint(checkpoint, out, formats)
     arrays = module_arrays(module)
     observation = str(module.hparams.observation)
     manifest = base_manifest(
