@@ -92,3 +92,15 @@ def test_the_dagger_parent_run_experiment_is_tagged(tmp_path):
     parent = ParentRun(s)
     exp = parent.client.get_experiment(parent.client.get_run(parent.run_id).info.experiment_id)
     assert exp.name == "dagger" and exp.tags[EXPERIMENT_KIND_TAG] == MODEL_TRAINING_KIND
+
+
+def test_a_dagger_parent_run_carries_its_callers_tags_from_creation(tmp_path):
+    """A study's DAgger trial is findable by its key even when it is killed mid-round."""
+    from mpc_clone.workflows.dagger import DaggerSettings, ParentRun
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    tags = {"study_key": "fid/dagger/cartesian_error/f1/s0", "mlflow.parentRunId": "p"}
+    s = DaggerSettings(checkpoint="c.ckpt", data=["d.h5"], config=CONFIG, tracking_uri=uri, tags=tags)
+    parent = ParentRun(s)
+    run = parent.client.get_run(parent.run_id)
+    assert run.data.tags["kind"] == "dagger" and tags.items() <= run.data.tags.items()

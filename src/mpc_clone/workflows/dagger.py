@@ -61,6 +61,8 @@ class DaggerSettings:
     experiment: str = "dagger"
     tracking_uri: str | None = None
     extra_args: list[str] = field(default_factory=list)
+    # tags of the parent run from its creation (a study's trial keys: a killed trial's run is found)
+    tags: dict[str, str] = field(default_factory=dict)
 
     def beta(self, r: int) -> float:
         return self.betas[min(r - 1, len(self.betas) - 1)]
@@ -110,7 +112,7 @@ class ParentRun:
         self.client = mlflow.MlflowClient(uri)
         # created (or found) and tagged as a model-training experiment, as the rounds' fits do
         exp_id = ensure_experiment(self.client, s.experiment, artifact_location_for(uri))
-        run = self.client.create_run(exp_id, run_name="dagger", tags={"kind": "dagger"})
+        run = self.client.create_run(exp_id, run_name="dagger", tags={"kind": "dagger", **s.tags})
         self.run_id = run.info.run_id
         for key, value in {
             "checkpoint": s.checkpoint,

@@ -245,12 +245,11 @@ def dagger_trial(spec: dict[str, Any]) -> str:
         experiment=spec["experiment"],
         tracking_uri=spec["uri"],
         extra_args=extra,
+        tags=tr.child_tags(spec["parent"], spec["key"], spec["part"], **spec.get("tags", {})),
     )
     result = run_dagger(Console(file=io.StringIO(), width=160), settings)
     rid = result["parent_run_id"]
     client = tr.client_for(spec["uri"])
-    for k, v in tr.child_tags(spec["parent"], spec["key"], spec["part"], **spec.get("tags", {})).items():
-        tr.retry(client.set_tag, rid, k, v)
     # labels: the start policy's training samples plus the labels of every round so far
     base = int(bc_run.data.metrics.get("data/train_samples", 0))
     first = result["history"][0]["labels"]
