@@ -25,12 +25,11 @@ from typing import Any
 import numpy as np
 
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
-from mpc_clone.core.evaluation.latency import expert_states
+from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.exported import is_exported, load_exported, read_manifest
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
-from mpc_clone.core.observation import build_observations
 from mpc_clone.core.robot import Robot
 
 ROWS = {
@@ -127,12 +126,8 @@ def _bench(
         impls["fast_mpc"] = lambda i: fast.solve(*problems[i])
     obs = None
     if manifest is not None:
-        rows = [
-            build_observations(manifest["observation"], xs, np.tile(ep.target.position, (len(xs), 1)), ee,
-                               ep.target.ik.q, int(manifest["window"]))
-            for ep, xs, ee in states
-        ]  # fmt: skip
-        obs = np.concatenate(rows).astype(np.float32)[: decisions + warmup]
+        rows = expert_observations(states, manifest["observation"], int(manifest["window"]))
+        obs = np.concatenate(rows)[: decisions + warmup]
         if batch > 1:
             obs = np.concatenate([obs] * batch)[: (decisions + warmup) * batch].reshape(-1, batch, obs.shape[1])
         else:

@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
-from mpc_clone.core.evaluation.latency import expert_states
+from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.exported import FILES, ExportError
 from mpc_clone.core.ik_data import ik_pairs
-from mpc_clone.core.observation import JOINT_GOAL_MODES, build_observations
+from mpc_clone.core.observation import JOINT_GOAL_MODES
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.components.ik_head import BranchIK, fit_branch_ik
 from mpc_clone.workflows.export import (
@@ -152,10 +152,7 @@ def compose(
     )
     reference = Composition(ik, module)
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
-    episodes = []
-    for ep, states, ee in expert_states(robot, cfg, parity_decisions):
-        targets_t = np.tile(ep.target.position, (len(states), 1))
-        episodes.append(build_observations("cartesian", states, targets_t, ee, ep.target.ik.q).astype(np.float32))
+    episodes = expert_observations(expert_states(robot, cfg, parity_decisions), "cartesian")
     with torch.inference_mode():
         expected = [reference(torch.from_numpy(o)).numpy() for o in episodes]
     against = "the PyTorch composition (BranchIK, then BCPolicy.step) on expert episodes of the validation seed"

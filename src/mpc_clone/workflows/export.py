@@ -22,10 +22,10 @@ import torch
 
 from mpc_clone import __version__
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
-from mpc_clone.core.evaluation.latency import expert_states
+from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported, write_formats
-from mpc_clone.core.observation import JOINT_GOAL_MODES, build_observations, goal_dim
+from mpc_clone.core.observation import JOINT_GOAL_MODES, goal_dim
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
@@ -95,14 +95,7 @@ def input_layout(observation: str, joints: list[str], window: int) -> list[str]:
 def parity_episodes(robot: Robot, spec: ExpertSpec, module: BCPolicy, decisions: int) -> list[np.ndarray]:
     """Observation sequences of real expert episodes (validation seed) in the policy's mode."""
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
-    observation = str(module.hparams.observation)
-    out = []
-    for ep, states, ee in expert_states(robot, cfg, decisions):
-        targets = np.tile(ep.target.position, (len(states), 1))
-        out.append(
-            build_observations(observation, states, targets, ee, ep.target.ik.q, module.window).astype(np.float32)
-        )
-    return out
+    return expert_observations(expert_states(robot, cfg, decisions), str(module.hparams.observation), module.window)
 
 
 def module_outputs(module: BCPolicy, episodes: list[np.ndarray]) -> list[np.ndarray]:

@@ -42,6 +42,21 @@ def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[o
     return out
 
 
+def expert_observations(
+    episodes: list[tuple[object, np.ndarray, np.ndarray]], observation: str, window: int = 1
+) -> list[np.ndarray]:
+    """The float32 observations (one ``[T, d]`` array per episode) of :func:`expert_states`'
+    episodes in a policy's mode, as its runners build them."""
+    from mpc_clone.core.observation import build_observations
+
+    return [
+        build_observations(
+            observation, xs, np.tile(spec.target.position, (len(xs), 1)), ee, spec.target.ik.q, window
+        ).astype(np.float32)
+        for spec, xs, ee in episodes
+    ]
+
+
 def measure_latency(
     robot: Robot, controller: Controller, cfg: EvalConfig, decisions: int = 2000, warmup: int = 200
 ) -> dict[str, float]:
