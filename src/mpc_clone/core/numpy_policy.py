@@ -77,7 +77,7 @@ class NumpyPolicy:
             self.gru = [tuple(self.arrays[f"gru{i}_{p}"] for p in ("w_ih", "w_hh", "b_ih", "b_hh")) for i in range(n)]
             self.hidden = self.gru[0][1].shape[0]
         self.h: list[np.ndarray] | None = None
-        self._ik_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._ik_cache: tuple[tuple, np.ndarray] | None = None
 
     def reset(self, batch_size: int = 1) -> None:
         """Start new episodes (a GRU's hidden state back to zero)."""
@@ -86,10 +86,11 @@ class NumpyPolicy:
     def ik(self, p: np.ndarray) -> np.ndarray:
         """The learned IK of a composed policy: ``p_des (B, 3) -> q_hat (B, n)``. The goal is constant
         within an episode, so the answer for the last ``p_des`` is kept (exactly the same numbers)."""
-        if self._ik_cache is not None and self._ik_cache[0].shape == p.shape and np.array_equal(self._ik_cache[0], p):
+        key = (p.shape, p.dtype.str, p.tobytes())  # exact, and cheaper than comparing arrays
+        if self._ik_cache is not None and self._ik_cache[0] == key:
             return self._ik_cache[1]
         q_hat = self._ik(p)
-        self._ik_cache = (p.copy(), q_hat)
+        self._ik_cache = (key, q_hat)
         return q_hat
 
     def _ik(self, p: np.ndarray) -> np.ndarray:

@@ -141,6 +141,7 @@ def _bench(
             runtime = impls[name]
             runtime.reset(batch)
             impls[name] = (lambda r: lambda i: r(obs[i]))(runtime)
+    composed = manifest is not None and manifest.get("kind") == "composed"
     total = decisions + warmup
     times = {name: np.empty(total) for name in impls}
     # Blocks of ``block`` decisions per implementation, rotated: a controller runs alone in its
@@ -171,6 +172,8 @@ def _bench(
     for name, t in times.items():
         t = t[warmup:]
         row = _percentiles(t) | {"label": ROWS[name]}
+        if composed and name in ("numpy", "onnx", "torchscript"):  # not the same work per step
+            row["label"] += " [IK cached per goal]" if name == "numpy" else " [IK every step]"
         if samples:
             row |= {"std": float(t.std() * 1e6), "samples_us": (t * 1e6).round(2).tolist()}
         if batch > 1:
