@@ -14,6 +14,7 @@ from pathlib import Path
 
 from rich.console import Console
 
+from mpc_clone.callbacks.tracking import default_tracking_uri
 from mpc_clone.core.generation import PROFILES
 from mpc_clone.core.robot import Robot
 from mpc_clone.workflows.data_cli import run_generate
@@ -73,7 +74,7 @@ def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
     total = time.perf_counter() - t0
     run_id = cli.trainer.logger.run_id
     exp_id = cli.trainer.logger.experiment_id
-    uri = s.tracking_uri or "sqlite:///mlruns/mlflow.db"
+    uri = s.tracking_uri or default_tracking_uri()  # where the logger wrote ($MLFLOW_TRACKING_URI too)
     console.print(
         f"demo done in {total:.0f} s (data {t_data:.0f} s, fit + evaluation {t_fit:.0f} s); MLflow run {run_id}"
         f" in experiment '{s.experiment}'.\nBrowse: mlflow ui --backend-store-uri {uri} --host 127.0.0.1, then"
