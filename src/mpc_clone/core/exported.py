@@ -376,6 +376,23 @@ def write_formats(arrays: dict[str, Any], out: Path, formats: tuple[str, ...] = 
 
 
 # ---------------------------------------------------------------------- loading
+def export_robot(folder: str | Path, site: str = "ee_site"):
+    """The arm an export drives (its ``robot.json``: MJCF and assets), or None when it has none."""
+    from mpc_clone.core.robot import Robot
+
+    path = Path(folder) / "robot.json"
+    return Robot.from_header(json.loads(path.read_text()), site=site) if path.is_file() else None
+
+
+def manifest_expert(manifest: dict[str, Any], **override: Any):
+    """The expert (:class:`~mpc_clone.core.expert.ExpertSpec`) the exported policy was trained
+    against; manifests written before it was recorded state only the plant."""
+    from mpc_clone.core.expert import ExpertSpec
+
+    plant = {k: manifest[k] for k in ("actuation", "control_period") if k in manifest}
+    return ExpertSpec.from_dict(manifest.get("expert", plant) | override)
+
+
 def read_manifest(path: str | Path) -> tuple[dict[str, Any], Path]:
     """``(manifest, export directory)`` for an export directory or one of its files."""
     path = Path(path)

@@ -27,7 +27,7 @@ import numpy as np
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.expert import ExpertSpec
-from mpc_clone.core.exported import is_exported, load_exported, read_manifest
+from mpc_clone.core.exported import export_robot, is_exported, load_exported, manifest_expert, read_manifest
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
@@ -93,8 +93,7 @@ def _bench(
     eager = None
     tmp = None
     if policy is not None and is_exported(policy):
-        export_dir = Path(policy) if Path(policy).is_dir() else Path(policy).parent
-        manifest, _ = read_manifest(export_dir)
+        manifest, export_dir = read_manifest(policy)
     elif policy is not None:
         from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
         from mpc_clone.workflows.export import export
@@ -106,16 +105,11 @@ def _bench(
         robot = robot or Robot.from_header(checkpoint_meta(policy))
     else:
         manifest = None
+    if robot is None and export_dir is not None:
+        robot = export_robot(export_dir)
     if robot is None:
-        if export_dir is not None and (export_dir / "robot.json").is_file():
-            robot = Robot.from_header(json.loads((export_dir / "robot.json").read_text()))
-        else:
-            robot = Robot()
-    if manifest is None:
-        spec = ExpertSpec()
-    else:  # the expert the policy was trained against (older manifests: only its plant)
-        plant = {k: manifest[k] for k in ("actuation", "control_period") if k in manifest}
-        spec = ExpertSpec.from_dict(manifest.get("expert", plant))
+        robot = Robot()
+    spec = ExpertSpec() if manifest is None else manifest_expert(manifest)  # the expert it was trained against
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
     states = expert_states(robot, cfg, decisions + warmup)
     problems = _problems(robot, spec, states)[: decisions + warmup]

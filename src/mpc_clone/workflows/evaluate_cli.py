@@ -42,23 +42,15 @@ def resolve_controller(
     from mpc_clone.core.exported import FORMAT_OF_SUFFIX, is_exported
 
     if is_exported(path) or path.suffix in FORMAT_OF_SUFFIX:  # exported: no Lightning import on this path
-        import json
-
-        from mpc_clone.core.exported import load_exported, read_manifest
+        from mpc_clone.core.exported import export_robot, load_exported, manifest_expert, read_manifest
 
         manifest, folder = read_manifest(path)
-        if robot_path is not None:
-            robot = Robot(robot_path, site=site, **arm)
-        elif (folder / "robot.json").is_file():
-            robot = Robot.from_header(json.loads((folder / "robot.json").read_text()), site=site)
-        else:
+        robot = Robot(robot_path, site=site, **arm) if robot_path is not None else export_robot(folder, site)
+        if robot is None:
             robot = Robot(None, site=site, **arm)
         fmt = None if path.is_file() else "numpy"
         name = f"{manifest.get('name', folder.name)} [{'numpy' if fmt else path.suffix.lstrip('.')}]"
-        # manifests before the expert was recorded state only the plant
-        plant = {k: manifest[k] for k in ("actuation", "control_period") if k in manifest}
-        spec = ExpertSpec.from_dict(manifest.get("expert", plant) | override)
-        return robot, partial(load_exported, str(path), fmt, name=name), name, spec
+        return robot, partial(load_exported, str(path), fmt, name=name), name, manifest_expert(manifest, **override)
     if path.suffix == ".ckpt" or path.is_file():
         from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
 
@@ -70,7 +62,7 @@ def resolve_controller(
         else:
             robot = Robot(None, site=site, **arm)
         if "actuation" in meta and "control_period" in meta:
-            spec = ExpertSpec.from_dict(ExpertSpec.from_header(meta).to_dict() | override)
+            spec = replace(ExpertSpec.from_header(meta), **override)
         else:  # a checkpoint without its dataset header: the defaults
             spec = ExpertSpec.from_dict({"actuation": actuation or DEFAULT_ACTUATION})
         return robot, partial(load_checkpoint_policy, str(path)), path.stem, spec
