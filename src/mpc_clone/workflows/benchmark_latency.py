@@ -112,10 +112,10 @@ def _bench(
     spec = ExpertSpec() if manifest is None else manifest_expert(manifest)  # the expert it was trained against
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
     states = expert_states(robot, cfg, decisions + warmup)
-    problems = _problems(robot, spec, states)[: decisions + warmup]
     impls: dict[str, Any] = {}
-    fast, paper = LinearMPC(robot.n, spec.mpc), ReferenceMPC(robot.n, spec.mpc, settings="paper")
-    if batch == 1:
+    if batch == 1:  # the MPCs decide one state at a time: no rows (and no QPs to build) when batched
+        problems = _problems(robot, spec, states)[: decisions + warmup]
+        fast, paper = LinearMPC(robot.n, spec.mpc), ReferenceMPC(robot.n, spec.mpc, settings="paper")
         impls["paper_mpc"] = lambda i: paper.solve(problems[i][0], problems[i][1])
         impls["fast_mpc"] = lambda i: fast.solve(*problems[i])
     obs = None
