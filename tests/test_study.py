@@ -136,3 +136,19 @@ def test_a_quick_study_never_writes_over_the_committed_report(tmp_path):
     assert StudySettings().out_dir == Path("docs")
     assert StudySettings(quick=True, work=str(tmp_path)).out_dir == tmp_path.resolve() / "report"
     assert StudySettings(quick=True, out=str(tmp_path / "x")).out_dir == tmp_path / "x"
+
+
+def test_a_trial_child_run_is_left_for_the_runner_to_mark_done(tmp_path):
+    """A sklearn or compose trial's run holds its results but is marked done only by run_trial, so
+    a trial killed after logging is still redone on --resume."""
+    from mpc_clone.workflows.study import tracking as tr
+    from mpc_clone.workflows.study.trials import _open_child
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    parent = tr.create_parent(uri, "e", "study", {})
+    spec = {"uri": uri, "experiment": "e", "parent": parent, "key": "baseline/ridge/cartesian/s0", "part": "baselines"}
+    rid = _open_child(spec, {"test/mse": 1.5}, {"rows": 10}, {"model": "ridge"}, {"eval/x.json": "{}"})
+    run = tr.client_for(uri).get_run(rid)
+    assert run.data.metrics["test/mse"] == 1.5 and run.data.params["rows"] == "10"
+    assert run.data.tags[tr.KEY] == spec["key"] and run.data.tags["mlflow.parentRunId"] == parent
+    assert tr.DONE not in run.data.tags and tr.finished_run(uri, "e", parent, spec["key"]) is None

@@ -119,8 +119,10 @@ def log_child(
     tags: dict[str, Any] | None = None,
     texts: dict[str, str] | None = None,
     figures: dict[str, Any] | None = None,
+    done: bool = True,
 ) -> str:
-    """A finished child run holding ``metrics``, ``params``, tags and text/figure artifacts."""
+    """A child run holding ``metrics``, ``params``, tags and text/figure artifacts; finished (marked
+    done) unless ``done`` is False (a trial's run, which the trial runner marks done)."""
     from mlflow.entities import Metric, Param, RunTag
 
     client = client_for(uri)
@@ -136,7 +138,8 @@ def log_child(
         retry(client.log_text, rid, text, name)
     for name, fig in (figures or {}).items():
         retry(client.log_figure, rid, fig, name)
-    mark_done(uri, rid)
+    if done:
+        mark_done(uri, rid)
     return rid
 
 

@@ -190,25 +190,8 @@ def sklearn_trial(spec: dict[str, Any]) -> str:
 
 def _open_child(spec, metrics, params, tags, texts) -> str:
     """A child run holding everything; :func:`run_trial` marks it done."""
-    from mlflow.entities import Metric, Param
-
-    client = tr.client_for(spec["uri"])
-    exp = tr.experiment_id(spec["uri"], spec["experiment"])
-    run = tr.retry(
-        client.create_run,
-        exp,
-        run_name=spec["key"],
-        tags=tr.child_tags(spec["parent"], spec["key"], spec["part"], **tags),
-    )
-    rid = run.info.run_id
-    now = int(time.time() * 1000)
-    ms = [Metric(k, v, now, 0) for k, v in tr.safe_metrics(metrics).items()]
-    ps = [Param(k, str(v)[:6000]) for k, v in params.items()]
-    for i in range(0, max(len(ms), len(ps), 1), 100):
-        tr.retry(client.log_batch, rid, metrics=ms[i : i + 100], params=ps[i : i + 100])
-    for path, text in texts.items():
-        tr.retry(client.log_text, rid, text, path)
-    return rid
+    return tr.log_child(spec["uri"], spec["experiment"], spec["parent"], spec["key"], spec["part"], metrics,
+                        params=params, tags=tags, texts=texts, done=False)  # fmt: skip
 
 
 # ---------------------------------------------------------------------- DAgger
