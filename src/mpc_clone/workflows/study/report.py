@@ -721,6 +721,7 @@ def write_report(
     failed: list[str],
     console: Console,
     segments: int = 1,
+    concurrent: int | None = None,
 ) -> str:
     out = s.out_dir
     figdir = out / "figures"
@@ -778,7 +779,8 @@ def write_report(
         if r.group in ("arch", "loss", "baseline") and math.isfinite(r.get("trial_seconds", 0.0))
     )
     if recs and s.n_runs < 5:
-        extra = scaled * (5 / s.n_runs - 1) / max(1, os.cpu_count() or 1) / 60
+        # the extra CPU-minutes spread over the trials that run at once (not the machine's CPUs)
+        extra = scaled * (5 / s.n_runs - 1) / max(1, concurrent or os.cpu_count() or 1) / 60
         head += [
             f"Trials took {trial_s / 60:.0f} CPU-minutes in all. With the default `--runs 5`, the run-proportional"
             f" trials (Tables I-III: {scaled / 60:.0f} CPU-minutes here) grow by 5/{s.n_runs}: about"

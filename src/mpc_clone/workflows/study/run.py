@@ -174,7 +174,9 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
         state.setdefault("segments_s", []).append(time.time() - t0)
         (work / STATE).write_text(json.dumps(state, indent=2))
     segments = len(state["segments_s"])
-    report = write_report(s, parent, data, experts, latency, elapsed, failed, console, segments=segments)
+    report = write_report(
+        s, parent, data, experts, latency, elapsed, failed, console, segments=segments, concurrent=limit
+    )
     client = tr.client_for(s.uri)
     out = s.out_dir
     for path in [out / "RESULTS.md", *sorted((out / "figures").glob("*.png"))]:
