@@ -11,7 +11,7 @@ from mpc_clone.core.evaluation import EvalConfig, evaluate
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.workflows.study.baselines import SklearnPolicy, flat_split, make_model, offline_metrics, policy_factory
-from mpc_clone.workflows.study.collect import stat
+from mpc_clone.workflows.study.report.stats import stat
 from mpc_clone.workflows.study.trials import paper_tiers
 
 

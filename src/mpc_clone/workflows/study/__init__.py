@@ -9,7 +9,8 @@
   baseline, DAgger, the composed Cartesian-goal policy);
 * :mod:`.baselines` the scikit-learn regressors and their policy wrapper;
 * :mod:`.latency` raw per-decision latency samples (Fig. 9);
-* :mod:`.collect`, :mod:`.figures`, :mod:`.report` results from MLflow to docs/RESULTS.md;
+* :mod:`.collect` (MLflow to plain records), :mod:`.report` (a package: one module per section),
+  :mod:`.figures`: results to docs/RESULTS.md;
 * :mod:`.run` the orchestration.
 """
 
