@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from mpc_clone import paper
 from mpc_clone.workflows.study.report.fmt import num, table
 
 
@@ -18,6 +19,7 @@ def markdown(lat: dict[str, Any] | None) -> str:
     pm, fast = lat["rows"]["paper_mpc"], lat["rows"]["fast_mpc"]
     best = min(("numpy", "onnx", "torchscript"), key=lambda k: lat["rows"][k]["p50"])
     top = lat["rows"][best]
+    mpc, mlp = paper.EXPERT.latency_mean_us, paper.MLP_DEEP.latency_mean_us
     return "\n".join(
         [
             "## Fig. 9: per-decision latency distributions",
@@ -29,7 +31,8 @@ def markdown(lat: dict[str, Any] | None) -> str:
             "",
             table(["implementation", "p50 µs", "p95 µs", "p99 µs", "mean µs", "std µs"], rows),
             "",
-            f"Paper: MPC 3160 ± 2660 µs, MLP_Deep 1102 ± 614 µs (3×). Here the paper's MPC formulation takes"
+            f"Paper: MPC {mpc:.0f} ± {paper.LATENCY_STD_US['expert']:.0f} µs, MLP_Deep {mlp:.0f}"
+            f" ± {paper.LATENCY_STD_US['mlp_deep']:.0f} µs ({mpc / mlp:.0f}×). Here the paper's MPC formulation takes"
             f" {num(pm['mean'], 4)} µs on average, our fast MPC (the expert) {num(fast['mean'], 4)} µs, the fastest"
             f" export ({best}) {num(top['mean'], 3)} µs: {pm['p50'] / top['p50']:.0f}× the paper's MPC and"
             f" {fast['p50'] / top['p50']:.0f}× our expert's at p50. The paper timed with `time.time()`, the MPC"

@@ -26,6 +26,11 @@ def pct(x: float | None) -> str:
     return "—" if x is None or not math.isfinite(x) else f"{100 * x:.1f}"
 
 
+def paper_pct(x: float) -> str:
+    """A paper's rate as a percentage at the precision the paper states it (0.1234 -> 12.34)."""
+    return f"{100 * x:g}"
+
+
 def num(x: float | None, digits: int = 3) -> str:
     """A number with ``digits`` significant digits ("—" when missing)."""
     return "—" if x is None or not math.isfinite(x) else f"{x:.{digits}g}"

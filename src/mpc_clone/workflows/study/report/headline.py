@@ -5,15 +5,20 @@ from __future__ import annotations
 
 from mpc_clone import paper
 from mpc_clone.workflows.study.collect import Record, select
-from mpc_clone.workflows.study.report.fmt import num, pct
+from mpc_clone.workflows.study.report.fmt import num, paper_pct, pct
 from mpc_clone.workflows.study.report.stats import summary_of
 from mpc_clone.workflows.study.settings import Budget
 
 
 def _verdicts(recs: list[Record], b: Budget) -> list[str]:
     out = []
+    ref = paper.MLP_DEEP.success
     for label, rs, episodes in (
-        ("the paper's recipe (configs/recipes/paper.yaml, 50 epochs)", select(recs, "recipe", "mlp_deep"), b.eval_big),
+        (
+            f"the paper's recipe (configs/recipes/paper.yaml, {b.paper_epochs} epochs)",
+            select(recs, "recipe", "mlp_deep"),
+            b.eval_big,
+        ),
         ("the study recipe", select(recs, "arch", "mlp_deep", "cartesian"), b.eval_big),
         ("the study recipe and the MAE loss (Table II)", select(recs, "loss", "mlp_deep"), b.eval_small),
     ):
@@ -21,10 +26,11 @@ def _verdicts(recs: list[Record], b: Budget) -> list[str]:
         if not mlp["paper0.02"].n:
             continue
         p2, p5 = mlp["paper0.02"].mean, mlp["paper0.05"].mean
-        ok = p2 > paper.MLP_DEEP.success["0.02"] and p5 > paper.MLP_DEEP.success["0.05"]
+        ok = p2 > ref["0.02"] and p5 > ref["0.05"]
         out.append(
             f"**Headline (the paper's setting and definitions), MLP_Deep with {label}:** {pct(p2)} % at 2 cm and"
-            f" {pct(p5)} % at 5 cm over {mlp['paper0.02'].n} runs of {episodes} targets (paper: 64.16 % and 84.98 %):"
+            f" {pct(p5)} % at 5 cm over {mlp['paper0.02'].n} runs of {episodes} targets (paper:"
+            f" {paper_pct(ref['0.02'])} % and {paper_pct(ref['0.05'])} %):"
             f" {'it beats both' if ok else 'it does NOT beat both'}. On the stricter final-error definition it holds"
             f" {mlp['success0.02'].pct()} % at 2 cm ({mlp['success0.05'].pct()} % at 5 cm)."
         )
@@ -44,8 +50,8 @@ def _gru(recs: list[Record]) -> str:
     return (
         f"GRU_Deep, evaluated statefully (hidden state carried across control steps, reset per episode):"
         f" {gru['success0.02'].pct()} % at 2 cm (final), {gru['paper0.02'].pct()} % on the paper's definition,"
-        f" mean final error {num(100 * gru['final'].mean, 3)} cm (paper: ≈ 0 %, ≈ 45 cm with a fresh hidden state"
-        " at every step, SPEC 5.1)."
+        f" mean final error {num(100 * gru['final'].mean, 3)} cm (paper: ≈ {paper_pct(paper.GRU.success['0.02'])} %,"
+        f" ≈ {100 * paper.GRU.mean_final_error_m:g} cm with a fresh hidden state at every step, SPEC 5.1)."
     )
 
 

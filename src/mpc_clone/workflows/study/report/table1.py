@@ -59,7 +59,7 @@ def markdown(recs: list[Record]) -> str:
             rows.append(_row(LABELS[name], rs, p, f"{p.mse} ± {p.mse_spread}" if p else "—"))
     ours = select(recs, "arch", "mlp_deep", "cartesian")
     if ours:
-        rows.append(_row("ours: MLP_Deep (Lightning)", ours, None, "0.064"))
+        rows.append(_row("ours: MLP_Deep (Lightning)", ours, None, num(paper.TABLE_III_MSE["mlp_deep"])))
     eps = {int(r.get("data/train_samples", 0)) for r in select(recs, "baseline", "ridge")}
     rbf = {int(r.get("data/train_samples", 0)) for r in select(recs, "baseline", "svr_rbf")}
     sk = paper.SKLEARN_MLP.success
