@@ -43,16 +43,21 @@ def bars(path: Path, labels: list[str], means, errs, title: str, ylabel: str, pa
     return _save(fig, path)
 
 
-def grouped_success(path: Path, rows: list[tuple[str, list[float], list[float]]], tiers: list[str], title: str) -> Path:
-    """Fig. 8: success per tier, one group of bars per model, mean with a 95 % CI."""
+def grouped_success(
+    path: Path, rows: list[tuple[str, list[float], list[tuple[float, float] | None]]], tiers: list[str], title: str
+) -> Path:
+    """Fig. 8: success per tier, one group of bars per model: ``(label, rates, (low, high) or None
+    per tier)``, the interval drawn as an asymmetric error bar."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(rows)), 4.2))
     width = 0.8 / max(1, len(tiers))
     x = np.arange(len(rows))
     for j, tier in enumerate(tiers):
-        means = [100 * r[1][j] for r in rows]
-        errs = [100 * r[2][j] for r in rows]
-        ax.bar(x + (j - (len(tiers) - 1) / 2) * width, means, width, yerr=errs, capsize=2, label=tier)
+        values = np.array([100 * r[1][j] for r in rows], dtype=float)
+        ci = [r[2][j] or (r[1][j], r[1][j]) for r in rows]
+        below = np.clip(values - [100 * c[0] for c in ci], 0, None)
+        above = np.clip([100 * c[1] for c in ci] - values, 0, None)
+        ax.bar(x + (j - (len(tiers) - 1) / 2) * width, values, width, yerr=[below, above], capsize=2, label=tier)
     ax.set_xticks(x, [r[0] for r in rows], rotation=30, ha="right")
     ax.set_ylabel("success %")
     ax.set_ylim(0, 105)

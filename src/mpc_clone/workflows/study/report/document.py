@@ -12,7 +12,7 @@ from rich.console import Console
 from mpc_clone.workflows.study import figures as fg
 from mpc_clone.workflows.study.collect import Record, records
 from mpc_clone.workflows.study.report import fidelity, fig5, fig8, fig9, headline, provenance, table1, table2, table3
-from mpc_clone.workflows.study.report.notes import LEFT_OUT, NOTES
+from mpc_clone.workflows.study.report.notes import LEFT_OUT, NOTES, READING
 from mpc_clone.workflows.study.settings import Budget, StudySettings
 
 
@@ -71,7 +71,7 @@ def figures(
             figdir / "fig8_success.png",
             fig8.bars(recs, experts.get("paper", {}).get(b.eval_big)),
             [f"{float(t) * 100:g} cm" for t in fig8.TIERS],
-            "Fig. 8: closed-loop success (final error), mean ± 95 % CI over runs",
+            "Fig. 8: closed-loop success (final error), episodes pooled over runs, 95 % Wilson interval",
         )
     if "latency" in parts and latency:
         fg.latency(figdir / "fig9_latency.png", latency["rows"])
@@ -116,7 +116,8 @@ def write_report(
         concurrent=concurrent or os.cpu_count() or 1,
         failed=tuple(failed),
     )
-    blocks = [*provenance.header(p, recs), *sections(recs, parts, b, experts, latency), LEFT_OUT.strip(), NOTES.strip()]
+    body = sections(recs, parts, b, experts, latency)
+    blocks = [*provenance.header(p, recs), READING.strip(), *body, LEFT_OUT.strip(), NOTES.strip()]
     text = "\n\n".join(blocks) + "\n"
     (out / "RESULTS.md").write_text(text)
     console.print(f"wrote {out / 'RESULTS.md'} and {len(list(figdir.glob('*.png')))} figures in {figdir}")

@@ -7,7 +7,8 @@ import math
 from typing import Any
 
 from mpc_clone.workflows.study.collect import Record, select
-from mpc_clone.workflows.study.report.fmt import num, pct, table
+from mpc_clone.workflows.study.report.fmt import num, rate, table
+from mpc_clone.workflows.study.report.stats import pooled, summary_rate
 from mpc_clone.workflows.study.settings import Budget
 
 CURVE = "study/dagger_curve.json"  # DAgger's per-round labels and closed loop (a text of its record)
@@ -74,9 +75,9 @@ def markdown(recs: list[Record], expert: dict[str, Any] | None, b: Budget) -> st
                 "—",
                 "—",
                 "—",
-                pct(expert["success_rate"]["0.01"]),
-                pct(expert["success_rate"]["0.02"]),
-                pct(expert["first_passage_rate"]["0.02"]),
+                rate(summary_rate(expert, "success_rate", "0.01")),
+                rate(summary_rate(expert, "success_rate", "0.02")),
+                rate(summary_rate(expert, "first_passage_rate", "0.02")),
                 num(100 * expert["mean_final_error_m"], 3),
                 "1",
             ]
@@ -91,9 +92,9 @@ def markdown(recs: list[Record], expert: dict[str, Any] | None, b: Budget) -> st
                     obs,
                     num(r.get("data/train_samples"), 6),
                     num(ik, 5) if math.isfinite(ik) else "—",
-                    pct(r.get("eval/success0.01")),
-                    pct(r.get("eval/success0.02")),
-                    pct(r.get("eval/first_passage0.02")),
+                    rate(pooled([r], "eval/success0.01")),
+                    rate(pooled([r], "eval/success0.02")),
+                    rate(pooled([r], "eval/first_passage0.02")),
                     num(100 * r.get("eval/mean_final_error_m"), 3),
                     num(r.get("eval/cost_ratio_median"), 3),
                 ]
@@ -107,7 +108,8 @@ def markdown(recs: list[Record], expert: dict[str, Any] | None, b: Budget) -> st
             f" seed); evaluated on {b.eval_fidelity} paper-protocol episodes against the expert on the same episodes."
             " **Expert labels** = the training split's valid steps, plus every DAgger round's labels; the composed"
             " policy also spends IK solutions to train its learned IK (reported apart). Cost ratio: closed-loop cost"
-            " on the MPC's own objective over the expert's, median over episodes.",
+            " on the MPC's own objective over the expert's, median over episodes. One run per row: its rates on its"
+            " episodes, in brackets the two-sided 95 % Wilson interval.",
             "",
             table(HEADER, rows),
             "",

@@ -7,9 +7,9 @@ from typing import Any
 from mpc_clone import paper
 from mpc_clone.workflows.study.baselines import BASELINES, LABELS
 from mpc_clone.workflows.study.collect import Record, select
-from mpc_clone.workflows.study.report.fmt import NAMES, num, pct, table
-from mpc_clone.workflows.study.report.stats import summary_of
-from mpc_clone.workflows.study.settings import ARCHITECTURES, HEADLINE, Budget
+from mpc_clone.workflows.study.report.fmt import NAMES, num, pct, rate, run_range, table
+from mpc_clone.workflows.study.report.stats import Rate, episodes_per_run, summary_of, summary_rate
+from mpc_clone.workflows.study.settings import ARCHITECTURES, Budget
 
 TIERS = ("0.02", "0.03", "0.05")
 HEADER = [
@@ -24,6 +24,8 @@ HEADER = [
     "paper-def. 2 cm %",
     "paper-def. 3 cm %",
     "paper-def. 5 cm %",
+    "2 cm %, per run",
+    "paper-def. 2 cm %, per run",
     "mean final error cm",
     "runs",
     "paper 2 / 5 cm %",
@@ -57,15 +59,32 @@ def models(recs: list[Record]) -> list[tuple[str, list[Record]]]:
     return out
 
 
-def bars(recs: list[Record], expert: dict[str, Any] | None) -> list[tuple[str, list[float], list[float]]]:
-    """The figure's groups: ``(label, success per tier, error bar per tier)``."""
-    rows = []
-    if expert:
-        rows.append(("expert", [expert["success_rate"][t] for t in TIERS], [0.0] * 3))
-    for label, rs in models(recs):
-        cl = summary_of(rs)
-        rows.append((label, [cl[f"success{t}"].mean for t in TIERS], [cl[f"success{t}"].ci95 for t in TIERS]))
-    return rows
+def expert_rates(expert: dict[str, Any]) -> dict[str, Rate]:
+    """The expert's rates, keyed as :func:`~.stats.summary_of` keys a config's."""
+    out = {}
+    for t in TIERS:
+        out[f"success{t}"] = summary_rate(expert, "success_rate", t)
+        out[f"first{t}"] = summary_rate(expert, "first_passage_rate", t)
+        out[f"paper{t}"] = summary_rate(expert, "paper_success_rate", t)
+    return out
+
+
+Bar = tuple[str, list[float], list[tuple[float, float] | None]]
+
+
+def bars(recs: list[Record], expert: dict[str, Any] | None) -> list[Bar]:
+    """The figure's groups: ``(label, success per tier, its Wilson interval per tier)``."""
+    groups = [("expert", expert_rates(expert))] if expert else []
+    groups += [(label, summary_of(rs)) for label, rs in models(recs)]
+    return [
+        (label, [cl[f"success{t}"].value for t in TIERS], [cl[f"success{t}"].interval() for t in TIERS])
+        for label, cl in groups
+    ]
+
+
+def _rates(cl: dict[str, Rate]) -> list[str]:
+    cells = [rate(cl[f"{kind}{t}"]) for kind in ("success", "first", "paper") for t in TIERS]
+    return cells + [run_range(cl["success0.02"]), run_range(cl["paper0.02"])]
 
 
 def _paper_cell(p: paper.PaperResult | None) -> str:
@@ -77,29 +96,23 @@ def markdown(recs: list[Record], expert: dict[str, Any] | None, b: Budget, headl
     between the table and the figure (:func:`.headline.markdown`)."""
     rows = []
     if expert:
-        pt = expert.get("paper_tiers", {})
         rows.append(
             [
                 "MPC expert",
                 str(expert["episodes"]),
-                *(pct(expert["success_rate"][t]) for t in TIERS),
-                *(pct(expert["first_passage_rate"][t]) for t in TIERS),
-                *(pct(pt.get(f"eval/paper_success{t}")) for t in TIERS),
+                *_rates(expert_rates(expert)),
                 num(100 * expert["mean_final_error_m"], 3),
                 "1",
                 _paper_cell(paper.EXPERT),
             ]
         )
-    big = {NAMES[m] for m in HEADLINE} | {LABELS["mlp_regressor"], "MLP_Deep, paper recipe"}
     for label, rs in models(recs):
         cl = summary_of(rs)
         rows.append(
             [
                 label,
-                str(b.eval_big if label in big else b.eval_small),
-                *(cl[f"success{t}"].pct() for t in TIERS),
-                *(cl[f"first{t}"].pct() for t in TIERS),
-                *(cl[f"paper{t}"].pct() for t in TIERS),
+                episodes_per_run(rs),
+                *_rates(cl),
                 num(100 * cl["final"].mean, 3),
                 str(len(rs)),
                 _paper_cell(REFERENCE.get(label)),
@@ -111,10 +124,14 @@ def markdown(recs: list[Record], expert: dict[str, Any] | None, b: Budget, headl
             "",
             f"Targets: seed 0 of the evaluation stream, paper protocol (q = 0 start, 150 steps, bias actuation); the"
             f" expert and the headline models on all {b.eval_big}, the other models on the first {b.eval_small} (a"
-            " prefix of the same targets). Mean over runs ± 95 % CI (Student t). Definitions: **success** = the error"
-            " after the last of the 150 steps is below ε (ours, every tier the same event); **first passage** = inside"
-            " ε at some step; **paper-def.** = the paper's own (SPEC 5.9): an episode counts at every tier once it"
-            " entered 2 cm (its early termination), otherwise when its last error is below the tier.",
+            " prefix of the same targets); **episodes** per run. Rates pool the runs' episodes (runs × episodes:"
+            " every run of a config meets the same targets): the value is successes over that count, in brackets"
+            " the two-sided 95 % Wilson score interval on it; the per-run columns give the lowest and highest run"
+            " (the spread between training seeds, which the pooled interval does not cover). Definitions:"
+            " **success** = the error after the last of the 150 steps is below ε (ours, every tier the same event);"
+            " **first passage** = inside ε at some step; **paper-def.** = the paper's own (SPEC 5.9): an episode"
+            " counts at every tier once it entered 2 cm (its early termination), otherwise when its last error is"
+            " below the tier.",
             "",
             table(HEADER, rows),
             "",

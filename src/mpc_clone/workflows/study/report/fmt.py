@@ -48,3 +48,21 @@ def ratio_note(ours: float, theirs: float) -> str:
         return ""
     r = ours / theirs
     return f"{r:.2g}×" if r >= 1 else f"1/{1 / r:.2g}"
+
+
+def rate(r) -> str:
+    """A :class:`~.stats.Rate` as ``31.1 [27.2, 35.3]``: the pooled rate in %, in brackets its
+    two-sided 95 % Wilson interval (left out when the episode counts are unknown)."""
+    if not r.runs or not math.isfinite(r.value):
+        return "—"
+    ci = r.interval()
+    return f"{100 * r.value:.1f}" + (f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
+
+
+def run_range(r) -> str:
+    """The lowest–highest per-run rate of a :class:`~.stats.Rate` in % (the one run's rate alone)."""
+    spread = r.spread()
+    if spread is None:
+        return "—"
+    lo, hi = spread
+    return f"{100 * lo:.1f}" if r.runs == 1 else f"{100 * lo:.1f}–{100 * hi:.1f}"

@@ -5,34 +5,46 @@ from __future__ import annotations
 
 from mpc_clone import paper
 from mpc_clone.workflows.study.collect import Record, select
-from mpc_clone.workflows.study.report.fmt import num, paper_pct, pct
-from mpc_clone.workflows.study.report.stats import summary_of
+from mpc_clone.workflows.study.report.fmt import num, paper_pct, rate, run_range
+from mpc_clone.workflows.study.report.stats import Rate, episodes_per_run, summary_of
 from mpc_clone.workflows.study.settings import Budget
+
+
+def verdict(p2: Rate, p5: Rate) -> str:
+    """Does a config beat the paper's MLP_Deep at 2 and 5 cm (the paper's definition)? On the point
+    estimates, and whether both intervals lie above the paper's values."""
+    ref = paper.MLP_DEEP.success
+    if not (p2.value > ref["0.02"] and p5.value > ref["0.05"]):
+        return "it does NOT beat both"
+    ci2, ci5 = p2.interval(), p5.interval()
+    if ci2 is None or ci5 is None:
+        return "it beats both"
+    if ci2[0] > ref["0.02"] and ci5[0] > ref["0.05"]:
+        return "it beats both, with both 95 % intervals above the paper's values"
+    return "it beats both on the pooled rates, but not with both 95 % intervals above the paper's values"
 
 
 def _verdicts(recs: list[Record], b: Budget) -> list[str]:
     out = []
     ref = paper.MLP_DEEP.success
-    for label, rs, episodes in (
-        (
-            f"the paper's recipe (configs/recipes/paper.yaml, {b.paper_epochs} epochs)",
-            select(recs, "recipe", "mlp_deep"),
-            b.eval_big,
-        ),
-        ("the study recipe", select(recs, "arch", "mlp_deep", "cartesian"), b.eval_big),
-        ("the study recipe and the MAE loss (Table II)", select(recs, "loss", "mlp_deep"), b.eval_small),
+    paper_recipe = f"the paper's recipe (configs/recipes/paper.yaml, {b.paper_epochs} epochs)"
+    for label, rs in (
+        (paper_recipe, select(recs, "recipe", "mlp_deep")),
+        ("the study recipe", select(recs, "arch", "mlp_deep", "cartesian")),
+        ("the study recipe and the MAE loss (Table II)", select(recs, "loss", "mlp_deep")),
     ):
         mlp = summary_of(rs)
-        if not mlp["paper0.02"].n:
+        p2, p5 = mlp["paper0.02"], mlp["paper0.05"]
+        if not p2.runs:
             continue
-        p2, p5 = mlp["paper0.02"].mean, mlp["paper0.05"].mean
-        ok = p2 > ref["0.02"] and p5 > ref["0.05"]
+        targets = episodes_per_run(rs)
+        over = f"{p2.runs} runs" + (f" of {targets} targets ({p2.episodes} episodes pooled)" if p2.episodes else "")
         out.append(
-            f"**Headline (the paper's setting and definitions), MLP_Deep with {label}:** {pct(p2)} % at 2 cm and"
-            f" {pct(p5)} % at 5 cm over {mlp['paper0.02'].n} runs of {episodes} targets (paper:"
-            f" {paper_pct(ref['0.02'])} % and {paper_pct(ref['0.05'])} %):"
-            f" {'it beats both' if ok else 'it does NOT beat both'}. On the stricter final-error definition it holds"
-            f" {mlp['success0.02'].pct()} % at 2 cm ({mlp['success0.05'].pct()} % at 5 cm)."
+            f"**Headline (the paper's setting and definitions), MLP_Deep with {label}:** {rate(p2)} % at 2 cm and"
+            f" {rate(p5)} % at 5 cm over {over}, per run {run_range(p2)} % at 2 cm (paper:"
+            f" {paper_pct(ref['0.02'])} % and {paper_pct(ref['0.05'])} %): {verdict(p2, p5)}. On the stricter"
+            f" final-error definition it holds {rate(mlp['success0.02'])} % at 2 cm ({rate(mlp['success0.05'])} %"
+            " at 5 cm)."
         )
     if len(out) > 1:
         out.append(
@@ -45,15 +57,16 @@ def _verdicts(recs: list[Record], b: Budget) -> list[str]:
 
 def _gru(recs: list[Record]) -> str:
     gru = summary_of(select(recs, "arch", "gru_deep", "cartesian"))
-    if not gru["success0.02"].n:
+    if not gru["success0.02"].runs:
         return ""
     return (
         f"GRU_Deep, evaluated statefully (hidden state carried across control steps, reset per episode):"
-        f" {gru['success0.02'].pct()} % at 2 cm (final), {gru['paper0.02'].pct()} % on the paper's definition,"
+        f" {rate(gru['success0.02'])} % at 2 cm (final), {rate(gru['paper0.02'])} % on the paper's definition,"
         f" mean final error {num(100 * gru['final'].mean, 3)} cm (paper: ≈ {paper_pct(paper.GRU.success['0.02'])} %,"
         f" ≈ {100 * paper.GRU.mean_final_error_m:g} cm with a fresh hidden state at every step, SPEC 5.1)."
     )
 
 
 def markdown(recs: list[Record], b: Budget) -> str:
+    """The verdicts for the paper recipe, the study recipe and the MAE loss, then the GRU."""
     return "\n\n".join(["\n\n".join(_verdicts(recs, b)), _gru(recs)])

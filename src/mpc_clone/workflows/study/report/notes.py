@@ -1,5 +1,14 @@
 """The report's closing prose: deviations from the paper's protocol, and how the study runs."""
 
+READING = """**How to read the numbers.** Closed-loop rates (success, first passage, paper-def.) pool the episodes
+of all runs of a config: the value is the successes over the evaluated episodes (runs × episodes per run), and the
+brackets hold the two-sided 95 % Wilson score interval on that pooled count, so every interval lies inside
+[0, 100] %. The runs of a config meet the same targets and differ by their training seed: the interval describes
+the episodes, not the seeds; the spread between runs is given apart as the lowest–highest per-run rate ("per run").
+Offline metrics (test MSE and MAE: not rates) are the mean over runs ± the 95 % Student-t half-width (Table I) or
+± the standard deviation over runs (Tables II and III, Figs. 5 and 7).
+"""
+
 LEFT_OUT = """## Deviations from the paper's protocol, and what is left out
 
 * **Splits**: by episode everywhere (the paper split Table I's rows inside episodes, SPEC 5.12), seeded and the same

@@ -5,7 +5,7 @@ from __future__ import annotations
 from mpc_clone import paper
 from mpc_clone.workflows.study.baselines import BASELINES, LABELS
 from mpc_clone.workflows.study.collect import Record, select
-from mpc_clone.workflows.study.report.fmt import num, pct, table
+from mpc_clone.workflows.study.report.fmt import num, pct, rate, table
 from mpc_clone.workflows.study.report.stats import metric_stat, summary_of
 
 HEADER = [
@@ -42,9 +42,9 @@ def _row(label: str, rs: list[Record], p: paper.PaperOffline | None, paper_mse: 
         num(p.direction_accuracy) if p else "—",
         "[" + ", ".join(num(j, 2) for j in joints) + "]",
         "[" + ", ".join(str(v) for v in p.mse_per_joint) + "]" if p and p.mse_per_joint else "—",
-        cl["success0.02"].pct(),
-        cl["paper0.02"].pct(),
-        cl["paper0.05"].pct(),
+        rate(cl["success0.02"]),
+        rate(cl["paper0.02"]),
+        rate(cl["paper0.05"]),
         str(len(rs)),
     ]
 
@@ -71,7 +71,9 @@ def markdown(recs: list[Record]) -> str:
             f" rows); the RBF SVR is fitted on at most {sorted(rbf)} rows (its O(n²) kernel: the limit of what it"
             " handles here in the budget); test: every step of the held-out test episodes (10 % of the episodes, the"
             " same for every model). MSE in (N·m)², torque labels of the paper profile. Closed loop: the regressor as"
-            " a controller through the same evaluator, on the first episodes of the Fig. 8 targets.",
+            " a controller through the same evaluator, on the first episodes of the Fig. 8 targets. Offline metrics:"
+            " mean over runs ± the 95 % Student-t half-width; closed-loop rates: pooled over the runs' episodes, in"
+            " brackets the 95 % Wilson interval (the per-run ranges are in Fig. 8).",
             "",
             table(HEADER, rows),
             "",

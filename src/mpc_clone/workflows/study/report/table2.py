@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from mpc_clone import paper
 from mpc_clone.workflows.study.collect import Record, select
-from mpc_clone.workflows.study.report.fmt import table
+from mpc_clone.workflows.study.report.fmt import rate, run_range, table
 from mpc_clone.workflows.study.report.stats import metric_stat, summary_of
 
 HEADER = ["config", "test MSE", "paper", "test MAE", "paper", "success 2 cm %", "paper-def. 2 cm %"]
-HEADER += ["paper-def. 5 cm %", "runs"]
+HEADER += ["paper-def. 5 cm %", "success 2 cm %, per run", "runs"]
 
 
 def markdown(recs: list[Record]) -> str:
@@ -26,17 +26,19 @@ def markdown(recs: list[Record]) -> str:
                     f"{p.mse} ± {p.mse_spread}",
                     metric_stat(rs, "test/mae").fmt("std"),
                     f"{p.mae} ± {p.mae_spread}",
-                    cl["success0.02"].pct("std"),
-                    cl["paper0.02"].pct("std"),
-                    cl["paper0.05"].pct("std"),
+                    rate(cl["success0.02"]),
+                    rate(cl["paper0.02"]),
+                    rate(cl["paper0.05"]),
+                    run_range(cl["success0.02"]),
                     str(len(rs)),
                 ]
             )
     return "\n".join(
         [
-            "## Table II: MSE vs MAE loss (MLP_Deep and GRU_Deep, mean ± std over runs)",
+            "## Table II: MSE vs MAE loss (MLP_Deep and GRU_Deep; MSE and MAE: mean ± std over runs)",
             "",
-            "Closed loop as in Fig. 8 (paper protocol; paper-def. = the paper's own success definition).",
+            "Closed loop as in Fig. 8 (paper protocol; paper-def. = the paper's own success definition): rates pooled"
+            " over the runs' episodes with the 95 % Wilson interval in brackets, the lowest–highest run apart.",
             "",
             table(HEADER, rows),
             "",

@@ -8,7 +8,7 @@ from typing import Any
 from mpc_clone import paper
 from mpc_clone.workflows.study.collect import Record, select
 from mpc_clone.workflows.study.plan import OBS_SWEEP
-from mpc_clone.workflows.study.report.fmt import NAMES, num, ratio_note, table
+from mpc_clone.workflows.study.report.fmt import NAMES, num, rate, ratio_note, run_range, table
 from mpc_clone.workflows.study.report.stats import metric_stat, summary_of
 from mpc_clone.workflows.study.settings import ARCHITECTURES, HEADLINE, Budget
 
@@ -20,6 +20,7 @@ HEADER = [
     "success 2 cm % (final)",
     "first passage 2 cm %",
     "paper-def. 5 cm %",
+    "success 2 cm %, per run",
     "mean final error cm",
     "runs",
 ]
@@ -30,6 +31,7 @@ RECIPE_HEADER = [
     "success 2 cm %",
     "first passage 2 cm %",
     "paper-def. 5 cm %",
+    "success 2 cm %, per run",
     "mean final error cm",
     "trial s (fit + test + closed loop)",
     "runs",
@@ -76,9 +78,10 @@ def _main_rows(recs: list[Record]) -> list[list[str]]:
                 mse.fmt("std"),
                 num(p) if p else "—",
                 ratio_note(mse.mean, p) if p else "",
-                cl["success0.02"].pct("std"),
-                cl["first0.02"].pct("std"),
-                cl["paper0.05"].pct("std"),
+                rate(cl["success0.02"]),
+                rate(cl["first0.02"]),
+                rate(cl["paper0.05"]),
+                run_range(cl["success0.02"]),
                 num(100 * cl["final"].mean, 3),
                 str(len(rs)),
             ]
@@ -99,9 +102,10 @@ def _recipe(recs: list[Record], b: Budget) -> list[str]:
                 label,
                 str(epochs),
                 metric_stat(rs, "test/mse").fmt("std"),
-                cl["success0.02"].pct("std"),
-                cl["first0.02"].pct("std"),
-                cl["paper0.05"].pct("std"),
+                rate(cl["success0.02"]),
+                rate(cl["first0.02"]),
+                rate(cl["paper0.05"]),
+                run_range(cl["success0.02"]),
                 num(100 * cl["final"].mean, 3),
                 num(metric_stat(rs, "trial_seconds").mean, 3),
                 str(len(rs)),
@@ -134,9 +138,9 @@ def _observations(recs: list[Record], b: Budget) -> list[str]:
                     NAMES[model],
                     obs,
                     metric_stat(rs, "test/mse").fmt("std"),
-                    cl["success0.01"].pct("std"),
-                    cl["success0.02"].pct("std"),
-                    cl["first0.02"].pct("std"),
+                    rate(cl["success0.01"]),
+                    rate(cl["success0.02"]),
+                    rate(cl["first0.02"]),
                     num(100 * cl["final"].mean, 3),
                     str(len(rs)),
                 ]
@@ -163,7 +167,8 @@ def markdown(recs: list[Record], b: Budget) -> str:
         f" flat/window views, {b.gru_epochs} epochs of 16-episode batches for the GRUs, cosine decay to the end,"
         f" instead of the paper's 50 epochs at batch 64 (measured comparison below). Closed loop on the paper protocol"
         f" (q = 0 start, 150 steps); headline configs ({', '.join(NAMES[h] for h in HEADLINE)}) on {b.eval_big}"
-        f" targets, the others on the first {b.eval_small} of the same targets.",
+        f" targets, the others on the first {b.eval_small} of the same targets. Rates pooled over the runs' episodes"
+        " with the 95 % Wilson interval in brackets, the lowest–highest run apart.",
         "",
         table(HEADER, _main_rows(recs)),
         "",
