@@ -80,6 +80,19 @@ def figures(
         fg.label_efficiency(figdir / "label_efficiency.png", fidelity.series(recs), fidelity.expert_rates(expert))
 
 
+def render(
+    p: provenance.Provenance,
+    recs: list[Record],
+    parts: set[str],
+    b: Budget,
+    experts: dict[str, dict[int, dict[str, Any]]],
+    latency: dict[str, Any] | None,
+) -> str:
+    """RESULTS.md: the head, how to read it, the sections, the closing notes."""
+    body = sections(recs, parts, b, experts, latency)
+    return "\n\n".join([*provenance.header(p, recs), READING.strip(), *body, LEFT_OUT.strip(), NOTES.strip()]) + "\n"
+
+
 def write_report(
     s: StudySettings,
     parent: str,
@@ -116,9 +129,7 @@ def write_report(
         concurrent=concurrent or os.cpu_count() or 1,
         failed=tuple(failed),
     )
-    body = sections(recs, parts, b, experts, latency)
-    blocks = [*provenance.header(p, recs), READING.strip(), *body, LEFT_OUT.strip(), NOTES.strip()]
-    text = "\n\n".join(blocks) + "\n"
+    text = render(p, recs, parts, b, experts, latency)
     (out / "RESULTS.md").write_text(text)
     console.print(f"wrote {out / 'RESULTS.md'} and {len(list(figdir.glob('*.png')))} figures in {figdir}")
     return text
