@@ -291,7 +291,7 @@ def test_headline_verdicts_against_the_paper():
         [rec("arch/gru_deep/cartesian/s0", ev(20, {"success0.02": 1, "paper_success0.02": 4}), 20)], B
     )
     assert gru.strip().startswith("GRU_Deep, evaluated statefully") and "5.0 [0.9, 23.6] % at 2 cm (final)" in gru
-    assert f"≈ {100 * paper.GRU.mean_final_error_m:g} cm" in gru and headline.markdown([], B).strip() == ""
+    assert f"≈ {100 * paper.GRU.mean_final_error_m:g} cm" in gru and headline.markdown([], B) == ""
 
 
 def test_fig9_latency_beside_the_paper():

@@ -135,8 +135,7 @@ def markdown(recs: list[Record], expert: dict[str, Any] | None, b: Budget, headl
             "",
             table(HEADER, rows),
             "",
-            headline,
-            "",
+            *([headline, ""] if headline else []),
             "![Fig. 8](figures/fig8_success.png)",
         ]
     )

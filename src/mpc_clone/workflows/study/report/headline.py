@@ -69,4 +69,4 @@ def _gru(recs: list[Record]) -> str:
 
 def markdown(recs: list[Record], b: Budget) -> str:
     """The verdicts for the paper recipe, the study recipe and the MAE loss, then the GRU."""
-    return "\n\n".join(["\n\n".join(_verdicts(recs, b)), _gru(recs)])
+    return "\n\n".join(x for x in [*_verdicts(recs, b), _gru(recs)] if x)
