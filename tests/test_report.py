@@ -409,7 +409,8 @@ def test_records_from_the_study_runs(monkeypatch):
     from types import SimpleNamespace
 
     from mpc_clone.workflows.study import collect
-    from mpc_clone.workflows.study import tracking as tr
+
+    tr = collect.tr  # the tracking module the reader uses
 
     def run(rid: str, key: str, metrics: dict, done: bool = True):
         tags = {tr.KEY: key} | ({tr.DONE: "1"} if done else {})
