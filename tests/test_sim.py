@@ -94,3 +94,55 @@ def test_friction_compensation_only_in_computed_torque(paper_robot):
 def test_unknown_actuation_mode(paper_robot):
     with pytest.raises(ValueError, match="actuation must be one of"):
         ArmSim(paper_robot, "magic")
+
+
+def _trajectory(sim: ArmSim, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[tuple[int, ...]]]:
+    states, torques, saturated = [], [], []
+    for u in controls:
+        info = sim.step(u)
+        states.append(sim.state())
+        torques.append(info.torque)
+        saturated.append(info.saturated_joints)
+    return np.array(states), np.array(torques), saturated
+
+
+@pytest.mark.parametrize("actuation", ["bias", "computed_torque"])
+@pytest.mark.parametrize("arm", ["paper_robot", "two_link_robot"])
+def test_the_general_substep_loop_gives_the_motor_loops_trajectory(arm, actuation, request):
+    # the motor loop is the fast special case of the affine law (core/robot/actuators.py: affine_law);
+    # on a motor arm (the 2-link arm has gears 2 and 1) the general loop must give the same trajectory,
+    # clamps (controls large enough to saturate) and saturation counts included
+    robot = request.getfixturevalue(arm)
+    motor, general = ArmSim(robot, actuation=actuation), ArmSim(robot, actuation=actuation)
+    general._affine = True  # the general loop on plain motors (what an arm with any servo runs)
+    assert not motor._affine and robot.plain_motors
+    rng = np.random.default_rng(3)
+    scale = 8.0 if actuation == "bias" else 30.0
+    controls = rng.normal(0.0, scale, size=(40, robot.n))
+    q0 = 0.5 * (robot.lower + robot.upper) + 0.1
+    for sim in (motor, general):
+        sim.reset(q0, np.full(robot.n, 0.2))
+    s_m, t_m, sat_m = _trajectory(motor, controls)
+    s_g, t_g, sat_g = _trajectory(general, controls)
+    assert sum(map(sum, sat_m)) > 0  # the clamp was exercised
+    assert sat_g == sat_m
+    np.testing.assert_allclose(s_g, s_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(t_g, t_m, rtol=0, atol=1e-12)
+
+
+def test_the_torque_interval_of_a_force_clamped_servo_is_what_mujoco_can_apply():
+    # a position servo far from its set point: every control gives a force beyond forcerange, so the
+    # actuator applies exactly the clamped force; the interval is that one value, not an inverted range
+    from mpc_clone.core.robot import AffineActuator
+    from mpc_clone.core.robot.actuators import affine_law
+
+    servo = AffineActuator(0, "s", "position", 2.0, (100.0, 0.0, 0.0), (0.0, -100.0, 0.0), (-1.0, 1.0), (-50.0, 50.0))
+    assert servo.torque_interval(3.0, 0.0) == (-100.0, -100.0)  # force in [-400, -200] clamped to -50, gear 2
+    assert servo.torque_interval(0.0, 0.0) == (-100.0, 100.0)  # force in [-100, 100] clamped to +-50
+    gain, bias, lo, hi = affine_law(servo.law, 0.25, 0.0)
+    assert (gain, bias) == (100.0, -25.0) and (lo, hi) == (-100.0, 100.0)
+    tau = 30.0  # the control the simulation applies for a torque inside the interval gives that torque
+    ctrl = (tau / servo.gear - bias) / gain
+    assert servo.gear * (gain * ctrl + bias) == pytest.approx(tau, abs=1e-12)
+    flipped = AffineActuator(0, "m", "motor", -2.0, (1.0, 0.0, 0.0), (0.0, 0.0, 0.0), (-1.0, 3.0), (-np.inf, np.inf))
+    assert flipped.torque_interval(0.0, 0.0) == (-6.0, 2.0)  # a negative gear flips the interval

@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 
 from mpc_clone.core.robot import Robot
+from mpc_clone.core.robot.actuators import affine_law
 
 ACTUATION_MODES = ("bias", "computed_torque")
 # measured (mpc-clone benchmark expert): computed_torque + friction feed-forward reaches 1 cm in
@@ -121,7 +122,7 @@ class ArmSim:
         self.last_solved: bool | None = None
         # affine actuators (anything but plain motors, or held non-arm actuators): the general loop
         self._affine = not robot.plain_motors or any(h.mode != "servo" for h in robot.held)
-        self._act_params = [self._params(a) for a in robot.actuators]
+        self._act_laws = [a.law for a in robot.actuators]
         m = self.model
         self._jnt_frc = []
         for j in robot.joints:
@@ -131,18 +132,12 @@ class ArmSim:
                 lo, hi = -math.inf, math.inf
             self._jnt_frc.append((lo, hi))
         self._held_loop = [
-            (h.actuator.actuator_id, self._params(h.actuator), h.qpos_adr, h.dof_adr, h.mode,
+            (h.actuator.actuator_id, h.actuator.law, h.qpos_adr, h.dof_adr, h.mode,
              float(m.dof_M0[h.dof_adr]), float(m.dof_damping[h.dof_adr]))
             for h in robot.held
             if h.mode != "servo"
         ]  # fmt: skip
         self._hold_q0: list[float] = [0.0] * len(self._held_loop)
-
-    @staticmethod
-    def _params(act) -> tuple[float, ...]:
-        g0, g1, g2 = act.gain
-        b0, b1, b2 = act.bias
-        return (g0, g1, g2, b0, b1, b2, act.gear, *act.ctrl_range, *act.force_range)
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray, qd: np.ndarray | None = None) -> None:
@@ -299,13 +294,16 @@ class ArmSim:
         return StepInfo(torque=torque, saturated=sum(sat), unstable=unstable, saturated_joints=tuple(sat))
 
     def _step_affine(self, u: np.ndarray) -> StepInfo:
-        """The substep loop for affine actuators: each one's own law inverted at every substep."""
+        """The substep loop for affine actuators: each one's own law (:func:`affine_law`, the one
+        statement of it) inverted at every substep. On a plain motor it gives the motor loop's
+        trajectory (tests/test_sim.py holds the two to 1e-12)."""
         m, d = self.model, self.data
         bias, qvel, qpos, ctrl = d.qfrc_bias, d.qvel, d.qpos, d.ctrl
         act_len, act_vel = d.actuator_length, d.actuator_velocity
         computed = self.actuation == "computed_torque"
         dofs, acts = self._dof_list, [int(a) for a in self._aidx]
-        params, jfrc = self._act_params, self._jnt_frc
+        laws, jfrc = self._act_laws, self._jnt_frc
+        gears = [law[6] for law in laws]
         damping, friction, inv_eps = self._damping_list, self._friction_list, self._inv_friction_eps
         held, hold_q0 = self._held_loop, self._hold_q0
         w, w2 = HOLD_OMEGA, HOLD_OMEGA * HOLD_OMEGA
@@ -315,7 +313,7 @@ class ArmSim:
         if computed:
             vec[:] = 0.0
             vec[self._didx] = u
-        tanh, inf = math.tanh, math.inf
+        tanh, inf, law_at = math.tanh, math.inf, affine_law
         step1, step2, mul_m = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_mulM
         torque_sum = [0.0] * self.n
         sat = [0] * self.n
@@ -339,19 +337,8 @@ class ArmSim:
                 else:
                     tau = u_list[k] + b[j]
                 a = acts[k]
-                g0, g1, g2, b0, b1, b2, gear, c_lo, c_hi, f_lo, f_hi = params[k]
-                length, vel = lengths[a], velocities[a]
-                gain = g0 + g1 * length + g2 * vel
-                off = b0 + b1 * length + b2 * vel
-                if gain:
-                    f1, f2 = gain * c_lo + off, gain * c_hi + off
-                    if f1 > f2:
-                        f1, f2 = f2, f1
-                else:
-                    f1 = f2 = off
-                f1 = min(max(f1, f_lo), f_hi)
-                f2 = min(max(f2, f_lo), f_hi)
-                t1, t2 = (gear * f1, gear * f2) if gear > 0 else (gear * f2, gear * f1)
+                gain, off, t1, t2 = law_at(laws[k], lengths[a], velocities[a])
+                gear = gears[k]
                 j_lo, j_hi = jfrc[k]
                 if j_lo > -inf or j_hi < inf:
                     t1, t2 = max(t1, j_lo), min(t2, j_hi)
@@ -363,11 +350,9 @@ class ArmSim:
                     sat[k] += 1
                 torque_sum[k] += tau
                 ctrl[a] = (tau / gear - off) / gain if gain else 0.0
-            for i, (a, prm, adr, dof, mode, m0, damp) in enumerate(held):
-                g0, g1, g2, b0, b1, b2, gear, c_lo, c_hi, f_lo, f_hi = prm
-                length, vel = lengths[a], velocities[a]
-                gain = g0 + g1 * length + g2 * vel
-                off = b0 + b1 * length + b2 * vel
+            for i, (a, law, adr, dof, mode, m0, damp) in enumerate(held):
+                gain, off, _, _ = law_at(law, lengths[a], velocities[a])
+                gear, c_lo, c_hi, f_lo, f_hi = law[6:]
                 if mode == "free":
                     force = 0.0
                 else:  # hold: gravity-compensated PD through the actuator's own law

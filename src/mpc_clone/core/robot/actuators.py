@@ -43,16 +43,46 @@ class AffineActuator:
         """Position feedback in the bias (``position`` and its relatives)."""
         return self.bias[1] != 0.0 and self.gain[1:] == (0.0, 0.0)
 
+    @property
+    def law(self) -> tuple[float, ...]:
+        """The law's constants as plain floats, the argument of :func:`affine_law`:
+        ``(g0, g1, g2, b0, b1, b2, gear, ctrl_lo, ctrl_hi, force_lo, force_hi)``."""
+        return (*self.gain, *self.bias, self.gear, *self.ctrl_range, *self.force_range)
+
     def torque_interval(self, length: float, velocity: float) -> tuple[float, float]:
         """Joint torques this actuator can apply now (within ctrlrange and forcerange)."""
-        g = self.gain[0] + self.gain[1] * length + self.gain[2] * velocity
-        b = self.bias[0] + self.bias[1] * length + self.bias[2] * velocity
-        c_lo, c_hi = self.ctrl_range
-        f1 = b + (g * c_lo if g else 0.0)
-        f2 = b + (g * c_hi if g else 0.0)
-        f_lo, f_hi = max(min(f1, f2), self.force_range[0]), min(max(f1, f2), self.force_range[1])
-        t1, t2 = self.gear * f_lo, self.gear * f_hi
-        return min(t1, t2), max(t1, t2)
+        _, _, t_lo, t_hi = affine_law(self.law, length, velocity)
+        return t_lo, t_hi
+
+
+def affine_law(law: tuple[float, ...], length: float, velocity: float) -> tuple[float, float, float, float]:
+    """``(gain, bias, lowest, highest joint torque)`` of an affine actuator at its length and velocity.
+
+    The one statement of the law (the simulation's substep loop calls it for every actuator that is
+    not a plain motor): ``force = gain * ctrl + bias``, ctrl within ctrlrange, the force clamped to
+    forcerange (as MuJoCo clamps it), joint torque ``gear * force``. The control that gives a joint
+    torque ``tau`` inside the interval is ``(tau / gear - bias) / gain``. Plain floats, no NumPy:
+    this runs at every physics substep.
+
+    Args:
+        law: :attr:`AffineActuator.law`.
+        length: the actuator length (``gear * q`` on a joint transmission).
+        velocity: the actuator velocity (``gear * qd``).
+    """
+    g0, g1, g2, b0, b1, b2, gear, c_lo, c_hi, f_lo, f_hi = law
+    gain = g0 + g1 * length + g2 * velocity
+    bias = b0 + b1 * length + b2 * velocity
+    if gain:
+        f1, f2 = gain * c_lo + bias, gain * c_hi + bias
+        if f1 > f2:
+            f1, f2 = f2, f1
+    else:
+        f1 = f2 = bias
+    f1 = min(max(f1, f_lo), f_hi)  # MuJoCo clamps the force itself: the interval clamped, not emptied
+    f2 = min(max(f2, f_lo), f_hi)
+    if gear > 0:
+        return gain, bias, gear * f1, gear * f2
+    return gain, bias, gear * f2, gear * f1
 
 
 def affine_actuator(m: mujoco.MjModel, a: int) -> tuple[AffineActuator | None, str]:
