@@ -13,14 +13,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mpc_clone import __version__
-from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
+from mpc_clone.core.dataset import DatasetWriter, EpisodeRecord, dataset_header, header_json
 from mpc_clone.core.episodes import DATA_STREAM, PROTOCOLS, episode_specs
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation.config import EvalConfig
@@ -80,22 +78,16 @@ class CollectConfig:
 
     def header(self, robot: Robot) -> dict[str, Any]:
         params = {k: v for k, v in asdict(self).items() if k not in ("expert", "workers", "batch")}
-        return {
-            "schema_version": SCHEMA_VERSION,
-            **robot.header_attrs(),
-            "actuation": self.expert.actuation,
-            "control_period": self.expert.control_period,
-            "expert_params": self.expert.to_json(),
-            "seed": self.seed,
-            "origin": "dagger",
-            "round": self.round,
-            "profile": "dagger",
-            "profile_params": header_json(params),
-            "episodes_planned": self.episodes,
-            "shard": "0/1",
-            "package_version": __version__,
-            "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        }
+        return dataset_header(
+            robot,
+            self.expert,
+            seed=self.seed,
+            origin="dagger",
+            round=self.round,
+            profile="dagger",
+            profile_params=header_json(params),
+            episodes_planned=self.episodes,
+        )
 
 
 def _specs(robot: Robot, cfg: CollectConfig, indices: list[int]):

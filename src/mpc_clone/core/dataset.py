@@ -36,13 +36,19 @@ import hashlib
 import json
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
 
+from mpc_clone import __version__
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.robot import RobotModelError, decode_assets, model_sha256
+from mpc_clone.core.robot import Robot, RobotModelError, decode_assets, model_sha256
+
+if TYPE_CHECKING:  # an annotation only: the header reads the expert's plant and parameters
+    from mpc_clone.core.expert import ExpertSpec
 
 SCHEMA_VERSION = 1
 EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
@@ -148,6 +154,50 @@ def resume_mismatch(attrs, header: dict) -> str | None:
         if have is None or str(have) != str(want):
             return f"its {key} is {have} but this run asks for {want}"
     return None
+
+
+def dataset_header(
+    robot: Robot,
+    expert: ExpertSpec,
+    *,
+    seed: int,
+    origin: str,
+    profile: str,
+    profile_params: str,
+    episodes_planned: int,
+    round: int = 0,
+    shard: str = "0/1",
+) -> dict[str, Any]:
+    """The root attributes of a dataset file (the schema above), for every writer (generation,
+    relabelling, DAgger rounds): the robot, the plant and expert, and what made the file.
+
+    Args:
+        robot: the arm (its :meth:`~mpc_clone.core.robot.Robot.header_attrs`).
+        expert: the plant and the expert that labelled the data.
+        seed: the run's seed.
+        origin: one of :data:`ORIGINS`.
+        profile: the generation profile's name (``relabel``, ``dagger`` for those writers).
+        profile_params: JSON text of what else the labels depend on (:func:`header_json`).
+        episodes_planned: episodes the run means to write (all shards).
+        round: the DAgger round (0 for expert data).
+        shard: ``"i/N"``.
+    """
+    return {
+        "schema_version": SCHEMA_VERSION,
+        **robot.header_attrs(),
+        "actuation": expert.actuation,
+        "control_period": expert.control_period,
+        "expert_params": expert.to_json(),
+        "seed": seed,
+        "origin": origin,
+        "round": round,
+        "profile": profile,
+        "profile_params": profile_params,
+        "episodes_planned": episodes_planned,
+        "shard": shard,
+        "package_version": __version__,
+        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
 
 
 class DatasetWriter:

@@ -10,11 +10,9 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 
-from mpc_clone import __version__
-from mpc_clone.core.dataset import SCHEMA_VERSION, DatasetWriter, EpisodeRecord, header_json
+from mpc_clone.core.dataset import DatasetWriter, EpisodeRecord, dataset_header, header_json
 from mpc_clone.core.episodes import DART_STREAM, episode_rng, make_episode
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec, run_expert_episode
@@ -201,22 +199,16 @@ def run_expert(prof: Profile, expert: ExpertSpec | None) -> ExpertSpec:
 
 def run_header(robot: Robot, prof: Profile, spec: ExpertSpec, seed: int, episodes: int, shard: tuple[int, int]) -> dict:
     """The header of the file a run writes (and that a resumed file must share, ``resume_mismatch``)."""
-    return {
-        "schema_version": SCHEMA_VERSION,
-        **robot.header_attrs(),
-        "actuation": spec.actuation,
-        "control_period": spec.control_period,
-        "expert_params": spec.to_json(),
-        "seed": seed,
-        "origin": prof.origin,
-        "round": 0,
-        "profile": prof.name,
-        "profile_params": prof.to_json(),
-        "episodes_planned": episodes,
-        "shard": f"{shard[0]}/{shard[1]}",
-        "package_version": __version__,
-        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
+    return dataset_header(
+        robot,
+        spec,
+        seed=seed,
+        origin=prof.origin,
+        profile=prof.name,
+        profile_params=prof.to_json(),
+        episodes_planned=episodes,
+        shard=f"{shard[0]}/{shard[1]}",
+    )
 
 
 def generate(

@@ -18,18 +18,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mpc_clone import __version__
 from mpc_clone.core.dataset import (
-    SCHEMA_VERSION,
     DatasetError,
     DatasetWriter,
     EpisodeRecord,
+    dataset_header,
     header_json,
     iter_episodes,
     validate,
@@ -157,22 +155,15 @@ def relabel(
     if not recs:
         raise DatasetError(f"{source}: no episodes of origin {cfg.sources} to perturb")
     params = {k: v for k, v in asdict(cfg).items() if k != "workers"}
-    header = {
-        "schema_version": SCHEMA_VERSION,
-        **robot.header_attrs(),
-        "actuation": spec.actuation,
-        "control_period": spec.control_period,
-        "expert_params": spec.to_json(),
-        "seed": cfg.seed,
-        "origin": "relabel",
-        "round": 0,
-        "profile": "relabel",
-        "profile_params": header_json(params | {"source_fingerprint": info.fingerprint}),
-        "episodes_planned": len(recs) * cfg.copies,
-        "shard": "0/1",
-        "package_version": __version__,
-        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
+    header = dataset_header(
+        robot,
+        spec,
+        seed=cfg.seed,
+        origin="relabel",
+        profile="relabel",
+        profile_params=header_json(params | {"source_fingerprint": info.fingerprint}),
+        episodes_planned=len(recs) * cfg.copies,
+    )
     jobs = [(r, k) for k in range(1, cfg.copies + 1) for r in recs]
     t0 = time.perf_counter()
     written = labels = 0
