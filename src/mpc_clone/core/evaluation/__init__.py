@@ -1,6 +1,6 @@
 """The closed-loop evaluator: one harness for the expert, checkpoints, exported policies, baselines.
 
-* :mod:`.config` what to run on (:class:`EvalConfig`, frozen);
+* :mod:`.config` what to run on (:class:`EvalConfig`, frozen) and its episodes (:func:`specs_for`);
 * :mod:`.controllers` the :class:`Controller` protocol, the expert, policies, DAgger's mixture;
 * :mod:`.rollout` lockstep batches over worker processes, :func:`evaluate`;
 * :mod:`.latency` batch-1 decision latency on replayed expert states;
@@ -13,7 +13,7 @@ eps; first passage = ever below.
 """
 
 from mpc_clone.core.evaluation.cache import evaluate_expert_cached, expert_cache_key, expert_reference
-from mpc_clone.core.evaluation.config import TOLERANCES, VALIDATION_SEED, EvalConfig
+from mpc_clone.core.evaluation.config import TOLERANCES, VALIDATION_SEED, EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import (
     Controller,
     ExpertController,
@@ -25,7 +25,7 @@ from mpc_clone.core.evaluation.controllers import (
 )
 from mpc_clone.core.evaluation.latency import measure_latency
 from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, cost_ratio, finite_or_null, wilson_lower
-from mpc_clone.core.evaluation.rollout import evaluate, rollout, specs_for
+from mpc_clone.core.evaluation.rollout import evaluate, rollout
 
 __all__ = [
     "TOLERANCES",

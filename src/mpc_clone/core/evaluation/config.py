@@ -1,12 +1,21 @@
-"""What an evaluation runs on: episodes, protocol, plant and expert, workers."""
+"""What an evaluation runs on: episodes, protocol, plant and expert, workers; and its episodes.
+
+:func:`specs_for` is the one place the evaluation episodes are drawn: the rollouts, the latency
+replay and every benchmark take them from here (episode ``i`` of a seed is the same target and
+start for every controller).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from mpc_clone.core.episodes import PROTOCOLS
+from mpc_clone.core.episodes import PROTOCOLS, EpisodeSpec, episode_specs
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.targets import make_sampler
 
 # success tolerances in m; 0.5 cm shows what 1 cm hides once a policy is as precise as its expert
 TOLERANCES = (0.005, 0.01, 0.02, 0.03, 0.05)
@@ -71,3 +80,9 @@ class EvalConfig:
     @property
     def initial(self) -> str:
         return PROTOCOLS[self.protocol]
+
+
+def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:
+    """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s)."""
+    sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
+    return episode_specs(robot, sampler, cfg.seed, indices, cfg.initial)

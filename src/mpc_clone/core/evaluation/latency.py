@@ -11,21 +11,16 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mpc_clone.core.evaluation.config import EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch
 from mpc_clone.core.robot import Robot
-
-if TYPE_CHECKING:
-    from mpc_clone.core.evaluation.config import EvalConfig
 
 
 def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[object, np.ndarray, np.ndarray]]:
     """``(spec, states (T, 2n), ee (T, 3))`` of enough expert episodes for ``decisions`` states."""
-    from mpc_clone.core.evaluation.rollout import specs_for
-
     episodes = math.ceil(decisions / cfg.steps)
     specs, _ = specs_for(robot, cfg, range(episodes))
     expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)

@@ -14,25 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from mpc_clone.core.episodes import EpisodeSpec, episode_specs
-from mpc_clone.core.evaluation.config import EvalConfig
+from mpc_clone.core.episodes import EpisodeSpec
+from mpc_clone.core.evaluation.config import EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch, as_controller
 from mpc_clone.core.evaluation.latency import measure_latency
 from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, summarize
-from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.mpc import cost_weights
 from mpc_clone.core.parallel import check_picklable, make_pool
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import EpisodeMonitor
-from mpc_clone.core.targets import make_sampler
 
 ControllerFactory = Callable[[Robot], Any]
-
-
-def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:
-    """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s)."""
-    sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
-    return episode_specs(robot, sampler, cfg.seed, indices, cfg.initial)
 
 
 def run_batch(
