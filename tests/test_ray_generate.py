@@ -36,7 +36,7 @@ def ray_local():
     """A local Ray of 2 CPUs for this module (the commands reuse a Ray that is already up)."""
     import ray
 
-    from mpc_clone.core.ray_backend import init_ray
+    from mpc_clone.ray_backend import init_ray
 
     init_ray(num_cpus=2)
     yield

@@ -29,7 +29,7 @@ def _args(tmp, configs: str, name: str) -> list[str]:
 def ray_local():
     import ray
 
-    from mpc_clone.core.ray_backend import init_ray
+    from mpc_clone.ray_backend import init_ray
 
     init_ray(num_cpus=2)
     yield

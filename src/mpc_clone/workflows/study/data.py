@@ -8,7 +8,7 @@ from pathlib import Path
 from rich.console import Console
 
 from mpc_clone.core.generation import PROFILE_EXPERTS, PROFILES
-from mpc_clone.core.ray_backend import RayGenerateResult, generate_ray
+from mpc_clone.ray_backend import RayGenerateResult, generate_ray
 from mpc_clone.core.robot import Robot
 
 

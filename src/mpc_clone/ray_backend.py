@@ -1,7 +1,8 @@
 """Ray as an execution backend: a local Ray sized to the machine, or an existing cluster.
 
-Ray is imported inside the functions only: nothing else in the core needs it, and importing the
-core never starts or loads Ray.
+Not part of the robotics core (``mpc_clone.core`` never imports Ray; tests/test_layers.py holds
+it): it builds on the core's generation, and the workflows (``generate --backend ray``, the study)
+use it. Ray is imported inside the functions only: importing this module never starts or loads Ray.
 
 :func:`generate_ray` splits the episodes of a run into tasks; task ``i`` writes shard ``i`` of
 ``N`` with :func:`mpc_clone.core.generation.generate` (``shard=(i, N)``), in the existing file
