@@ -8,8 +8,8 @@ from pathlib import Path
 from rich.console import Console
 
 from mpc_clone.core.generation import PROFILE_EXPERTS, PROFILES
-from mpc_clone.ray_backend import RayGenerateResult, generate_ray
 from mpc_clone.core.robot import Robot
+from mpc_clone.ray_backend import RayGenerateResult, generate_ray
 
 
 def run_generate_ray(console: Console, robot: Robot, **kwargs) -> RayGenerateResult:

@@ -48,8 +48,8 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
     from mpc_clone.core.dataset import validate
     from mpc_clone.core.evaluation import EvalConfig, evaluate_expert_cached
     from mpc_clone.core.expert import ExpertSpec
-    from mpc_clone.ray_backend import cluster_cpus
     from mpc_clone.core.robot import Robot
+    from mpc_clone.ray_backend import cluster_cpus
     from mpc_clone.workflows.study.trials import paper_tiers
 
     b = s.plan_budget
@@ -131,8 +131,8 @@ def _latency(s: StudySettings, parent: str, console: Console) -> dict[str, Any] 
 
 def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
     """Run (or with ``resume`` continue) the study and write the report."""
-    from mpc_clone.ray_backend import cluster_cpus, init_ray
     from mpc_clone.core.robot import Robot
+    from mpc_clone.ray_backend import cluster_cpus, init_ray
     from mpc_clone.workflows.study import plan
     from mpc_clone.workflows.study.data import make_datasets
     from mpc_clone.workflows.study.report import write_report
