@@ -122,6 +122,18 @@ def test_wilson_lower_bound_matches_hand_values():
     assert wilson_lower(50, 100) < 0.5 < wilson_lower(900, 1000)
 
 
+def test_latency_percentiles_match_hand_values():
+    from mpc_clone.core.evaluation.latency import LATENCY_KEYS, percentiles
+
+    # seconds in, microseconds out; linear interpolation: p95 of 1..4 = 3 + 0.85 (rank 0.95 * 3 = 2.85)
+    out = percentiles([4e-6, 1e-6, 3e-6, 2e-6])
+    assert tuple(out) == LATENCY_KEYS
+    assert out == pytest.approx({"p50": 2.5, "p95": 3.85, "p99": 3.97, "mean": 2.5}, abs=1e-9)
+    assert percentiles(np.full(7, 0.001)) == pytest.approx({k: 1000.0 for k in LATENCY_KEYS})
+    with pytest.raises(ValueError, match="no decision times"):
+        percentiles([])
+
+
 def test_random_start_protocol_starts_inside_the_limits_and_differs(paper_robot):
     paper, _ = specs_for(paper_robot, EvalConfig(episodes=3), range(3))
     random, _ = specs_for(paper_robot, EvalConfig(episodes=3, protocol="random-start"), range(3))

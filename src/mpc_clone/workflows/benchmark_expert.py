@@ -18,6 +18,7 @@ import numpy as np
 
 from mpc_clone import paper
 from mpc_clone.core.evaluation import TOLERANCES, EvalConfig, evaluate, expert_factory, specs_for
+from mpc_clone.core.evaluation.latency import percentiles
 from mpc_clone.core.expert import Expert, ExpertSpec, run_expert_episode
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
@@ -72,15 +73,6 @@ def replay(mpc, problems: list[tuple | None]) -> tuple[np.ndarray, np.ndarray]:
     return np.array(times), np.array(firsts)
 
 
-def percentiles_us(times_s: np.ndarray) -> dict[str, float]:
-    return {
-        "p50": float(np.percentile(times_s, 50) * 1e6),
-        "p95": float(np.percentile(times_s, 95) * 1e6),
-        "p99": float(np.percentile(times_s, 99) * 1e6),
-        "mean": float(times_s.mean() * 1e6),
-    }
-
-
 @dataclass
 class ExpertBenchmark:
     latency_us: dict[str, dict[str, float]]  # row label -> percentiles
@@ -130,7 +122,7 @@ def bench_expert(
         summary["clamped_fraction"] = summary["saturated_substeps"] / (episodes * cfg.steps * substeps * robot.n)
         success[mode] = summary
     return ExpertBenchmark(
-        latency_us={label: percentiles_us(t) for label, t in times.items()},
+        latency_us={label: percentiles(t) for label, t in times.items()},
         solves=len(times[FAST_ROW]),
         max_control_diff=float(np.abs(firsts[FAST_ROW] - firsts[STRICT_ROW]).max()),
         paper_control_diff=float(np.abs(firsts[FAST_BOX_ROW] - firsts[PAPER_ROW]).max()),

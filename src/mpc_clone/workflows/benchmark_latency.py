@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
-from mpc_clone.core.evaluation.latency import expert_observations, expert_states
+from mpc_clone.core.evaluation.latency import LATENCY_KEYS, expert_observations, expert_states, percentiles
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.exported import export_robot, is_exported, load_exported, manifest_expert, read_manifest
 from mpc_clone.core.mpc import LinearMPC
@@ -40,16 +40,6 @@ ROWS = {
     "onnx": "policy: ONNX Runtime (1 thread, sequential, all optimisations)",
     "numpy": "policy: NumPy (policy.npz)",
 }
-
-
-def _percentiles(t: np.ndarray) -> dict[str, float]:
-    us = t * 1e6
-    return {
-        "p50": float(np.percentile(us, 50)),
-        "p95": float(np.percentile(us, 95)),
-        "p99": float(np.percentile(us, 99)),
-        "mean": float(us.mean()),
-    }
 
 
 def _problems(robot: Robot, spec: ExpertSpec, states: list[tuple[Any, np.ndarray, np.ndarray]]):
@@ -165,7 +155,7 @@ def _bench(
     }
     for name, t in times.items():
         t = t[warmup:]
-        row = _percentiles(t) | {"label": ROWS[name]}
+        row = percentiles(t) | {"label": ROWS[name]}
         if composed and name in ("numpy", "onnx", "torchscript"):  # not the same work per step
             row["label"] += " [IK cached per goal]" if name == "numpy" else " [IK every step]"
         if samples:
@@ -228,7 +218,7 @@ def log_latency(policy: str | None, result: dict[str, Any]) -> str:
 
     client = mlflow.MlflowClient(meta.get("mlflow_tracking_uri") or default_tracking_uri())
     for name, row in result["rows"].items():
-        for k in ("p50", "p95", "p99", "mean"):
+        for k in LATENCY_KEYS:
             client.log_metric(run_id, f"latency/{name}_{k}_us", row[k])
     client.log_text(run_id, json.dumps(result, indent=2), f"latency/batch{result['batch']}.json")
     return f"logged to MLflow run {run_id}"

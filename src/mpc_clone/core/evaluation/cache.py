@@ -11,7 +11,7 @@ from typing import Any
 
 from mpc_clone.core.evaluation.config import EvalConfig
 from mpc_clone.core.evaluation.controllers import ExpertController, expert_factory
-from mpc_clone.core.evaluation.latency import measure_latency
+from mpc_clone.core.evaluation.latency import LATENCY_KEYS, measure_latency
 from mpc_clone.core.evaluation.rollout import evaluate
 from mpc_clone.core.robot import Robot
 
@@ -57,6 +57,6 @@ def expert_reference(robot: Robot, cfg: EvalConfig, latency_decisions: int = 200
     expert = evaluate_expert_cached(robot, cfg)
     if latency_decisions > 0:
         lat = measure_latency(robot, ExpertController(robot, cfg.expert), cfg, latency_decisions)
-        expert["latency_us"] = {k: lat[k] for k in ("p50", "p95", "p99", "mean")}
+        expert["latency_us"] = {k: lat[k] for k in LATENCY_KEYS}
         expert["cpu_percent"] = lat["cpu_percent"]
     return expert

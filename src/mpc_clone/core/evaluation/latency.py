@@ -18,6 +18,19 @@ from mpc_clone.core.evaluation.config import EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch
 from mpc_clone.core.robot import Robot
 
+# the latency figures of every summary, benchmark and report, in microseconds
+LATENCY_KEYS = ("p50", "p95", "p99", "mean")
+
+
+def percentiles(times_s: np.ndarray | list[float]) -> dict[str, float]:
+    """``{"p50", "p95", "p99", "mean"}`` in microseconds of decision times given in seconds (NumPy's
+    default linear interpolation between samples)."""
+    us = np.asarray(times_s, dtype=float) * 1e6
+    if us.size == 0:
+        raise ValueError("no decision times to take percentiles of")
+    p50, p95, p99 = (float(v) for v in np.percentile(us, [50, 95, 99]))
+    return {"p50": p50, "p95": p95, "p99": p99, "mean": float(us.mean())}
+
 
 def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[object, np.ndarray, np.ndarray]]:
     """``(spec, states (T, 2n), ee (T, 3))`` of enough expert episodes for ``decisions`` states."""
@@ -81,10 +94,7 @@ def measure_latency(
                 times.append(w1 - w0)
         t = np.array(times[warmup : warmup + decisions])
         return {
-            "p50": float(np.percentile(t, 50) * 1e6),
-            "p95": float(np.percentile(t, 95) * 1e6),
-            "p99": float(np.percentile(t, 99) * 1e6),
-            "mean": float(t.mean() * 1e6),
+            **percentiles(t),
             "decisions": int(len(t)),
             "cpu_percent": float(100.0 * cpu / wall) if wall > 0 else 0.0,
         }

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from mpc_clone.core.evaluation.config import SETTLE_STEPS, EvalConfig
+from mpc_clone.core.evaluation.latency import LATENCY_KEYS
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
 from mpc_clone.core.targets import rejection_summary
@@ -161,7 +162,7 @@ def summarize(
         # control steps at which a policy's output clamp (the training labels' range) bound
         "action_bound_steps": int(sum(r.action_bound_steps for r in results)),
         "ik_time_us_per_target": float(results[0].ik_time_s * 1e6) if results else 0.0,
-        "latency_us": {k: latency[k] for k in ("p50", "p95", "p99", "mean")} if latency else None,
+        "latency_us": {k: latency[k] for k in LATENCY_KEYS} if latency else None,
         "latency_decisions": latency.get("decisions") if latency else None,
         # process CPU time over wall time of the timed decisions (one thread: ~100 % unless the
         # process was descheduled); the paper's "CPU %" had no stated definition
