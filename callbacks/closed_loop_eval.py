@@ -1,8 +1,9 @@
 """Closed-loop MuJoCo evaluation of the policy being trained, through the shared core evaluator.
 
 At the end of ``fit`` the best checkpoint is evaluated on seeded episodes of the data's robot and
-plant, next to the expert on the same episodes (cached), and the run gets ``eval/success@<eps>``,
-errors, the cost ratio, latencies, the per-episode JSON and four figures.
+plant, next to the expert on the same episodes (cached; ``evaluate_with_expert``), and the run gets
+``eval/success@<eps>``, ``eval/paper_success@<eps>`` (the paper's definition), errors, the cost
+ratio, latencies, the per-episode JSON and four figures.
 
 With ``every_n_epochs`` a smaller evaluation also runs during training, on the *validation seed*
 (never the final one, so that selection does not see the reported episodes), logged as
@@ -31,9 +32,8 @@ from mpc_clone.core.evaluation import (
     VALIDATION_SEED,
     EvalConfig,
     EvalResult,
-    cost_ratio,
     evaluate,
-    expert_reference,
+    evaluate_with_expert,
 )
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
@@ -43,10 +43,12 @@ PERIODIC_PREFIX = "val/"
 
 
 def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, float]:
-    """Flat scalar metrics of an evaluation summary (``eval/success@0.02``, ...)."""
+    """Flat scalar metrics of an evaluation summary (``eval/success@0.02``, ``eval/paper_success@0.02``, ...)."""
     out = {f"{prefix}success@{k}": v for k, v in summary["success_rate"].items()}
     out.update({f"{prefix}success_lower95@{k}": v for k, v in (summary.get("success_lower95") or {}).items()})
     out.update({f"{prefix}first_passage@{k}": v for k, v in summary["first_passage_rate"].items()})
+    # the paper's definition (SPEC section 5.9); MLflow stores it as eval/paper_success0.02 (no "@")
+    out.update({f"{prefix}paper_success@{k}": v for k, v in (summary.get("paper_success_rate") or {}).items()})
     ratio = summary.get("cost_ratio")
     if ratio:
         out[f"{prefix}cost_ratio_median"] = ratio["median"]
@@ -195,13 +197,11 @@ class ClosedLoopEvalCallback(Callback):
             policy = ModulePolicy(pl_module, name=name)
             factory = lambda _r: policy  # noqa: E731
         try:
-            self.result = evaluate(robot, factory, cfg, name, self.latency_decisions)
+            self.result, self.expert = evaluate_with_expert(robot, factory, cfg, name, self.latency_decisions)
         finally:
             pl_module.to(device)
             pl_module.train(was_training)
-        self.expert = expert_reference(robot, cfg, self.latency_decisions)
         summary = self.result.summary
-        summary["cost_ratio"] = cost_ratio(self.result.episodes, self.expert)
         metrics = eval_metrics(summary)
         metrics.update({f"expert/success@{k}": v for k, v in self.expert["success_rate"].items()})
         rank_zero_info(

@@ -12,7 +12,6 @@ from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.workflows.study.baselines import SklearnPolicy, flat_split, make_model, offline_metrics, policy_factory
 from mpc_clone.workflows.study.collect import stat
-from mpc_clone.workflows.study.trials import paper_tiers
 
 
 def test_regressor_policy_through_the_evaluator(tiny_dataset):
@@ -34,18 +33,11 @@ def test_regressor_policy_through_the_evaluator(tiny_dataset):
         Robot.from_header(dm.header), partial(policy_factory, policy), cfg, name="ridge", latency_decisions=0
     )
     assert res.summary["controller"] == "ridge" and res.summary["episodes"] == 2
-    assert set(paper_tiers(res.episodes)) == {f"eval/paper_success{t}" for t in ("0.02", "0.03", "0.05")}
+    assert set(res.summary["paper_success_rate"]) == {"0.02", "0.03", "0.05"}  # the evaluator's own
 
 
-def test_paper_definition_and_statistics():
-    episodes = [
-        {"steps_to_first_entry": {"0.02": 5}, "final_error": 0.08},  # entered 2 cm: counts at every tier
-        {"steps_to_first_entry": {"0.02": None}, "final_error": 0.04},  # never: only where its last error is below
-        {"steps_to_first_entry": {"0.02": None}, "final_error": None},  # failed
-        {"steps_to_first_entry": {"0.02": None}, "final_error": 0.025},
-    ]
-    assert paper_tiers(episodes) == {"eval/paper_success0.02": 0.25, "eval/paper_success0.03": 0.5,
-                                     "eval/paper_success0.05": 0.75}  # fmt: skip
+def test_statistics():
+    # (the paper's success definition moved into the evaluator's summary: tests/test_evaluation.py)
     s = stat([1.0, 2.0, 3.0])
     assert s.mean == 2.0 and abs(s.std - 1.0) < 1e-12 and abs(s.ci95 - 4.302652729911275 / 3**0.5) < 1e-9
     assert stat([]).n == 0 and stat([5.0]).ci95 == 0.0

@@ -50,6 +50,10 @@ def test_fit_with_the_callback_logs_closed_loop_results(tiny_dataset, tmp_path, 
     assert len(client.get_metric_history(run.info.run_id, "val/success0.02")) == 1
     assert len(client.get_metric_history(run.info.run_id, "eval/success0.02")) == 1  # final
     assert "eval/cost_ratio_median" in metrics and "eval/success_lower950.02" in metrics
+    # the paper's definition, from the evaluator's summary (the names the study's report reads)
+    summary = callback.result.summary
+    for tier in ("0.02", "0.03", "0.05"):
+        assert metrics[f"eval/paper_success{tier}"] == summary["paper_success_rate"][tier]
     files = {f.path for f in client.list_artifacts(run.info.run_id, "eval")}
     for name in (
         "success_by_tolerance.png",

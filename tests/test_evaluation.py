@@ -2,6 +2,7 @@
 
 import json
 from dataclasses import replace
+from functools import partial
 
 import numpy as np
 import pytest
@@ -115,11 +116,59 @@ def test_a_worse_controller_costs_more_than_the_expert(paper_robot, tmp_path, mo
     assert all(np.isfinite(e.cost) and e.cost > 0 for e in slow.episodes)
 
 
+def test_evaluate_with_expert_is_the_manual_sequence(paper_robot, tmp_path, monkeypatch):
+    from mpc_clone.core.evaluation import evaluate_with_expert
+
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path))
+    cfg = EvalConfig(episodes=3, steps=30)
+    factory = partial(JointPD, kp=2.0, kd=3.0)
+    res, expert = evaluate_with_expert(paper_robot, factory, cfg, "pd", latency_decisions=20)
+    # what the callers did by hand: evaluate, the expert on the same episodes (cached), the ratio
+    manual = evaluate(paper_robot, factory, cfg, "pd", latency_decisions=0)
+    reference = evaluate_expert_cached(paper_robot, cfg)
+    assert res.summary["cost_ratio"] == cost_ratio(manual.episodes, reference)
+    assert res.summary["cost_ratio"]["episodes"] == 3 and res.summary["cost_ratio"]["median"] > 1.0
+    assert [e.final_error for e in res.episodes] == [e.final_error for e in manual.episodes]
+    # the expert's JSON is the cached one, with its latency measured now beside the controller's
+    assert {k: v for k, v in expert.items() if k not in ("latency_us", "cpu_percent")} == {
+        k: v for k, v in reference.items() if k not in ("latency_us", "cpu_percent")
+    }
+    assert set(expert["latency_us"]) == set(res.summary["latency_us"]) == {"p50", "p95", "p99", "mean"}
+    assert set(expert["paper_success_rate"]) == {"0.02", "0.03", "0.05"}  # the cached JSON carries it (format 3)
+
+
 def test_wilson_lower_bound_matches_hand_values():
     assert wilson_lower(0, 10) == 0.0
     assert wilson_lower(100, 100) == pytest.approx(0.9736, abs=1e-4)  # z = 1.645: n / (n + z^2)
     assert wilson_lower(50, 100) == pytest.approx(0.4189, abs=1e-4)
     assert wilson_lower(50, 100) < 0.5 < wilson_lower(900, 1000)
+
+
+def test_paper_success_rate_follows_the_papers_definition(paper_robot):
+    from mpc_clone.core.evaluation import TOLERANCES, EpisodeResult, paper_success_rate
+    from mpc_clone.core.evaluation.results import summarize
+
+    def episode(i: int, errors: list[float], failed: str | None = None) -> EpisodeResult:
+        final = float("inf") if failed else errors[-1]
+        first = {str(t): next((k for k, e in enumerate(errors) if e < t), None) for t in TOLERANCES}
+        return EpisodeResult(i, [0.3, 0.0, 0.3], [0.0] * 3, final, errors, first, failed, 0, 0.0)
+
+    nan = float("nan")
+    episodes = [
+        episode(0, [0.30, 0.019, 0.08]),  # entered 2 cm, drifted out: counts at every tier
+        episode(1, [0.30, 0.10, 0.04]),  # never entered: its final error counts (3 < 4 < 5 cm)
+        episode(2, [0.30, 0.20, nan], failed="unstable simulation at step 1"),  # failed, never entered
+        episode(3, [0.30, 0.06, 0.025]),  # 2.5 cm at the end: the 3 and 5 cm tiers
+        episode(4, [0.30, 0.015, nan], failed="non-finite action at step 1"),  # entered, then failed: every tier
+        episode(5, [0.30, 0.02, 0.02]),  # exactly 2 cm is not inside (strict, as success_rate)
+    ]
+    want = {"0.02": 2 / 6, "0.03": 4 / 6, "0.05": 5 / 6}
+    assert paper_success_rate(episodes) == pytest.approx(want)
+    summary = summarize("probe", None, paper_robot, EvalConfig(episodes=6, steps=2), episodes, 0, None, 1.0)
+    assert summary["paper_success_rate"] == pytest.approx(want)
+    # beside the final-error success of the same episodes (0 / 6 at 2 cm, 3 / 6 at 5 cm)
+    assert (summary["success_rate"]["0.02"], summary["success_rate"]["0.05"]) == pytest.approx((0.0, 3 / 6))
+    assert paper_success_rate([]) == {"0.02": 0.0, "0.03": 0.0, "0.05": 0.0}
 
 
 def test_latency_percentiles_match_hand_values():

@@ -15,7 +15,7 @@ from rich.table import Table
 
 from mpc_clone import paper
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.evaluation import EvalConfig, EvalResult, cost_ratio, evaluate, expert_factory, expert_reference
+from mpc_clone.core.evaluation import EvalConfig, EvalResult, evaluate, evaluate_with_expert, expert_factory
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
 from mpc_clone.core.sim import DEFAULT_ACTUATION
@@ -92,18 +92,24 @@ def run_evaluate(
     if factory is None:  # the expert, on the plant being evaluated
         factory = expert_factory(cfg.expert)
     with Progress(
-        TextColumn(f"[bold]evaluate {name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
     ) as bar:
-        task = bar.add_task("episodes", total=cfg.episodes)
-        result = evaluate(
-            robot, factory, cfg, name, latency_decisions, on_progress=lambda d, t: bar.update(task, completed=d)
-        )
-    if name == "expert":
-        expert = json.loads(result.to_json())
-    else:
-        with console.status("expert on the same episodes (cached after the first run)"):
-            expert = expert_reference(robot, cfg, latency_decisions)
-        result.summary["cost_ratio"] = cost_ratio(result.episodes, expert)
+        task = bar.add_task(f"evaluate {escape(name)}", total=cfg.episodes)
+        progress = lambda d, t: bar.update(task, completed=d)  # noqa: E731
+        if name == "expert":
+            result = evaluate(robot, factory, cfg, name, latency_decisions, on_progress=progress)
+            expert = json.loads(result.to_json())
+        else:  # the expert on the same episodes: a second bar while it is computed (cached after the first run)
+            expert_task: list[int] = []
+
+            def expert_progress(done: int, total: int) -> None:
+                if not expert_task:
+                    expert_task.append(bar.add_task("expert, same episodes (cached after)", total=total))
+                bar.update(expert_task[0], completed=done)
+
+            result, expert = evaluate_with_expert(
+                robot, factory, cfg, name, latency_decisions, on_progress=progress, on_expert_progress=expert_progress
+            )
     render_table(console, result.summary, expert)
     render_stops(console, result.summary)
     if name != "expert":

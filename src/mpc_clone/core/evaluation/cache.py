@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ from mpc_clone.core.evaluation.rollout import evaluate
 from mpc_clone.core.robot import Robot
 
 # bumped whenever what a cached result holds changes within one package version
-CACHE_FORMAT = 2  # 2: per-episode costs, stop reasons and target rejections
+CACHE_FORMAT = 3  # 2: per-episode costs, stop reasons and target rejections; 3: paper_success_rate
 
 
 def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
@@ -33,8 +34,14 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("MPC_CLONE_CACHE", Path.home() / ".cache" / "mpc-clone"))
 
 
-def evaluate_expert_cached(robot: Robot, cfg: EvalConfig, cache_dir: str | Path | None = None) -> dict[str, Any]:
-    """The expert's evaluation JSON (with ``per_episode``) for these episodes, computed once."""
+def evaluate_expert_cached(
+    robot: Robot,
+    cfg: EvalConfig,
+    cache_dir: str | Path | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The expert's evaluation JSON (with ``per_episode``) for these episodes, computed once
+    (``on_progress(episodes done, total)`` while it is computed; not called on a cache hit)."""
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = cache / f"expert-{expert_cache_key(robot, cfg)}.json"
     if path.is_file():
@@ -43,7 +50,9 @@ def evaluate_expert_cached(robot: Robot, cfg: EvalConfig, cache_dir: str | Path 
         except json.JSONDecodeError:
             path.unlink()  # a torn write: recompute
     cfg = replace(cfg, record_qpos=0, record_trajectories=False)
-    result = evaluate(robot, expert_factory(cfg.expert), cfg, name="expert", latency_decisions=0)
+    result = evaluate(
+        robot, expert_factory(cfg.expert), cfg, name="expert", latency_decisions=0, on_progress=on_progress
+    )
     cache.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(result.to_json(with_episodes=True))
@@ -51,10 +60,15 @@ def evaluate_expert_cached(robot: Robot, cfg: EvalConfig, cache_dir: str | Path 
     return json.loads(path.read_text())
 
 
-def expert_reference(robot: Robot, cfg: EvalConfig, latency_decisions: int = 2000) -> dict[str, Any]:
+def expert_reference(
+    robot: Robot,
+    cfg: EvalConfig,
+    latency_decisions: int = 2000,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
     """The expert on the same episodes (cached), with its latency measured now, in this process, so
     that policy and expert latencies always come from one process and one machine state."""
-    expert = evaluate_expert_cached(robot, cfg)
+    expert = evaluate_expert_cached(robot, cfg, on_progress=on_progress)
     if latency_decisions > 0:
         lat = measure_latency(robot, ExpertController(robot, cfg.expert), cfg, latency_decisions)
         expert["latency_us"] = {k: lat[k] for k in LATENCY_KEYS}

@@ -20,6 +20,11 @@ from mpc_clone.core.targets import make_sampler
 # success tolerances in m; 0.5 cm shows what 1 cm hides once a policy is as precise as its expert
 TOLERANCES = (0.005, 0.01, 0.02, 0.03, 0.05)
 SETTLE_STEPS = 10  # "settled at eps": inside eps for the last SETTLE_STEPS steps
+# success under the paper's own definition (SPEC section 5.9): its episodes stopped at the first
+# entry into PAPER_STOP_M, so an episode counts at every tier once it entered PAPER_STOP_M, and
+# otherwise when its final error is below the tier
+PAPER_STOP_M = 0.02
+PAPER_TIERS = ("0.02", "0.03", "0.05")
 # model selection (periodic evaluation, checkpoint monitors, DAgger's stopping rule) evaluates on
 # this seed; reported figures use another one (0 by default), so selection never sees them
 VALIDATION_SEED = 1000

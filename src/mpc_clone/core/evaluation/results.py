@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc_clone.core.evaluation.config import SETTLE_STEPS, EvalConfig
+from mpc_clone.core.evaluation.config import PAPER_STOP_M, PAPER_TIERS, SETTLE_STEPS, EvalConfig
 from mpc_clone.core.evaluation.latency import LATENCY_KEYS
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
@@ -97,6 +97,16 @@ def wilson_lower(successes: int, n: int, z: float = Z_95_ONE_SIDED) -> float:
     return max(0.0, (centre - half) / (1 + z * z / n))
 
 
+def paper_success_rate(results: list[EpisodeResult]) -> dict[str, float]:
+    """Success under the paper's definition (SPEC section 5.9), per tier of :data:`PAPER_TIERS`: an
+    episode counts at every tier once it entered :data:`PAPER_STOP_M` (the paper stopped it there),
+    otherwise when its final error is below the tier (a failed episode's is infinite)."""
+    entered = [bool(np.any(np.asarray(r.errors, dtype=float) < PAPER_STOP_M)) for r in results]
+    finals = [r.final_error if r.final_error is not None else math.inf for r in results]
+    n = max(1, len(results))
+    return {t: sum(e or f < float(t) for e, f in zip(entered, finals, strict=True)) / n for t in PAPER_TIERS}
+
+
 def summarize(
     name: str,
     observation: str | None,
@@ -145,6 +155,8 @@ def summarize(
         "first_passage_rate": {
             k: float(np.mean([r.steps_to_first_entry[k] is not None for r in results])) for k in tol_keys
         },
+        # the paper's success (2 cm: first passage with early stop; 3/5 cm: the error at that stop)
+        "paper_success_rate": paper_success_rate(results),
         "settled_rate": {k: float(np.mean([settled(e, float(k)) for e in errors])) for k in tol_keys},
         "mean_steps_to_first_entry": {k: (float(np.mean(v)) if v else None) for k, v in first_steps.items()},
         # over the episodes that did not fail; failed_episodes says how many are left out

@@ -422,14 +422,14 @@ def section_online(recs: list[Record], experts: dict, s: StudySettings, figdir: 
         fig_rows.append(("expert", [ex["success_rate"][t] for t in tiers], [0.0] * 3))
     rows = []
     if ex:
-        pt = ex.get("paper_tiers", {})
+        pt = ex.get("paper_success_rate", {})
         rows.append(
             [
                 "MPC expert",
                 str(ex["episodes"]),
                 *(_pct(ex["success_rate"][t]) for t in tiers),
                 *(_pct(ex["first_passage_rate"][t]) for t in tiers),
-                *(_pct(pt.get(f"eval/paper_success{t}")) for t in tiers),
+                *(_pct(pt.get(t)) for t in tiers),
                 _num(100 * ex["mean_final_error_m"], 3),
                 "1",
                 f"{_pct(paper.EXPERT.success['0.02'])} / {_pct(paper.EXPERT.success['0.05'])}",

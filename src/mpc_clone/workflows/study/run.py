@@ -50,7 +50,6 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
     from mpc_clone.core.expert import ExpertSpec
     from mpc_clone.core.robot import Robot
     from mpc_clone.ray_backend import cluster_cpus
-    from mpc_clone.workflows.study.trials import paper_tiers
 
     b = s.plan_budget
     sets = {"paper": sorted({b.eval_big, b.eval_small, 1}), "coverage": [b.eval_fidelity, 1]}
@@ -65,12 +64,11 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
             cfg = EvalConfig(episodes=n, seed=0, protocol="paper", expert=spec, workers=min(2, cluster_cpus()))
             with console.status(f"expert: {n} episodes ({name} plant, cached after the first time)"):
                 full = evaluate_expert_cached(robot, cfg)
-            summary = {k: v for k, v in full.items() if k != "per_episode"}
-            summary["paper_tiers"] = paper_tiers(full["per_episode"])
+            summary = {k: v for k, v in full.items() if k != "per_episode"}  # paper_success_rate included
             out[name][n] = summary
             key = f"expert/{name}/n{n}"
             if n > 1 and tr.finished_run(s.uri, s.experiment_name, parent, key) is None:
-                metrics = eval_metrics(summary) | summary["paper_tiers"]
+                metrics = eval_metrics(summary)
                 tr.log_child(
                     s.uri,
                     s.experiment_name,

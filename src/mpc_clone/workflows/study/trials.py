@@ -50,22 +50,6 @@ def run_trial(spec: dict[str, Any]) -> dict[str, Any]:
     return {"key": spec["key"], "run_id": run_id, "resumed": 0, **_brief(metrics)}
 
 
-def paper_tiers(episodes) -> dict[str, float]:
-    """Success on the paper's definitions (SPEC section 5.9): its episodes stopped at the first entry
-    into 2 cm, so an episode counts at every tier once it entered 2 cm, and otherwise when its last
-    error is below the tier. Per-episode results or their JSON dicts."""
-    out = {}
-    for tol in ("0.02", "0.03", "0.05"):
-        hits = []
-        for e in episodes:
-            first = e["steps_to_first_entry"] if isinstance(e, dict) else e.steps_to_first_entry
-            final = e["final_error"] if isinstance(e, dict) else e.final_error
-            final = float("inf") if final is None else final
-            hits.append(first.get("0.02") is not None or final < float(tol))
-        out[f"eval/paper_success{tol}"] = sum(hits) / max(1, len(hits))
-    return out
-
-
 def _brief(metrics: dict[str, float]) -> dict[str, float]:
     return {k: v for k, v in metrics.items() if k in REPORTED}
 
@@ -130,27 +114,20 @@ def lightning_trial(spec: dict[str, Any]) -> str:
         train = int(cli.datamodule.split_tensors("train")["mask"].sum())
     tr.retry(client.log_metric, run_id, "data/train_samples", float(train))
     tr.retry(client.set_tag, run_id, "best_checkpoint", str(best))
-    from mpc_clone.callbacks import ClosedLoopEvalCallback
-
-    callback = next((c for c in trainer.callbacks if isinstance(c, ClosedLoopEvalCallback)), None)
-    if callback is not None and callback.result is not None:
-        for k, v in paper_tiers(callback.result.episodes).items():
-            tr.retry(client.log_metric, run_id, k, v)
-    return run_id
+    return run_id  # the closed-loop callback logged eval/* (the paper's definition included)
 
 
 # ---------------------------------------------------------------------- scikit-learn
 def _eval_policy(factory, header: dict, episodes: int, name: str):
     from mpc_clone.callbacks.closed_loop_eval import eval_metrics
-    from mpc_clone.core.evaluation import EvalConfig, cost_ratio, evaluate, evaluate_expert_cached
+    from mpc_clone.core.evaluation import EvalConfig, evaluate_with_expert
     from mpc_clone.core.expert import ExpertSpec
     from mpc_clone.core.robot import Robot
 
     robot = Robot.from_header(header)
     cfg = EvalConfig(episodes=episodes, seed=0, protocol="paper", expert=ExpertSpec.from_header(header), workers=1)
-    res = evaluate(robot, factory, cfg, name=name, latency_decisions=0)
-    res.summary["cost_ratio"] = cost_ratio(res.episodes, evaluate_expert_cached(robot, cfg))
-    return res, eval_metrics(res.summary) | paper_tiers(res.episodes)
+    res, _ = evaluate_with_expert(robot, factory, cfg, name=name, latency_decisions=0)
+    return res, eval_metrics(res.summary)
 
 
 def sklearn_trial(spec: dict[str, Any]) -> str:
