@@ -389,6 +389,38 @@ def test_stall_mpc_infeasible(tmp_path):
     assert traj.stop_reason == "mpc_infeasible" and not traj.solved.any()
 
 
+def test_a_causeless_stall_does_not_hide_a_later_contact(table_robot):
+    # stalled without a cause first (up in the air, no progress), then pressed into the table and
+    # still not progressing: the reason is the contact, at the step it was found
+    import mujoco
+
+    from mpc_clone.core.sim import StepInfo
+    from mpc_clone.core.stall import EpisodeMonitor
+
+    robot, free_q, touch_q = table_robot, np.array([-0.5, 0.0]), np.array([0.4, 0.0])
+    assert not robot.contacts_at(free_q) and robot.contacts_at(touch_q)
+    q_des = 0.5 * (free_q + touch_q)  # as far from either pose: no joint-space progress between them
+    data = mujoco.MjData(robot.model)
+
+    def pose(q):
+        data.qpos[:] = robot.qpos_home
+        data.qpos[robot.qpos_idx] = q
+        mujoco.mj_forward(robot.model, data)  # collision detection included
+
+    monitor = EpisodeMonitor(robot, q_des, True, 0.0, FAST_STALL, substeps=1)
+    info = StepInfo(torque=np.zeros(2), saturated=0, unstable=False, saturated_joints=(0, 0))
+    pose(free_q)
+    flags = [monitor.update(t, 0.3, data, info, True) for t in range(8)]
+    assert flags.index(True) == FAST_STALL.window and sum(flags) == 1 and monitor.stall.reason == "no_progress"
+    pose(touch_q)
+    flags = [monitor.update(t, 0.3, data, info, True) for t in range(8, 12)]
+    assert flags == [True, False, False, False]  # found once; a stall with a cause is final
+    assert (monitor.stall.reason, monitor.stall.step) == ("contact", 8) and "table_top" in monitor.stall.detail
+    assert monitor.result(0.3, data).reason == "contact"
+    pose(free_q)  # leaving the table later does not turn the contact back into no progress
+    assert not monitor.update(12, 0.3, data, info, True) and monitor.result(0.3, data).reason == "contact"
+
+
 def test_reasons_reach_the_evaluation_json(two_link_robot):
     from mpc_clone.core.evaluation import EvalConfig, evaluate
 

@@ -190,14 +190,20 @@ class EpisodeMonitor:
 
     def update(self, step: int, error: float, data: mujoco.MjData, info: StepInfo, solved: bool | None) -> bool:
         """Record a step (error before it, its :class:`StepInfo`, the state after it in ``data``);
-        True at the first stall."""
-        if self.stall is not None:
+        True at the first stall, and at a later stall with a cause after a causeless one.
+
+        A stall with a cause is final. A stall without one (``no_progress``) is not: detection goes
+        on (the rollout runs on), and a later stall that finds a cause (a contact, a joint limit,
+        saturation) replaces it, so the episode's reason is what blocked it in the end.
+        """
+        if self.stall is not None and self.stall.reason != "no_progress":
             return False
         q = data.qpos[self.robot.qpos_idx].tolist()
         if self.detector.update(error, q, self._q_des, info.saturated_joints, info.torque, solved):
             reason, detail = self._diagnose(data)
-            self.stall = StopReason(reason, detail, step)
-            return True
+            if self.stall is None or reason != "no_progress":
+                self.stall = StopReason(reason, detail, step)
+                return True
         return False
 
     def _diagnose(self, data: mujoco.MjData) -> tuple[str, str]:
