@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from mpc_clone.core.exported import ExportError, is_exported, load_exported, write_formats
+from mpc_clone.core.exported import ExportError, is_exported, load_exported
+from mpc_clone.export_writers import write_formats
 
 RNG = np.random.default_rng(0)
 

@@ -24,9 +24,10 @@ from mpc_clone import __version__
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.expert import ExpertSpec
-from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported, write_formats
+from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported
 from mpc_clone.core.observation import JOINT_GOAL_MODES, goal_dim
 from mpc_clone.core.robot import Robot
+from mpc_clone.export_writers import write_formats
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
 
