@@ -1,16 +1,30 @@
-"""What an evaluation runs on: episodes, protocol, plant and expert, workers."""
+"""What an evaluation runs on: episodes, protocol, plant and expert, workers; and its episodes.
+
+:func:`specs_for` is the one place the evaluation episodes are drawn: the rollouts, the latency
+replay and every benchmark take them from here (episode ``i`` of a seed is the same target and
+start for every controller).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from mpc_clone.core.episodes import PROTOCOLS
+from mpc_clone.core.episodes import PROTOCOLS, EpisodeSpec, episode_specs
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.targets import make_sampler
 
 # success tolerances in m; 0.5 cm shows what 1 cm hides once a policy is as precise as its expert
 TOLERANCES = (0.005, 0.01, 0.02, 0.03, 0.05)
 SETTLE_STEPS = 10  # "settled at eps": inside eps for the last SETTLE_STEPS steps
+# success under the paper's own definition (SPEC section 5.9): its episodes stopped at the first
+# entry into PAPER_STOP_M, so an episode counts at every tier once it entered PAPER_STOP_M, and
+# otherwise when its final error is below the tier
+PAPER_STOP_M = 0.02
+PAPER_TIERS = ("0.02", "0.03", "0.05")
 # model selection (periodic evaluation, checkpoint monitors, DAgger's stopping rule) evaluates on
 # this seed; reported figures use another one (0 by default), so selection never sees them
 VALIDATION_SEED = 1000
@@ -71,3 +85,9 @@ class EvalConfig:
     @property
     def initial(self) -> str:
         return PROTOCOLS[self.protocol]
+
+
+def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:
+    """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s)."""
+    sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
+    return episode_specs(robot, sampler, cfg.seed, indices, cfg.initial)

@@ -1,33 +1,6 @@
-"""Expert demonstrations in HDF5: schema, crash-safe writer, reader, validation.
+"""Reading dataset files: one file, a list or a directory of shards; validation; the episodes.
 
-Schema (version 1), documented in ``docs/dataset.md``::
-
-    /                      attrs: schema_version, robot_mjcf, robot_sha256, site, n_joints,
-                                  actuation, control_period, expert_params (JSON), seed, profile,
-                                  profile_params (JSON), episodes_planned, shard, package_version,
-                                  created_at, complete; optional: robot_joints (JSON list, an
-                                  explicit joint selection), robot_non_arm, stop_reasons (JSON),
-                                  target_rejection (JSON)
-    /robot_assets          uint8: JSON {name: {sha256, data (base64)}} of the model's mesh,
-                           texture, height-field and skin files (absent when it uses none)
-    /episodes/000042       one group per kept episode (6-digit zero-padded index)
-        states   (T, 2n) float32   [q, qd] before the decision
-        targets  (T, 3)  float32   Cartesian target
-        actions  (T, n)  float32   MPC output u (the label)
-        torques  (T, n)  float32   mean applied joint torque over the control period
-        ee_pos   (T, 3)  float32   end-effector position before the decision
-        valid    (T,)    bool      the MPC solved this step (training views keep only these)
-        solve_time (T,)  float32   MPC wall time per step, s
-        saturated  (T,)  int32     clamped (joint, substep) pairs in the period
-        q_target (n,)    float64   the IK joint target of the episode
-        attrs: index, seed, ik_residual, ik_converged, reached, final_error, unstable, q0, qd0,
-               stop_reason, stop_detail, stop_step, target_draws, target_rejected_{ik,contact,path}
-    /skipped/000043        an episode the profile dropped (the paper keeps only reached ones):
-        attrs: index, final_error, reason, stop_reason, ...  (no data; lets --resume skip it)
-
-Crash safety: an episode is written under ``/_partial/<name>`` and moved into ``/episodes`` only
-when all its datasets are written, then the file is flushed. A killed writer leaves complete
-episodes and, at worst, a ``/_partial`` group that readers ignore and ``--resume`` deletes.
+Readers ignore a ``/_partial`` group (an episode a killed writer did not finish).
 """
 
 from __future__ import annotations
@@ -41,206 +14,24 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from mpc_clone.core.errors import InputError
+from mpc_clone.core.dataset.schema import (
+    ASSETS,
+    EPISODES,
+    FILE_ATTRS,
+    OPTIONAL_FILE_ATTRS,
+    ORIGINS,
+    SCHEMA_VERSION,
+    SKIPPED,
+    STEP_FIELDS,
+    DatasetError,
+    EpisodeKey,
+    EpisodeRecord,
+    describe_key,
+    episode_key,
+)
 from mpc_clone.core.robot import RobotModelError, decode_assets, model_sha256
 
-SCHEMA_VERSION = 1
-EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
-# where the episodes of a file come from: the expert's own rollouts, rollouts with DART noise on
-# the executed action, perturbed copies of demonstration states (relabelled noise, copy r), or
-# states a policy visited (DAgger round r); all labelled by the expert at the recorded state
-ORIGINS = ("expert", "dart", "relabel", "dagger")
-OPTIONAL_FILE_ATTRS = {"origin": "expert", "round": 0, "robot_assets": "", "robot_joints": "", "robot_non_arm": "hold"}
-ASSETS = "robot_assets"  # dataset holding the model's asset files (JSON, utf-8 bytes)
-STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
-    "states": ("float32", lambda n: (2 * n,)),
-    "targets": ("float32", lambda n: (3,)),
-    "actions": ("float32", lambda n: (n,)),
-    "torques": ("float32", lambda n: (n,)),
-    "ee_pos": ("float32", lambda n: (3,)),
-    "valid": ("bool", lambda n: ()),
-    "solve_time": ("float32", lambda n: ()),
-    "saturated": ("int32", lambda n: ()),
-}
-FILE_ATTRS = (
-    "schema_version",
-    "robot_mjcf",
-    "robot_sha256",
-    "site",
-    "n_joints",
-    "actuation",
-    "control_period",
-    "expert_params",
-    "seed",
-    "profile",
-    "profile_params",
-    "episodes_planned",
-    "shard",
-    "package_version",
-    "created_at",
-)
 
-
-class DatasetError(InputError):
-    """A dataset file is missing, malformed or inconsistent; the message names the problem."""
-
-
-def episode_name(index: int) -> str:
-    return f"{index:06d}"
-
-
-EpisodeKey = tuple[str, int, int, int]  # (origin, round, seed, index): unique across files
-
-
-@dataclass
-class EpisodeRecord:
-    """One episode as written to / read from the file.
-
-    ``attrs`` of a record read from a file always hold ``origin``, ``round`` and ``seed`` (taken
-    from the file's header where the episode does not carry them), so :attr:`key` names it
-    uniquely among files of different origins, rounds and seeds.
-    """
-
-    index: int
-    states: np.ndarray
-    targets: np.ndarray
-    actions: np.ndarray
-    torques: np.ndarray
-    ee_pos: np.ndarray
-    valid: np.ndarray
-    solve_time: np.ndarray
-    saturated: np.ndarray
-    q_target: np.ndarray
-    attrs: dict = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return len(self.states)
-
-    @property
-    def key(self) -> EpisodeKey:
-        a = self.attrs
-        return (str(a.get("origin", "expert")), int(a.get("round", 0)), int(a.get("seed", 0)), int(self.index))
-
-
-def _key(head: dict, g: h5py.Group) -> EpisodeKey:
-    origin = str(g.attrs.get("origin", head.get("origin", "expert")))
-    rnd = int(g.attrs.get("round", head.get("round", 0)))
-    return origin, rnd, int(g.attrs.get("seed", head["seed"])), int(g.attrs.get("index", -1))
-
-
-def describe_key(key: EpisodeKey) -> str:
-    origin, rnd, seed, index = key
-    label = {"dagger": f" round {rnd}", "relabel": f" copy {rnd}"}.get(origin, "")
-    return f"{origin}{label} seed {seed} episode {index}"
-
-
-# ---------------------------------------------------------------------- writing
-# what a file must share with the run that resumes it
-RESUME_KEYS = ("schema_version", "robot_sha256", "seed", "origin", "round", "profile", "profile_params")
-RESUME_KEYS += ("actuation", "shard", "episodes_planned", "expert_params", "control_period", "site")
-
-
-def resume_mismatch(attrs, header: dict) -> str | None:
-    """Why a file with header ``attrs`` cannot be resumed by a run writing ``header`` (None: it can)."""
-    for key in RESUME_KEYS:
-        have = attrs.get(key, OPTIONAL_FILE_ATTRS.get(key))
-        want = header.get(key, OPTIONAL_FILE_ATTRS.get(key))
-        if have is None or str(have) != str(want):
-            return f"its {key} is {have} but this run asks for {want}"
-    return None
-
-
-class DatasetWriter:
-    """Appends episodes to one HDF5 file, crash-safely.
-
-    Args:
-        path: the file.
-        header: file attributes (see ``FILE_ATTRS``); checked against the file on resume.
-        resume: continue an existing file instead of creating a new one.
-    """
-
-    def __init__(self, path: str | Path, header: dict, resume: bool = False):
-        self.path = Path(path)
-        if self.path.exists() and not resume:
-            raise DatasetError(f"{self.path} exists: pass --resume to complete it, or choose another --out")
-        if resume and self.path.exists():
-            try:
-                self._f = h5py.File(self.path, "a")
-            except OSError as exc:
-                raise DatasetError(f"cannot resume {self.path}: not a readable HDF5 file ({exc})") from exc
-            self._check_resume_header(header)
-            if PARTIAL in self._f:
-                del self._f[PARTIAL]  # an episode that was being written when the writer died
-                self._f.flush()
-        else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = h5py.File(self.path, "w")
-            header = dict(header)
-            assets = header.pop(ASSETS, "") or ""
-            if assets:  # can exceed HDF5's 64 KB attribute limit: a dataset
-                self._f.create_dataset(ASSETS, data=np.frombuffer(str(assets).encode(), dtype=np.uint8))
-            for key, value in header.items():
-                self._f.attrs[key] = value
-            self._f.attrs["complete"] = False
-            self._f.create_group(EPISODES)
-            self._f.create_group(SKIPPED)
-            self._f.flush()
-
-    def _check_resume_header(self, header: dict) -> None:
-        why = resume_mismatch(self._f.attrs, header)
-        if why is not None:
-            self._f.close()
-            raise DatasetError(f"cannot resume {self.path}: {why}")
-
-    def done_indices(self) -> set[int]:
-        """Episode indices already written or skipped."""
-        return {int(k) for k in self._f[EPISODES]} | {int(k) for k in self._f[SKIPPED]}
-
-    def write_episode(self, rec: EpisodeRecord, name: str | None = None) -> None:
-        """Write ``rec`` as ``/episodes/<name>`` (the 6-digit index by default; files whose
-        episodes share indices, such as relabelled copies of several seeds, name them otherwise)."""
-        name = name or episode_name(rec.index)
-        partial = self._f.require_group(PARTIAL)
-        if name in partial:
-            del partial[name]
-        g = partial.create_group(name)
-        for key, (dtype, _) in STEP_FIELDS.items():
-            # contiguous (no chunking, no compression): episodes are read whole, and float noise
-            # barely compresses; small contiguous datasets are the fastest to read back
-            g.create_dataset(key, data=np.asarray(getattr(rec, key)).astype(dtype))
-        g.create_dataset("q_target", data=np.asarray(rec.q_target, dtype="float64"))
-        g.attrs["index"] = rec.index
-        for key, value in rec.attrs.items():
-            g.attrs[key] = value
-        self._f.move(f"{PARTIAL}/{name}", f"{EPISODES}/{name}")
-        self._f.flush()
-
-    def write_skipped(self, index: int, final_error: float, reason: str, attrs: dict | None = None) -> None:
-        g = self._f[SKIPPED].create_group(episode_name(index))
-        g.attrs.update({**(attrs or {}), "index": index, "final_error": final_error, "reason": reason})
-        self._f.flush()
-
-    def finish(self) -> None:
-        if PARTIAL in self._f:
-            del self._f[PARTIAL]
-        stops = stop_statistics([self._f])
-        self._f.attrs["stop_reasons"] = header_json(stops["stop_reasons"])
-        self._f.attrs["target_rejection"] = header_json(stops["target_rejection"])
-        self._f.attrs["complete"] = True
-        self._f.flush()
-
-    def close(self) -> None:
-        if self._f.id.valid:
-            self._f.close()
-
-    def __enter__(self) -> DatasetWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-# ---------------------------------------------------------------------- reading
 def resolve_paths(path: str | Path | Iterable[str | Path]) -> list[Path]:
     """One file, a list of files, or a directory of shard files (``*.h5``, sorted)."""
     if isinstance(path, (str, Path)):
@@ -389,7 +180,7 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
                 if not isinstance(g, h5py.Group):
                     raise DatasetError(f"{where}: not a group")
                 t = _check_episode(g, n, where)
-                key = _key(head, g)
+                key = episode_key(head, g)
                 if key in seen:
                     raise DatasetError(f"{where}: {describe_key(key)} also in {seen[key]}")
                 seen[key] = p
@@ -471,9 +262,5 @@ def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -
                     _check_episode(g, n, f"{p}:/{EPISODES}/{name}")
                 data = {key: g[key][()] for key in STEP_FIELDS}
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
-                attrs["origin"], attrs["round"], attrs["seed"], _ = _key(head, g)
+                attrs["origin"], attrs["round"], attrs["seed"], _ = episode_key(head, g)
                 yield EpisodeRecord(index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data)
-
-
-def header_json(obj: dict) -> str:
-    return json.dumps(obj, sort_keys=True)
