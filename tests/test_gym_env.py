@@ -204,3 +204,27 @@ def test_the_example_runs_an_exported_policy(paper_robot, tmp_path, monkeypatch,
     res = evaluate(paper_robot, partial(load_exported, folder, "numpy"), cfg, latency_decisions=0)
     for ep in res.episodes:
         assert f"episode {ep.index}: final error {100 * ep.final_error:.4f} cm" in out
+
+
+def test_registration_is_lazy_and_lightning_free():
+    """``import mpc_clone.envs`` registers the id without importing the environment (MuJoCo, the
+    core); making and running it imports neither Lightning, torch nor MLflow."""
+    import subprocess
+
+    code = (
+        "import sys, gymnasium as gym\n"
+        "import mpc_clone.envs\n"
+        "assert 'mpc_clone.envs.reach' not in sys.modules and 'mujoco' not in sys.modules\n"
+        "env = gym.make('mpc_clone/Reach-v0', steps=2)\n"
+        "env.reset(seed=0); env.step(env.unwrapped.expert_action())\n"
+        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'lightning', 'torch', 'mlflow'})\n"
+        "print(heavy)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() == "[]"
+
+
+def test_the_module_prefixed_id_imports_the_module(paper_robot):
+    env = gym.make(f"mpc_clone.envs:{REACH_ID}", robot=paper_robot, steps=2)
+    assert env.unwrapped.robot is paper_robot

@@ -167,3 +167,15 @@ def test_bad_input_is_one_clear_error(exported, registered, tmp_path):
     with pytest.raises(InputError, match="no manifest.json"):
         log_policy_model(tmp_path, exported["run_id"], uri)
     assert not any((tmp_path / "mlflow-models").glob(".*"))  # no half-downloaded folder left behind
+
+
+def test_the_modules_are_lightning_free():
+    """The registry and LeRobot modules import neither Lightning nor torch (MLflow only when used)."""
+    code = (
+        "import sys\n"
+        "import mpc_clone.model_registry, mpc_clone.lerobot_format\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'lightning', 'torch', 'mlflow'}))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() == "[]"
