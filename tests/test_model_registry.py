@@ -20,7 +20,9 @@ from mpc_clone.core.exported import load_exported
 from mpc_clone.model_registry import (
     DEFAULT_TRACKING_URI,
     ModelURIError,
+    check_register,
     is_model_uri,
+    log_checkpoint_export,
     log_policy_model,
     resolve_policy_uri,
 )
@@ -167,6 +169,23 @@ def test_bad_input_is_one_clear_error(exported, registered, tmp_path):
     with pytest.raises(InputError, match="no manifest.json"):
         log_policy_model(tmp_path, exported["run_id"], uri)
     assert not any((tmp_path / "mlflow-models").glob(".*"))  # no half-downloaded folder left behind
+
+
+def test_the_export_commands_helpers(exported, tmp_path):
+    """`export --register` checks before any work, then logs on the checkpoint's run."""
+    meta = {"mlflow_run_id": exported["run_id"], "mlflow_tracking_uri": exported["uri"]}
+    with pytest.raises(InputError, match="records no MLflow run"):
+        check_register({}, ("numpy",), "x")
+    with pytest.raises(InputError, match="add numpy to --formats"):
+        check_register(meta, ("onnx",), "x")
+    with pytest.raises(InputError, match="needs a model name"):
+        check_register(meta, ("numpy",), " ")
+    check_register(meta, ("numpy", "onnx"), "x")
+    check_register({}, ("onnx",), None)  # nothing to register: nothing to check
+    assert log_checkpoint_export({}, exported["dir"]) is None  # no run: the export stays a folder
+    info = log_checkpoint_export(meta, exported["dir"], register="ckpt-policy")
+    assert info["registered_uri"] == "models:/ckpt-policy/1" and info["run_id"] == exported["run_id"]
+    assert log_checkpoint_export(meta, exported["dir"])["version"] is None  # logged on the run, not registered
 
 
 def test_the_modules_are_lightning_free():

@@ -192,6 +192,30 @@ def log_policy_model(
     }
 
 
+def check_register(meta: dict[str, Any], formats: tuple[str, ...], register: str | None) -> None:
+    """What ``mpc-clone export CKPT --register NAME`` checks before any work: the checkpoint has an
+    MLflow run to log on, and the export includes the NumPy form the model runs."""
+    if register is None:
+        return
+    if not str(register).strip():
+        raise InputError("--register needs a model name")
+    if not (meta.get("mlflow_run_id") and meta.get("mlflow_tracking_uri")):
+        raise InputError("--register: the checkpoint records no MLflow run (not written by `mpc-clone fit`)")
+    if "numpy" not in formats:
+        raise InputError("--register: the MLflow model runs the NumPy form; add numpy to --formats")
+
+
+def log_checkpoint_export(meta: dict[str, Any], export_dir: str | Path, register: str | None = None) -> dict | None:
+    """After ``mpc-clone export``: the export as an MLflow model on its checkpoint's run (and a
+    registered version with ``register``); ``None`` when the checkpoint has no run or the export
+    no NumPy form and nothing is to be registered (:func:`check_register` refused those before)."""
+    run_id, uri = meta.get("mlflow_run_id"), meta.get("mlflow_tracking_uri")
+    if register is None and not (run_id and uri and (Path(export_dir) / FILES["numpy"]).is_file()):
+        return None
+    check_register(meta, ("numpy",) if (Path(export_dir) / FILES["numpy"]).is_file() else (), register)
+    return log_policy_model(export_dir, run_id, uri, register)
+
+
 def _model_version(client, uri: str, body: str, registry: str):
     """The registry's model version that ``models:/`` + ``body`` names (None for a model id)."""
     from mlflow.exceptions import MlflowException
