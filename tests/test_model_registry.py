@@ -47,7 +47,7 @@ def exported(tiny_dataset, tmp_path_factory):
     args += ["--trainer.logger.init_args.tracking_uri", uri]
     cli = cli_main(args + FIT)
     ckpt = cli.trainer.checkpoint_callback.best_model_path
-    out = root / "export"
+    out = root / "tiny_export"  # any folder name (MLflow would name the model's artifact after it)
     export(ckpt, out, parity_decisions=150, log_to_mlflow=False)
     meta = checkpoint_meta(ckpt)
     assert meta["mlflow_tracking_uri"] == uri

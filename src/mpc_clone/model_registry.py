@@ -157,12 +157,14 @@ def log_policy_model(
             before = client.get_run(run_id).info
         except MlflowException as exc:
             raise InputError(f"MLflow run {run_id!r} not found in {tracking_uri} ({exc.error_code})") from exc
-        try:
+        stage = Path(tempfile.mkdtemp(prefix="mpc-clone-model-"))
+        try:  # MLflow names the artifact's folder after its source: stage the export as <stage>/export
+            shutil.copytree(folder, stage / EXPORT_ARTIFACT)
             with mlflow.start_run(run_id=run_id):
                 info = mlflow.pyfunc.log_model(
                     name=name,
                     python_model=str(MODEL_CODE),
-                    artifacts={EXPORT_ARTIFACT: str(folder)},
+                    artifacts={EXPORT_ARTIFACT: str(stage / EXPORT_ARTIFACT)},
                     code_paths=[numpy_policy.__file__],
                     signature=signature(manifest["input_dim"], manifest["output_dim"]),
                     input_example=example,
@@ -171,6 +173,7 @@ def log_policy_model(
                     registered_model_name=register,
                 )
         finally:  # start_run/end_run marked the run running, then finished: restore what it was
+            shutil.rmtree(stage, ignore_errors=True)
             if before.status == "RUNNING":
                 client.update_run(run_id, status="RUNNING")
             else:
@@ -205,7 +208,9 @@ def check_register(meta: dict[str, Any], formats: tuple[str, ...], register: str
         raise InputError("--register: the MLflow model runs the NumPy form; add numpy to --formats")
 
 
-def log_checkpoint_export(meta: dict[str, Any], export_dir: str | Path, register: str | None = None) -> dict | None:
+def log_checkpoint_export(
+    meta: dict[str, Any], export_dir: str | Path, register: str | None = None, name: str = "policy"
+) -> dict | None:
     """After ``mpc-clone export``: the export as an MLflow model on its checkpoint's run (and a
     registered version with ``register``); ``None`` when the checkpoint has no run or the export
     no NumPy form and nothing is to be registered (:func:`check_register` refused those before)."""
@@ -213,7 +218,20 @@ def log_checkpoint_export(meta: dict[str, Any], export_dir: str | Path, register
     if register is None and not (run_id and uri and (Path(export_dir) / FILES["numpy"]).is_file()):
         return None
     check_register(meta, ("numpy",) if (Path(export_dir) / FILES["numpy"]).is_file() else (), register)
-    return log_policy_model(export_dir, run_id, uri, register)
+    return log_policy_model(export_dir, run_id, uri, register, name=name)
+
+
+def export_folder_of(model_dir: Path) -> Path:
+    """The export folder inside a downloaded model: the ``export`` artifact its MLmodel names
+    (``artifacts/export`` for models this module logs)."""
+    import yaml
+
+    try:
+        mlmodel = yaml.safe_load((model_dir / "MLmodel").read_text())
+        rel = mlmodel["flavors"]["python_function"]["artifacts"][EXPORT_ARTIFACT]["path"]
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        rel = f"artifacts/{EXPORT_ARTIFACT}"
+    return model_dir / rel
 
 
 def _model_version(client, uri: str, body: str, registry: str):
@@ -251,7 +269,8 @@ def resolve_policy_uri(uri: str, tracking_uri: str | None = None, cache_dir: str
             a registry rebuilt with the same names never serves a stale copy.
 
     Returns:
-        The folder (``<model>/artifacts/export``), as ``mpc-clone export`` wrote it.
+        The export folder inside the model (``<model>/artifacts/export``), as ``mpc-clone export``
+        wrote it.
     """
     if not is_model_uri(uri) or len(uri) <= len("models:/"):
         raise ModelURIError(f"{uri!r} is not an MLflow model URI (models:/NAME/VERSION)")
@@ -269,12 +288,14 @@ def resolve_policy_uri(uri: str, tracking_uri: str | None = None, cache_dir: str
         key = hashlib.sha256(f"{tracking_uri}\n{source}".encode()).hexdigest()[:20]
         root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         dst = root / "mlflow-models" / key
-        if not (dst / "artifacts" / EXPORT_ARTIFACT / MANIFEST).is_file():
+        if not (dst / "MLmodel").is_file() or not (export_folder_of(dst) / MANIFEST).is_file():
             dst.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=dst.parent))
             try:
-                mlflow.artifacts.download_artifacts(download, dst_path=str(tmp), tracking_uri=tracking_uri)
-                if not (tmp / "artifacts" / EXPORT_ARTIFACT / MANIFEST).is_file():
+                mlflow.artifacts.download_artifacts(
+                    download, dst_path=str(tmp), tracking_uri=tracking_uri, registry_uri=tracking_uri
+                )
+                if not (export_folder_of(tmp) / MANIFEST).is_file():
                     raise ExportError(f"{uri} holds no {EXPORT_ARTIFACT}/{MANIFEST}: not a policy logged by mpc-clone")
                 shutil.rmtree(dst, ignore_errors=True)
                 os.replace(tmp, dst)  # whole or not at all
@@ -282,6 +303,6 @@ def resolve_policy_uri(uri: str, tracking_uri: str | None = None, cache_dir: str
                 raise ModelURIError(f"{uri}: download from {tracking_uri} failed ({exc.error_code})") from exc
             finally:
                 shutil.rmtree(tmp, ignore_errors=True)
-    folder = dst / "artifacts" / EXPORT_ARTIFACT
+    folder = export_folder_of(dst)
     read_manifest(folder)  # the checks every export folder passes
     return folder
