@@ -120,6 +120,31 @@ def test_the_registered_model_predicts_the_numpy_runtimes_actions(exported, regi
         model.predict(np.zeros((2, 8), np.float32))
 
 
+def test_a_recurrent_policy_keeps_its_hidden_state_between_calls(exported, tmp_path):
+    """One predict per control step of the same episodes; params={"reset": True} starts new ones."""
+    from tests.test_gym_env import tiny_export
+
+    folder = tiny_export(tmp_path / "gru", "gru", "cartesian_error", 3)
+    info = log_policy_model(folder, exported["run_id"], exported["uri"], register="tiny-gru")
+    mlflow.set_tracking_uri(exported["uri"])
+    mlflow.set_registry_uri(exported["uri"])
+    try:
+        model = mlflow.pyfunc.load_model(info["registered_uri"])
+    finally:
+        mlflow.set_tracking_uri(DEFAULT_TRACKING_URI)
+        mlflow.set_registry_uri(DEFAULT_TRACKING_URI)
+    steps = np.random.default_rng(1).normal(0, 0.5, (6, 2, 12)).astype(np.float32)
+    runtime = load_exported(folder, "numpy")
+    for _ in range(2):  # twice: the reset really clears the state
+        runtime.reset(2)
+        got = [model.predict(x, params={"reset": t == 0}) for t, x in enumerate(steps)]
+        want = [runtime(x) for x in steps]
+        np.testing.assert_array_equal(np.stack(got), np.stack(want))
+    first = model.predict(steps[0], params={"reset": True})
+    np.testing.assert_array_equal(first, got[0])
+    assert not np.array_equal(model.predict(steps[0]), first)  # the same input, a moved-on hidden state
+
+
 def test_the_model_loads_with_mlflow_and_numpy_only(exported, registered, tmp_path):
     """A fresh process that cannot import mpc_clone loads the registered version and predicts."""
     code = (
