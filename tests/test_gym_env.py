@@ -180,8 +180,9 @@ def test_a_failing_policy_fails_the_same_way(paper_robot, tmp_path):
 def test_bad_input_is_one_clear_error(paper_robot, tmp_path):
     with pytest.raises(InputError, match="protocol"):
         gym.make(REACH_ID, protocol="sideways")
-    with pytest.raises(InputError, match="render_mode"):
-        gym.make(REACH_ID, render_mode="human")
+    with pytest.warns(UserWarning, match="not in the possible render_modes"):  # gymnasium's, before ours
+        with pytest.raises(InputError, match="render_mode"):
+            gym.make(REACH_ID, render_mode="human")
     with pytest.raises(InputError, match="robot MJCF not found"):
         gym.make(REACH_ID, robot=tmp_path / "none.xml")
     env = gym.make(REACH_ID, robot=paper_robot, steps=2)
