@@ -31,6 +31,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from mpc_clone.core.interrupts import deferred, solver_interrupted
+
 
 @dataclass(frozen=True)
 class MPCParams:
@@ -187,7 +189,8 @@ class LinearMPC:
         tau_lo: np.ndarray | None = None,
         tau_hi: np.ndarray | None = None,
     ) -> MPCSolution:
-        """Solve from state ``x0`` (2n,) towards ``x_ref`` (2n,).
+        """Solve from state ``x0`` (2n,) towards ``x_ref`` (2n,). A Ctrl-C during the solve is
+        raised when it ends (:func:`~mpc_clone.core.interrupts.deferred`), never an unsolved step.
 
         Args:
             x0: current ``[q, qd]``.
@@ -197,6 +200,17 @@ class LinearMPC:
             tau_lo: lower bound (n,); unbounded when ``None``.
             tau_hi: upper bound (n,); unbounded when ``None``.
         """
+        with deferred():
+            return self._solve(x0, x_ref, torque_map, tau_lo, tau_hi)
+
+    def _solve(
+        self,
+        x0: np.ndarray,
+        x_ref: np.ndarray,
+        torque_map: np.ndarray | None,
+        tau_lo: np.ndarray | None,
+        tau_hi: np.ndarray | None,
+    ) -> MPCSolution:
         n, p = self.n, self.params
         t0 = time.perf_counter()
         q_vec = self._grad_map @ np.concatenate([x0, x_ref])
@@ -256,6 +270,10 @@ class LinearMPC:
                 y=np.concatenate([y_prev[m:], y_prev[-m:]]) if kind == "identity" else None,
             )
         res = solver.solve(raise_error=False)
+        if int(res.info.status_val) == int(osqp.SolverStatus.OSQP_SIGINT):
+            # OSQP's own SIGINT handler caught a Ctrl-C (one sent to another thread of this process
+            # while SIGINT is deferred here): it ends the command, never an unsolved step or a label
+            solver_interrupted("an MPC solve was interrupted (Ctrl-C)")
         if int(res.info.status_val) != int(osqp.SolverStatus.OSQP_SOLVED):
             self._prev.pop(kind, None)
             return None, str(res.info.status), int(res.info.iter)

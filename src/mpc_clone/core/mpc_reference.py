@@ -13,6 +13,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from mpc_clone.core.interrupts import deferred, solver_interrupted
 from mpc_clone.core.mpc import MPCParams, MPCSolution, cost_weights, double_integrator
 
 # OSQP settings of the two variants. "paper": what the original code ran (CasADi's OSQP plugin
@@ -87,8 +88,11 @@ class ReferenceMPC:
         opti.set_value(self._tmap, np.eye(n) if torque_map is None else torque_map)
         opti.set_value(self._lo, np.full(n, -big) if tau_lo is None else tau_lo)
         opti.set_value(self._hi, np.full(n, big) if tau_hi is None else tau_hi)
-        sol = opti.solve()
+        with deferred():  # OSQP's own SIGINT handler never takes a Ctrl-C: it arrives after the solve
+            sol = opti.solve()
         stats = sol.stats()
+        if "interrupt" in str(stats.get("return_status", "")).lower():  # OSQP caught Ctrl-C (CasADi's plugin)
+            solver_interrupted("a paper-style MPC solve was interrupted (Ctrl-C)")
         plan = np.asarray(sol.value(self._u), dtype=float).reshape(n, -1).T
         elapsed = time.perf_counter() - t0
         solved = bool(stats.get("success", False))

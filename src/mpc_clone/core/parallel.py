@@ -1,5 +1,7 @@
 """Worker processes shared by data generation, labelling and evaluation.
 
+Workers block SIGINT: Ctrl-C is the parent's to handle (it terminates the pool).
+
 ``forkserver`` where available, else ``spawn``: never a plain ``fork`` of a process that may hold
 torch, MLflow or Lightning threads (a forked child can deadlock on their locks). Whatever a worker
 needs (its initializer and its arguments) must therefore pickle: module-level functions, or
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import pickle
+import signal
 from collections.abc import Callable
 from multiprocessing.pool import Pool
 from typing import Any
@@ -33,6 +36,10 @@ def one_thread() -> None:
 
 
 def _init(initializer: Callable[..., None] | None, args: tuple) -> None:
+    # Ctrl-C reaches the whole foreground process group: the parent alone handles it (and ends
+    # the pool); a worker never sees it, so it prints no traceback and no native solver in it
+    # (OSQP installs its own handler while it solves) catches it
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     one_thread()
     if initializer is not None:
         initializer(*args)
