@@ -95,7 +95,7 @@ def test_broken_exports_are_one_clear_error(tmp_path):
     with pytest.raises(ExportError, match="not found"):
         load_exported(tmp_path / "missing")
     (tmp_path / "policy.npz").write_bytes(b"")
-    with pytest.raises(ExportError, match="has no manifest.json"):
+    with pytest.raises(ExportError, match=r"no manifest.json in .* \(not an export\?"):
         load_exported(tmp_path)
     folder = _export(tmp_path / "ok", mlp_arrays())
     (folder / "policy.onnx").unlink()

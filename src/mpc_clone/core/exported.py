@@ -401,7 +401,7 @@ def read_manifest(path: str | Path) -> tuple[dict[str, Any], Path]:
         raise ExportError(f"exported policy not found: {path}")
     m = folder / MANIFEST
     if not m.is_file():
-        raise ExportError(f"{folder} has no {MANIFEST}: not a policy written by `mpc-clone export`")
+        raise ExportError(f"no {MANIFEST} in {folder} (not an export? `mpc-clone export` writes one)")
     try:
         manifest = json.loads(m.read_text())
     except json.JSONDecodeError as exc:
@@ -516,7 +516,11 @@ def load_exported(path: str | Path, fmt: str | None = None, robot: Any = None, n
         raise ExportError(f"unknown export format {fmt!r} (known: {tuple(RUNTIMES)})")
     if not (folder / FILES[fmt]).is_file():
         raise ExportError(f"{folder} has no {FILES[fmt]} (the {fmt} form of the policy)")
-    return RUNTIMES[fmt](folder, manifest, name)
+    try:
+        return RUNTIMES[fmt](folder, manifest, name)
+    except Exception as exc:  # onnxruntime, torch.jit and numpy each raise their own types on a bad file
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise ExportError(f"{folder / FILES[fmt]} cannot be loaded as a {fmt} policy (corrupt?): {first}") from exc
 
 
 def is_exported(path: str | Path) -> bool:
