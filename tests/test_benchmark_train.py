@@ -10,7 +10,7 @@ import pytest
 import torch
 from rich.console import Console
 
-from mpc_clone.workflows.benchmark_train import bench_train
+from mpc_clone.workflows.benchmark.train import bench_train
 
 
 def test_bench_train_reports_both_sides_and_their_ratio(tiny_dataset):

@@ -2,7 +2,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mpc_clone.workflows.benchmark_expert import FAST_BOX_ROW, FAST_ROW, PAPER_ROW, STRICT_ROW, bench_expert
+from mpc_clone.workflows.benchmark.expert import FAST_BOX_ROW, FAST_ROW, PAPER_ROW, STRICT_ROW, bench_expert
 from mpc_clone.workflows.cli import main
 
 

@@ -10,7 +10,7 @@ import pytest
 from mpc_clone.core.evaluation import EvalConfig, evaluate
 from mpc_clone.core.exported import ExportError, load_exported
 from mpc_clone.lightning_modules.closed_loop import load_checkpoint_policy
-from mpc_clone.workflows.benchmark_latency import bench_latency
+from mpc_clone.workflows.benchmark.latency import bench_latency
 from mpc_clone.workflows.cli import main
 from mpc_clone.workflows.export import export
 from mpc_clone.workflows.train_cli import cli_main, config_path
@@ -127,7 +127,7 @@ def test_evaluation_uses_the_expert_the_policy_was_trained_against(checkpoints, 
     every field of it (not only the actuation), and ``--actuation`` overrides just that."""
     from mpc_clone.core.expert import ExpertSpec
     from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
-    from mpc_clone.workflows.evaluate_cli import resolve_controller
+    from mpc_clone.workflows.evaluate import resolve_controller
 
     ckpt = checkpoints["mlp_small"]
     header_spec = ExpertSpec.from_header(checkpoint_meta(ckpt))
@@ -149,6 +149,7 @@ def test_an_export_beyond_the_tolerance_is_refused(checkpoints, tmp_path):
     """float32 runtimes differ from PyTorch in the last bits: a tolerance below that refuses."""
     with pytest.raises(ExportError, match="not trustworthy"):
         export(checkpoints["mlp_small"], tmp_path / "x", parity_decisions=50, tolerance=1e-12, log_to_mlflow=False)
+    assert list(tmp_path.iterdir()) == []  # no half folder (the files were staged beside it)
 
 
 def test_the_exported_clamp_is_the_one_step_applies_even_when_unbounded():

@@ -18,10 +18,10 @@ TINY = {"paper_episodes": 12, "epochs": 1, "eval_big": 2, "eval_small": 2, "eval
 
 
 def _args(tmp, configs: str, name: str) -> list[str]:
+    budget = [a for k, v in TINY.items() for a in (f"--budget.{k.replace('_', '-')}", str(v))]  # the nested field
     return [
         "study", "--parts", "architectures", "--configs", configs, "--runs", "1", "--out", str(tmp / "docs"),
-        "--work", str(tmp / "work"), "--experiment", name, "--tracking-uri", f"sqlite:///{tmp}/mlflow.db",
-        "--budget-json", json.dumps(TINY),
+        "--work", str(tmp / "work"), "--experiment", name, "--tracking-uri", f"sqlite:///{tmp}/mlflow.db", *budget,
     ]  # fmt: skip
 
 

@@ -11,6 +11,7 @@ runtime treat it like any exported policy.
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mpc_clone.core.errors import Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.exported import FILES, ExportError
@@ -25,44 +27,39 @@ from mpc_clone.core.ik_data import ik_pairs
 from mpc_clone.core.observation import JOINT_GOAL_MODES
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.components.ik_head import BranchIK, fit_branch_ik
+from mpc_clone.workflows import options
 from mpc_clone.workflows.export import (
     PARITY_TOLERANCE,
     base_manifest,
+    float32,
+    fold_layers,
+    linear_layers,
     module_arrays,
     open_checkpoint,
+    render_export,
+    to_numpy,
     write_and_check,
 )
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
-    return t.detach().cpu().double().numpy()
-
-
 def ik_arrays(ik: BranchIK) -> dict[str, Any]:
-    """The learned IK as folded arrays: ``(p - m) / s`` into the first layers, each head's
-    ``y * std + mean`` into its last layer."""
-    m, s = _np(ik.p_mean), _np(ik.p_std)
+    """The learned IK as folded arrays (:func:`~mpc_clone.workflows.export.fold_layers`):
+    ``(p - m) / s`` into the first layers, each head's ``y * std + mean`` into its last layer."""
+    m, s = to_numpy(ik.p_mean), to_numpy(ik.p_std)
     out: dict[str, Any] = {}
 
     def mlp(prefix: str, net, y_mean=None, y_std=None) -> None:
-        linears = [layer for layer in net.layers if isinstance(layer, torch.nn.Linear)]
-        for i, lin in enumerate(linears):
-            w, b = _np(lin.weight), _np(lin.bias)
-            if i == 0:
-                b = b - w @ (m / s)
-                w = w / s[None, :]
-            if i == len(linears) - 1 and y_mean is not None:
-                w, b = w * y_std[:, None], b * y_std + y_mean
-            out[f"{prefix}w{i}"], out[f"{prefix}b{i}"] = w.T, b
+        for i, (w, b) in enumerate(fold_layers(linear_layers(net), m, s, y_mean, y_std)):
+            out[f"{prefix}w{i}"], out[f"{prefix}b{i}"] = w, b
 
     mlp("ik_gate_", ik.gate)
     for k, head in enumerate(ik.heads):
-        mlp(f"ik_head{k}_", head, _np(ik.y_mean[k]), _np(ik.y_std[k]))
+        mlp(f"ik_head{k}_", head, to_numpy(ik.y_mean[k]), to_numpy(ik.y_std[k]))
     out.update(
         ik_cols=np.array(ik.cols, dtype=np.int64),
-        ik_wrap=_np(ik.wrap).astype(bool),
-        ik_lower=_np(ik.lower),
-        ik_upper=_np(ik.upper),
+        ik_wrap=to_numpy(ik.wrap).astype(bool),
+        ik_lower=to_numpy(ik.lower),
+        ik_upper=to_numpy(ik.upper),
         ik_activation=np.array(ik.activation),
     )
     return out
@@ -100,6 +97,11 @@ def compose(
     """Train the learned IK for the checkpoint's arm and export the composed policy into ``out``."""
     t0 = time.perf_counter()
     out = Path(out)
+    if ik_samples < 100 or ik_epochs < 1 or workers < 1 or parity_decisions < 1:
+        raise ExportError(
+            f"--ik-samples must be >= 100 (got {ik_samples}), --ik-epochs and --workers >= 1 (got {ik_epochs},"
+            f" {workers}), parity decisions >= 1 (got {parity_decisions})"
+        )
     meta, module, robot, spec = open_checkpoint(checkpoint, out, formats)
     observation = str(module.hparams.observation)
     if observation not in JOINT_GOAL_MODES or module.recurrent or module.window != 1:
@@ -123,10 +125,7 @@ def compose(
         q_hat = ik(torch.as_tensor(held_p, dtype=torch.float32)).numpy().astype(float)
     err = np.array([np.linalg.norm(robot.fk(q) - p) for q, p in zip(q_hat, held_p, strict=True)])
     arrays = module_arrays(module) | ik_arrays(ik)
-    arrays.update(kind=np.array("composed"), goal=np.array(observation))
-    arrays = {
-        k: (v.astype(np.float32) if isinstance(v, np.ndarray) and v.dtype.kind == "f" else v) for k, v in arrays.items()
-    }
+    arrays = float32(arrays | {"kind": np.array("composed"), "goal": np.array(observation)})
     manifest = base_manifest(
         f"{Path(checkpoint).stem}+ik", arrays, "cartesian", 1, robot, spec, meta, checkpoint, formats
     )
@@ -157,5 +156,38 @@ def compose(
         expected = [reference(torch.from_numpy(o)).numpy() for o in episodes]
     against = "the PyTorch composition (BranchIK, then BCPolicy.step) on expert episodes of the validation seed"
     return write_and_check(
-        out, arrays, robot, manifest, episodes, expected, against, PARITY_TOLERANCE, meta, log_to_mlflow, t0
+        out, arrays, robot, manifest, episodes, expected, against, PARITY_TOLERANCE, meta, log_to_mlflow, t0, console
+    )
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", help="a joint_error or joint_target checkpoint written by fit")
+    p.add_argument("--out", required=True, help="directory to write (must not exist or be empty)")
+    p.add_argument("--ik-samples", type=int, default=20_000, help="IK solutions the learned IK trains on")
+    p.add_argument("--ik-epochs", type=int, default=60)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--formats", default="numpy,onnx,torchscript")
+    p.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
+
+
+def run(args: argparse.Namespace, console) -> None:
+    options.at_least(args.ik_samples, 100, "--ik-samples")
+    options.at_least(args.ik_epochs, 1, "--ik-epochs")
+    options.at_least(args.workers, 1, "--workers")
+    options.seed(args.seed)
+    formats = options.formats(args.formats, tuple(FILES))
+    try:
+        manifest = compose(
+            args.checkpoint, args.out, args.ik_samples, args.ik_epochs, args.seed, args.workers, formats,
+            log_to_mlflow=not args.no_mlflow, console=console,
+        )  # fmt: skip
+    except KeyboardInterrupt as exc:
+        raise Interrupted(f"nothing written to {args.out}") from exc
+    render_export(console, manifest, args.out)
+    ik = manifest["ik"]["held_out_fk_error_m"]
+    console.print(
+        f"learned IK: {manifest['ik']['branches']} branches, held-out FK error median"
+        f" {100 * ik['median']:.2f} cm, max {100 * ik['max']:.2f} cm"
+        f" ({manifest['ik']['held_out_targets']} targets)"
     )

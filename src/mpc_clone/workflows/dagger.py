@@ -31,16 +31,47 @@ from rich.table import Table
 
 from mpc_clone.core.dagger import CollectConfig, collect_round
 from mpc_clone.core.dataset import validate
-from mpc_clone.core.errors import InputError
+from mpc_clone.core.episodes import PROTOCOLS
+from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, evaluate
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+from mpc_clone.workflows import options
+
+SETTINGS_FLAG = "--settings"  # --config is the rounds' training config (documented before this file flag)
+PYTHON_ONLY = ("extra_args", "fit_options", "tags")  # fields for Python callers (the study), not flags
 
 
 @dataclass
 class DaggerSettings:
-    """Every field has a CLI flag (``mpc-clone dagger --help``)."""
+    """The settings of mpc-clone dagger: flags, and keys of a --settings YAML file.
+
+    The last three fields are for Python callers (the study) and have no flag.
+
+    Args:
+        checkpoint: the policy to start from (a checkpoint written by fit).
+        data: the demonstrations it was trained on (files or shard directories).
+        config: training config of every round (e.g. configs/mlp_deep.yaml).
+        out: directory of the round files (resumed if present).
+        rounds: DAgger rounds.
+        episodes: rollouts per round.
+        betas: the expert's share of each round's mixture (the last repeats), each in [0, 1].
+        seed: seed of the rollouts' targets, starts and mixture.
+        max_epochs: epochs of each round's fit.
+        warm_start: start each round from the selected weights.
+        val_episodes: validation episodes per protocol and round.
+        protocols: the protocols of the validation score (paper, random-start).
+        select_tolerance: success tolerance the selection uses, m.
+        patience: stop after this many rounds without improvement.
+        workers: worker processes of the rollouts and evaluations.
+        eval_episodes: episodes of each round's final (report-seed) evaluation.
+        experiment: MLflow experiment.
+        tracking_uri: MLflow store (default sqlite:///mlruns/mlflow.db).
+        extra_args: LightningCLI arguments appended to every round's fit.
+        fit_options: named options of every round's fit (see workflows/fit_command.py).
+        tags: tags of the parent run from its creation (a study's trial keys: a killed trial's run is found).
+    """
 
     checkpoint: str
     data: list[str]
@@ -61,11 +92,34 @@ class DaggerSettings:
     experiment: str = "dagger"
     tracking_uri: str | None = None
     extra_args: list[str] = field(default_factory=list)
-    # tags of the parent run from its creation (a study's trial keys: a killed trial's run is found)
+    fit_options: dict[str, Any] = field(default_factory=dict)
     tags: dict[str, str] = field(default_factory=dict)
 
     def beta(self, r: int) -> float:
         return self.betas[min(r - 1, len(self.betas) - 1)]
+
+    def check(self) -> None:
+        """Every value, the files it reads and the directory it writes, before any work."""
+        for flag in ("rounds", "episodes", "max_epochs", "val_episodes", "patience", "workers", "eval_episodes"):
+            options.at_least(getattr(self, flag), 1, f"--{flag.replace('_', '-')}")
+        options.seed(self.seed)
+        if not self.betas:
+            raise InputError("--betas needs at least one value in [0, 1]")
+        for b in self.betas:
+            options.fraction(b, "--betas")
+        options.positive(self.select_tolerance, "--select-tolerance")
+        bad = [p for p in self.protocols if p not in PROTOCOLS]
+        if bad or not self.protocols:
+            raise InputError(f"--protocols must be among {', '.join(PROTOCOLS)}; got {bad or 'none'}")
+        options.readable_file(self.config, "--config")
+        import yaml
+
+        try:
+            if not isinstance(yaml.safe_load(Path(self.config).read_text()), dict):
+                raise InputError(f"--config {self.config}: not a YAML mapping of fit settings")
+        except yaml.YAMLError as exc:
+            raise InputError(f"--config {self.config}: not valid YAML ({' '.join(str(exc).split())[:200]})") from exc
+        options.writable_dir(self.out, "--out")
 
 
 def validation_score(robot: Robot, ckpt: str, spec: ExpertSpec, s: DaggerSettings) -> dict[str, Any]:
@@ -83,19 +137,16 @@ def validation_score(robot: Robot, ckpt: str, spec: ExpertSpec, s: DaggerSetting
 
 
 def _fit(s: DaggerSettings, paths: list[str], r: int, parent: str | None, observation: str, init: str | None) -> str:
+    from mpc_clone.workflows.fit_command import fit_command
     from mpc_clone.workflows.train_cli import cli_main
 
-    args = ["fit", "--config", s.config, "--data.path", json.dumps(paths), "--data.observation", observation]
-    args += ["--trainer.max_epochs", str(s.max_epochs), "--trainer.callbacks.episodes", str(s.eval_episodes)]
-    args += ["--trainer.logger.init_args.experiment_name", s.experiment]
-    args += ["--trainer.logger.init_args.run_name", f"dagger round {r}"]
     tags = {"dagger_round": str(r)} | ({"mlflow.parentRunId": parent} if parent else {})
-    args += ["--trainer.logger.init_args.tags", json.dumps(tags)]
-    if s.tracking_uri:
-        args += ["--trainer.logger.init_args.tracking_uri", s.tracking_uri]
-    if init is not None:
-        args += ["--trainer.callbacks+=mpc_clone.callbacks.WarmStart", f"--trainer.callbacks.checkpoint={init}"]
-    cli = cli_main(args + list(s.extra_args))
+    args = fit_command(
+        [s.config], paths, observation=observation, max_epochs=s.max_epochs, eval_episodes=s.eval_episodes,
+        experiment=s.experiment, run_name=f"dagger round {r}", tags=tags, tracking_uri=s.tracking_uri,
+        warm_start=init, **s.fit_options, extra=s.extra_args,
+    )  # fmt: skip
+    cli = cli_main(args)
     best = cli.trainer.checkpoint_callback.best_model_path
     return best or cli.trainer.checkpoint_callback.last_model_path
 
@@ -145,10 +196,13 @@ class ParentRun:
         self.client.set_tag(self.run_id, "selected_checkpoint", selected["checkpoint"])
         self.client.set_terminated(self.run_id)
 
+    def fail(self, exc: BaseException) -> None:
+        """End the run as KILLED (interrupted) or FAILED, never left RUNNING."""
+        self.client.set_terminated(self.run_id, "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
+
 
 def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
-    if s.rounds < 1 or s.episodes < 1:
-        raise InputError(f"--rounds and --episodes must be >= 1, got {s.rounds} and {s.episodes}")
+    s.check()
     t0 = time.perf_counter()
     meta = checkpoint_meta(s.checkpoint)
     info = validate(s.data)
@@ -158,8 +212,28 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
     robot = Robot.from_header(head)
     spec = ExpertSpec.from_header(head)
     observation = str(meta.get("observation", "cartesian"))
-    labels = info.valid_samples
     parent = ParentRun(s)
+    try:
+        result = _rounds(console, s, robot, spec, observation, info.valid_samples, parent)
+    except BaseException as exc:
+        parent.fail(exc)
+        if isinstance(exc, KeyboardInterrupt):
+            raise Interrupted(
+                f"the finished round files in {s.out} are kept (rerun the same command to resume); MLflow run"
+                f" {parent.run_id} ended KILLED"
+            ) from exc
+        raise
+    console.print(
+        f"selected: round {result['selected']['round']} ({result['selected']['checkpoint']}),"
+        f" {result['selected']['labels']} expert labels; {time.perf_counter() - t0:.0f} s. MLflow parent run"
+        f" {parent.run_id} in experiment '{s.experiment}'."
+    )
+    return result
+
+
+def _rounds(
+    console: Console, s: DaggerSettings, robot: Robot, spec: ExpertSpec, observation: str, labels: int, parent
+) -> dict[str, Any]:
     out = Path(s.out)
     selected = {"round": 0, "checkpoint": s.checkpoint, "labels": labels}
     selected["val"] = validation_score(robot, s.checkpoint, spec, s)
@@ -194,11 +268,17 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
             break
     brief = {"round": selected["round"], "checkpoint": selected["checkpoint"], "labels": selected["labels"]}
     parent.finish(history, brief)
-    console.print(
-        f"selected: round {selected['round']} ({selected['checkpoint']}), {selected['labels']} expert labels;"
-        f" {time.perf_counter() - t0:.0f} s. MLflow parent run {parent.run_id} in experiment '{s.experiment}'."
-    )
     return {"history": history, "selected": brief, "parent_run_id": parent.run_id}
+
+
+def main(argv: list[str], console: Console) -> None:
+    """``mpc-clone dagger ...``: the settings from the flags (and ``--settings FILE``), then the rounds."""
+    from mpc_clone.workflows.settings_parser import parse_settings, settings_parser
+
+    parser = settings_parser(
+        DaggerSettings, "mpc-clone dagger", __doc__.split("\n\n")[0], SETTINGS_FLAG, skip=PYTHON_ONLY
+    )
+    run_dagger(console, parse_settings(parser, DaggerSettings, argv, skip=PYTHON_ONLY))
 
 
 def _brief(val: dict[str, Any]) -> dict[str, Any]:

@@ -14,57 +14,109 @@ from pathlib import Path
 
 from rich.console import Console
 
-from mpc_clone.callbacks.tracking import default_tracking_uri
+from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.generation import PROFILES
-from mpc_clone.core.robot import Robot
-from mpc_clone.workflows.data_cli import run_generate
+from mpc_clone.core.observation import OBS_MODES
+from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot
+from mpc_clone.workflows import options
+from mpc_clone.workflows.generate import run_generate
 
 
 @dataclass
 class DemoSettings:
-    """The embedded default; every field has a CLI flag."""
+    """The settings of mpc-clone demo (its embedded default): flags, and keys of a --config YAML file.
+
+    Args:
+        data: the dataset to make (reused, or completed, when it is there).
+        episodes: expert episodes of the dataset (400: 60,000 labelled steps).
+        dart_noise: DART noise on the executed action, rad/s^2 (0: plain expert rollouts; the label
+            is the MPC's clean action at the visited state; 1.0 measured 0.99-1.01x the expert's
+            mean final error with this recipe).
+        seed: seed of the data's targets and starts.
+        workers: worker processes of the data and the evaluation.
+        max_epochs: epochs of the fit.
+        eval_episodes: closed-loop episodes of the final evaluation (report seed 0).
+        observation: the policy's input; joint_error ([q, qd, q_des - q], IK once per target) is
+            the recipe measured best in closed loop (README "Fidelity"), cartesian the paper's.
+        experiment: MLflow experiment.
+        tracking_uri: MLflow store (default sqlite:///mlruns/mlflow.db).
+        robot: MJCF arm (default: the paper's 3-DOF arm).
+        site: end-effector site name.
+        joints: the arm's joints (default: every actuated hinge on the chain to the site).
+        non_arm: actuated joints that are not the arm's: hold (their own actuator) or free.
+    """
 
     data: str = "data/demo.h5"
-    episodes: int = 400  # 60,000 labelled steps
-    # DART: noise on the executed action (rad/s^2), the label the MPC's clean action at the visited
-    # state; measured with the recipe below: 0.99-1.01x the expert's mean final error
+    episodes: int = 400
     dart_noise: float = 1.0
     seed: int = 0
     workers: int = 2
     max_epochs: int = 15
     eval_episodes: int = 200
-    # joint_error ([q, qd, q_des - q], IK once per target) with the base config's cosine decay and
-    # no input noise is the recipe measured best in closed loop (README "Fidelity"); the paper's
-    # own input is "cartesian"
     observation: str = "joint_error"
     experiment: str = "demo"
     tracking_uri: str | None = None
+    robot: str | None = None
+    site: str = "ee_site"
+    joints: list[str] | None = None
+    non_arm: str = DEFAULT_NON_ARM
+
+    def check(self) -> Robot:
+        """Every value and the dataset's place, before any work; returns the robot."""
+        for flag in ("episodes", "workers", "max_epochs", "eval_episodes"):
+            options.at_least(getattr(self, flag), 1, f"--{flag.replace('_', '-')}")
+        options.seed(self.seed)
+        options.non_negative(self.dart_noise, "--dart-noise")
+        if self.observation not in OBS_MODES:
+            raise InputError(f"--observation must be one of {', '.join(OBS_MODES)}, got {self.observation!r}")
+        if self.non_arm not in NON_ARM_MODES:
+            raise InputError(f"--non-arm must be one of {', '.join(NON_ARM_MODES)}, got {self.non_arm!r}")
+        options.writable_file(self.data, "--data", overwrite=True)  # there already: resumed
+        return Robot(self.robot, site=self.site, joints=options.joint_names(self.joints), non_arm=self.non_arm)
 
 
-def run_demo(console: Console, robot: Robot, s: DemoSettings) -> dict:
+def main(argv: list[str], console: Console) -> None:
+    """``mpc-clone demo ...``: the settings from the flags (and ``--config FILE``), then the demo."""
+    from mpc_clone.workflows.settings_parser import parse_settings, settings_parser
+
+    parser = settings_parser(DemoSettings, "mpc-clone demo", __doc__.split("\n\n")[0])
+    run_demo(console, parse_settings(parser, DemoSettings, argv))
+
+
+def run_demo(console: Console, s: DemoSettings) -> dict:
     from mpc_clone.callbacks import ClosedLoopEvalCallback
-    from mpc_clone.workflows.evaluate_cli import render_table
+    from mpc_clone.callbacks.tracking import default_tracking_uri
+    from mpc_clone.core import interrupts
+    from mpc_clone.workflows.evaluate import render_table
+    from mpc_clone.workflows.fit_command import fit_command
     from mpc_clone.workflows.train_cli import cli_main, config_path
 
+    robot = s.check()
     t0 = time.perf_counter()
     console.rule("[bold]1/3 expert demonstrations")
     path = Path(s.data)
     profile = replace(PROFILES["coverage"], dart_noise=s.dart_noise)
-    run_generate(
-        console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers, resume=path.exists(),
-        profile=profile,
-    )  # fmt: skip
+    try:
+        run_generate(
+            console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers, resume=path.exists(),
+            profile=profile,
+        )  # fmt: skip
+    except Interrupted as exc:
+        raise Interrupted(f"{exc} (the demo resumes its data when run again)") from exc
     t_data = time.perf_counter() - t0
 
     console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
-    args = ["fit", "--config", config_path("mlp_deep"), "--data.path", str(path)]
-    args += ["--trainer.max_epochs", str(s.max_epochs), "--trainer.callbacks.episodes", str(s.eval_episodes)]
-    args += ["--trainer.logger.init_args.experiment_name", s.experiment]
-    args += ["--trainer.logger.init_args.run_name", f"demo_mlp_deep_{s.observation}"]
-    args += ["--data.observation", s.observation]
-    if s.tracking_uri:
-        args += ["--trainer.logger.init_args.tracking_uri", s.tracking_uri]
-    cli = cli_main(args)
+    args = fit_command(
+        [config_path("mlp_deep")], str(path), observation=s.observation, max_epochs=s.max_epochs,
+        eval_episodes=s.eval_episodes, experiment=s.experiment, run_name=f"demo_mlp_deep_{s.observation}",
+        tracking_uri=s.tracking_uri,
+    )  # fmt: skip
+    try:
+        cli = cli_main(args)
+    except (KeyboardInterrupt, SystemExit) as exc:
+        if not interrupts.was_interrupt(exc):
+            raise
+        raise Interrupted(f"the data {path} is kept; run the demo again to fit (its data is reused)") from exc
     t_fit = time.perf_counter() - t0 - t_data
 
     console.rule("[bold]3/3 closed loop (best checkpoint, same episodes as the expert)")

@@ -8,12 +8,23 @@ in-distribution observations (expert episodes of the evaluation stream, built in
 observation mode; whole episodes stepwise for a recurrent net), and the largest difference is
 written into the manifest. The export is refused when a format differs by more than ``tolerance``
 (against each output's scale, :data:`PARITY_CRITERION`).
+
+The files are written into a temporary sibling of ``--out`` and renamed to it only once the
+parity record is in the manifest: a failed, refused or interrupted export leaves nothing. Logging
+to the checkpoint's MLflow run comes after, and a failure there leaves the export in place (one
+line says why and how to log it later).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import logging
+import shutil
+import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +32,7 @@ import numpy as np
 import torch
 
 from mpc_clone import __version__
+from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.expert import ExpertSpec
@@ -29,6 +41,7 @@ from mpc_clone.core.observation import JOINT_GOAL_MODES, goal_dim
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
+from mpc_clone.workflows import options
 
 PARITY_TOLERANCE = 1e-5
 # float32 rounding grows with the magnitude of the terms summed: an output near 0 N*m can be the sum
@@ -38,44 +51,64 @@ PARITY_CRITERION = "|runtime - BCPolicy.step| <= tolerance * max(1, half-range o
 ROBOT_FILE = "robot.json"  # Robot.header_attrs() of the arm the policy drives (MJCF and assets)
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
+def to_numpy(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().double().numpy()
+
+
+def fold_layers(
+    layers: list[tuple[np.ndarray, np.ndarray]],
+    in_mean: np.ndarray | None = None,
+    in_std: np.ndarray | None = None,
+    out_mean: np.ndarray | None = None,
+    out_std: np.ndarray | None = None,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Affine layers ``(W [out, in], b)`` with the input normalisation ``(x - m) / s`` folded into
+    the first (``W (x - m) / s + b = (W / s) x + (b - W m / s)``) and the output de-normalisation
+    ``y * std + mean`` into the last; returned as ``(W.T, b)`` (``x @ W.T + b``, the npz layout)."""
+    out = []
+    for i, (w, b) in enumerate(layers):
+        if i == 0 and in_mean is not None:
+            b = b - w @ (in_mean / in_std)
+            w = w / in_std[None, :]
+        if i == len(layers) - 1 and out_mean is not None:
+            w, b = w * out_std[:, None], b * out_std + out_mean
+        out.append((w.T, b))
+    return out
+
+
+def linear_layers(net: torch.nn.Module) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The ``(W, b)`` of every ``nn.Linear`` of ``net.layers``, in order."""
+    return [(to_numpy(m.weight), to_numpy(m.bias)) for m in net.layers if isinstance(m, torch.nn.Linear)]
+
+
+def float32(arrays: dict[str, Any]) -> dict[str, Any]:
+    """Every float array of ``arrays`` as float32 (the exported precision)."""
+    return {k: v.astype(np.float32) if isinstance(v, np.ndarray) and v.dtype.kind == "f" else v
+            for k, v in arrays.items()}  # fmt: skip
 
 
 def module_arrays(module: BCPolicy) -> dict[str, Any]:
     """The folded float32 arrays of a trained policy (see :mod:`mpc_clone.core.numpy_policy`)."""
-    m, s = _np(module.obs_norm.mean), _np(module.obs_norm.std)
-    am, ast = _np(module.act_norm.mean), _np(module.act_norm.std)
-    low, high = _np(module.act_low), _np(module.act_high)  # the clamp BCPolicy.step applies (inf: none)
-    arrays: dict[str, Any] = {"action_low": low.astype(np.float32), "action_high": high.astype(np.float32)}
+    m, s = to_numpy(module.obs_norm.mean), to_numpy(module.obs_norm.std)
+    am, ast = to_numpy(module.act_norm.mean), to_numpy(module.act_norm.std)
+    low, high = to_numpy(module.act_low), to_numpy(module.act_high)  # the clamp BCPolicy.step applies (inf: none)
+    arrays: dict[str, Any] = {"action_low": low, "action_high": high}
     net = module.net
     if module.recurrent:
         gru, head = net.gru, net.head
         arrays.update(kind=np.array("gru"), activation=np.array("none"))
         for i in range(gru.num_layers):
-            w_ih, w_hh = _np(getattr(gru, f"weight_ih_l{i}")), _np(getattr(gru, f"weight_hh_l{i}"))
-            b_ih, b_hh = _np(getattr(gru, f"bias_ih_l{i}")), _np(getattr(gru, f"bias_hh_l{i}"))
-            if i == 0:  # (x - m) / s folded in: W (x - m) / s + b = (W / s) x + (b - W m / s)
-                b_ih = b_ih - w_ih @ (m / s)
-                w_ih = w_ih / s[None, :]
-            arrays.update({f"gru{i}_w_ih": w_ih.T, f"gru{i}_w_hh": w_hh.T, f"gru{i}_b_ih": b_ih, f"gru{i}_b_hh": b_hh})
-        w, b = _np(head.weight), _np(head.bias)
-        arrays.update(head_w=(w * ast[:, None]).T, head_b=b * ast + am)  # y * std + mean folded in
+            names = ("weight_ih", "bias_ih", "weight_hh", "bias_hh")
+            w_ih, b_ih, w_hh, b_hh = (to_numpy(getattr(gru, f"{k}_l{i}")) for k in names)
+            ((w_ih_t, b_ih),) = fold_layers([(w_ih, b_ih)], m, s) if i == 0 else [(w_ih.T, b_ih)]
+            arrays.update({f"gru{i}_w_ih": w_ih_t, f"gru{i}_b_ih": b_ih, f"gru{i}_w_hh": w_hh.T, f"gru{i}_b_hh": b_hh})
+        head_layer = [(to_numpy(head.weight), to_numpy(head.bias))]
+        ((arrays["head_w"], arrays["head_b"]),) = fold_layers(head_layer, None, None, am, ast)
     else:
-        linears = [layer for layer in net.layers if isinstance(layer, torch.nn.Linear)]
-        activation = str(getattr(net, "activation", "relu"))
-        arrays.update(kind=np.array("mlp"), activation=np.array(activation))
-        for i, lin in enumerate(linears):
-            w, b = _np(lin.weight), _np(lin.bias)
-            if i == 0:
-                b = b - w @ (m / s)
-                w = w / s[None, :]
-            if i == len(linears) - 1:
-                w, b = w * ast[:, None], b * ast + am
-            arrays[f"w{i}"], arrays[f"b{i}"] = w.T, b
-    return {
-        k: (v.astype(np.float32) if isinstance(v, np.ndarray) and v.dtype.kind == "f" else v) for k, v in arrays.items()
-    }
+        arrays.update(kind=np.array("mlp"), activation=np.array(str(getattr(net, "activation", "relu"))))
+        for i, (w, b) in enumerate(fold_layers(linear_layers(net), m, s, am, ast)):
+            arrays[f"w{i}"], arrays[f"b{i}"] = w, b
+    return float32(arrays)
 
 
 def input_layout(observation: str, joints: list[str], window: int) -> list[str]:
@@ -118,13 +151,13 @@ def runtime_outputs(policy: Any, episodes: list[np.ndarray]) -> list[np.ndarray]
 def open_checkpoint(
     checkpoint: str | Path, out: Path, formats: tuple[str, ...]
 ) -> tuple[dict[str, Any], BCPolicy, Robot, ExpertSpec]:
-    """The checkpoint's metadata, module, robot and expert, after refusing a non-empty ``out`` or
-    formats that are none or unknown (before any minutes of work)."""
-    unknown = [f for f in formats if f not in FILES]
-    if unknown or not formats:
-        raise ExportError(f"--formats must be a non-empty subset of {','.join(FILES)}; got {list(formats)}")
-    if out.exists() and any(out.iterdir()):
-        raise ExportError(f"{out} exists and is not empty: choose another --out")
+    """The checkpoint's metadata, module, robot and expert, after refusing a non-empty or unwritable
+    ``out`` or formats that are none or unknown (before any minutes of work)."""
+    try:
+        options.formats(formats, tuple(FILES))
+        options.writable_dir(out, "--out", empty=True)
+    except InputError as exc:
+        raise ExportError(str(exc)) from exc
     meta = checkpoint_meta(checkpoint)
     module = load_module(checkpoint).eval()
     if not meta.get("robot_mjcf"):
@@ -174,41 +207,73 @@ def base_manifest(
     }
 
 
+@contextmanager
+def staging(out: Path) -> Iterator[Path]:
+    """A temporary sibling directory of ``out``, renamed to ``out`` when the block succeeds and
+    removed (with any parent directory made for it) when it fails or is interrupted."""
+    out = Path(out)
+    made = [d for d in [out.parent, *out.parent.parents] if not d.exists()]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        yield tmp
+        if out.exists():
+            out.rmdir()  # empty: open_checkpoint refused anything else
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        for d in made:  # deepest first; a directory someone else filled meanwhile stays
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        raise
+
+
 def write_and_check(
     out: Path, arrays: dict[str, Any], robot: Robot, manifest: dict[str, Any], episodes: list[np.ndarray],
     expected: list[np.ndarray], against: str, tolerance: float, meta: dict[str, Any], log_to_mlflow: bool, t0: float,
+    console: Any = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """Write the formats, the robot and the manifest; run every format on ``episodes`` against the
-    ``expected`` outputs; refuse the export above ``tolerance``; log it to the checkpoint's run."""
+    """Write the formats, the robot and the manifest (in a staging directory); run every format on
+    ``episodes`` against the ``expected`` outputs; refuse the export above ``tolerance``; record the
+    parity in the manifest and only then move the files to ``out``; log them to the checkpoint's
+    run (a failure there is reported, and keeps the export)."""
     formats = tuple(f for f in FILES if f in manifest["files"])
-    write_formats(arrays, out, formats)
-    (out / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=2))  # the loaders read it
-    half = (arrays["action_high"].astype(np.float64) - arrays["action_low"]) / 2.0
-    scale = np.where(np.isfinite(half), np.maximum(1.0, half), 1.0)  # unbounded outputs: absolute
-    parity, scaled = {}, {}
-    for fmt in formats:
-        got = runtime_outputs(load_exported(out, fmt), episodes)
-        diffs = [np.abs(a - b) for a, b in zip(got, expected, strict=True)]
-        parity[fmt] = float(max(d.max() for d in diffs))
-        scaled[fmt] = float(max((d / scale).max() for d in diffs))
-    manifest["parity"] = {
-        "max_abs_diff": parity,
-        "max_scaled_diff": scaled,
-        "inputs": int(sum(len(e) for e in episodes)),
-        "against": against,
-        "tolerance": tolerance,
-        "criterion": PARITY_CRITERION,
-    }
-    manifest["export_seconds"] = time.perf_counter() - t0
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=2))
-    bad = {f: d for f, d in scaled.items() if not d <= tolerance}
-    if bad:
-        raise ExportError(
-            f"export parity above {tolerance:g} ({PARITY_CRITERION}) for {bad}: the files in {out} are not trustworthy"
-        )
-    if log_to_mlflow and meta.get("mlflow_run_id") and meta.get("mlflow_tracking_uri"):
-        log_export(meta, out, "compose" if manifest["kind"] == "composed" else "export")
+    with staging(out) as tmp:
+        write_formats(arrays, tmp, formats)
+        (tmp / ROBOT_FILE).write_text(json.dumps(robot.header_attrs()))  # the export carries its robot
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))  # the loaders read it
+        half = (arrays["action_high"].astype(np.float64) - arrays["action_low"]) / 2.0
+        scale = np.where(np.isfinite(half), np.maximum(1.0, half), 1.0)  # unbounded outputs: absolute
+        parity, scaled = {}, {}
+        for fmt in formats:
+            got = runtime_outputs(load_exported(tmp, fmt), episodes)
+            diffs = [np.abs(a - b) for a, b in zip(got, expected, strict=True)]
+            parity[fmt] = float(max(d.max() for d in diffs))
+            scaled[fmt] = float(max((d / scale).max() for d in diffs))
+        bad = {f: d for f, d in scaled.items() if not d <= tolerance}
+        if bad:
+            raise ExportError(
+                f"export parity above {tolerance:g} ({PARITY_CRITERION}) for {bad}: the files are not"
+                f" trustworthy, so nothing was written to {out}"
+            )
+        manifest["parity"] = {
+            "max_abs_diff": parity,
+            "max_scaled_diff": scaled,
+            "inputs": int(sum(len(e) for e in episodes)),
+            "against": against,
+            "tolerance": tolerance,
+            "criterion": PARITY_CRITERION,
+        }
+        manifest["export_seconds"] = time.perf_counter() - t0
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    if log_to_mlflow:
+        note = log_export(meta, out, "compose" if manifest["kind"] == "composed" else "export")
+        if note and console is not None:
+            console.print(note, soft_wrap=True, markup=False)
+        elif note.startswith("not logged"):
+            logging.getLogger(__name__).warning(note)
     return manifest
 
 
@@ -219,10 +284,13 @@ def export(
     parity_decisions: int = 10_000,
     tolerance: float = PARITY_TOLERANCE,
     log_to_mlflow: bool = True,
+    console: Any = None,
 ) -> dict[str, Any]:
     """Write the exported policy of ``checkpoint`` into ``out``; returns the manifest."""
     t0 = time.perf_counter()
     out = Path(out)
+    if parity_decisions < 1:
+        raise ExportError(f"--parity-decisions must be >= 1, got {parity_decisions} (the export needs its parity)")
     meta, module, robot, spec = open_checkpoint(checkpoint, out, formats)
     arrays = module_arrays(module)
     observation = str(module.hparams.observation)
@@ -236,23 +304,64 @@ def export(
     against = "BCPolicy.step on expert episodes of the validation seed" + (", stepwise" if module.recurrent else "")
     expected = module_outputs(module, episodes)
     return write_and_check(
-        out, arrays, robot, manifest, episodes, expected, against, tolerance, meta, log_to_mlflow, t0
+        out, arrays, robot, manifest, episodes, expected, against, tolerance, meta, log_to_mlflow, t0, console
     )
 
 
-def log_export(meta: dict[str, Any], out: Path, artifact_path: str = "export") -> None:
-    """The export as artifacts of the checkpoint's MLflow run (``export/``; a composed policy, made
-    from the same checkpoint, under ``compose/``, so neither replaces the other)."""
-    import mlflow
+def log_export(meta: dict[str, Any], out: Path, artifact_path: str = "export") -> str:
+    """Log the export as artifacts of the checkpoint's MLflow run (``export/``; a composed policy,
+    made from the same checkpoint, under ``compose/``, so neither replaces the other), in the store
+    the checkpoint records. Never raises for MLflow: returns what happened, in one line (with the
+    command that logs it later when it could not be logged now)."""
+    run_id, uri = meta.get("mlflow_run_id"), meta.get("mlflow_tracking_uri")
+    if not run_id or not uri:
+        return ""
+    later = (
+        f"log it later with: MLFLOW_TRACKING_URI={uri} mlflow artifacts log-artifacts --local-dir {out}"
+        f" --run-id {run_id} --artifact-path {artifact_path}"
+    )
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :]).is_file():
+        # a relative store of another working directory: never create an empty one here
+        return f"not logged to MLflow: the checkpoint's store {uri} does not exist from {Path.cwd()}; {later}"
+    try:
+        import mlflow
 
-    client = mlflow.MlflowClient(meta["mlflow_tracking_uri"])
-    client.log_artifacts(meta["mlflow_run_id"], str(out), artifact_path)
+        client = mlflow.MlflowClient(uri)
+        client.get_run(run_id)
+        client.log_artifacts(run_id, str(out), artifact_path)
+    except Exception as exc:  # MLflow raises its own, SQLAlchemy's and OS errors: the export stays
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        return f"not logged to MLflow run {run_id} ({first}); the export in {out} is complete; {later}"
+    return f"logged to MLflow run {run_id} under {artifact_path}/"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("checkpoint", help="a checkpoint written by fit")
+    p.add_argument("--out", required=True, help="directory to write (must not exist or be empty)")
+    p.add_argument("--formats", default="numpy,onnx,torchscript", help="comma-separated subset")
+    p.add_argument("--parity-decisions", type=int, default=10_000, help="in-distribution inputs of the parity check")
+    p.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
+
+
+def run(args: argparse.Namespace, console) -> None:
+    formats = options.formats(args.formats, tuple(FILES))
+    options.at_least(args.parity_decisions, 1, "--parity-decisions")
+    try:
+        manifest = export(
+            args.checkpoint, args.out, formats, args.parity_decisions, log_to_mlflow=not args.no_mlflow,
+            console=console,
+        )  # fmt: skip
+    except KeyboardInterrupt as exc:
+        raise Interrupted(f"nothing written to {args.out}") from exc
+    render_export(console, manifest, args.out)
 
 
 def render_export(console, manifest: dict[str, Any], out: str | Path) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title=f"exported {manifest['name']} ({manifest['kind']}, {manifest['observation']}) to {out}")
+    title = f"exported {manifest['name']} ({manifest['kind']}, {manifest['observation']}) to {out}"
+    table = Table(title=escape(title))
     for col in ("format", "file", "max |diff| vs the checkpoint", "max |diff| / output scale"):
         table.add_column(col)
     parity = manifest["parity"]

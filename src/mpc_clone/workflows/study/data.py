@@ -1,4 +1,4 @@
-"""The study's datasets, generated on Ray (`generate --backend ray`), and that command's output."""
+"""The study's datasets, generated on Ray as `generate --backend ray` does."""
 
 from __future__ import annotations
 
@@ -8,28 +8,8 @@ from pathlib import Path
 from rich.console import Console
 
 from mpc_clone.core.generation import PROFILE_EXPERTS, PROFILES
-from mpc_clone.core.ray_backend import RayGenerateResult, generate_ray
 from mpc_clone.core.robot import Robot
-
-
-def run_generate_ray(console: Console, robot: Robot, **kwargs) -> RayGenerateResult:
-    """``generate --backend ray``: shards written by Ray tasks, with a progress bar over shards."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    with Progress(
-        TextColumn("[bold]generate (ray)"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
-    ) as bar:
-        task = bar.add_task("shards", total=None)
-        res = generate_ray(robot=robot, on_progress=lambda d, t: bar.update(task, completed=d, total=t), **kwargs)
-    console.print(
-        f"wrote {res.written} episodes ({res.samples} samples) into {res.shards} shards in {res.path}"
-        f"{f', skipped {res.skipped}' if res.skipped else ''}"
-        f"{f', {res.skipped_shards} shards were complete already' if res.skipped_shards else ''}"
-        f" in {res.elapsed_s:.1f} s: {res.samples_per_s:.0f} samples/s. Read it as one dataset:"
-        f" mpc-clone check {res.path}"
-    )
-    return res
-
+from mpc_clone.workflows.generate import run_generate_ray
 
 # the study's datasets: name -> (profile, DART noise, episodes field of the budget, seed)
 DATASETS = {

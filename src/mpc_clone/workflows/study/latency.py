@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from mpc_clone.workflows.benchmark_latency import bench_latency
+from mpc_clone.workflows.benchmark.latency import bench_latency
 
 
 def latency_samples(checkpoint: str, decisions: int = 5000, warmup: int = 300) -> dict[str, Any]:

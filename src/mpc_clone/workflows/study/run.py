@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import time
-from dataclasses import replace
 from typing import Any
 
 from rich.console import Console
@@ -189,29 +187,3 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
         f"{f'; {len(failed)} failed trials: {failed}' if failed else ''}"
     )
     return {"parent_run_id": parent, "failed": failed, "elapsed_s": elapsed, "report": report, "settings": s}
-
-
-def settings_from_args(args, argv: list[str] | None) -> StudySettings:
-    parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
-    configs = tuple(c.strip() for c in args.configs.split(",") if c.strip()) if args.configs else None
-    extra = {} if configs is None else {"configs": configs}
-    command = "mpc-clone " + " ".join(argv if argv is not None else os.sys.argv[1:])
-    if getattr(args, "budget_json", None):
-        from mpc_clone.workflows.study.settings import FULL, QUICK
-
-        fields = json.loads(args.budget_json)
-        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
-        extra["budget"] = replace(QUICK if args.quick else FULL, **fields)
-    return replace(
-        StudySettings(parts=parts, **extra),
-        quick=args.quick,
-        runs=args.runs,
-        out=args.out,
-        work=args.work,
-        address=args.address,
-        resume=args.resume,
-        experiment=args.experiment,
-        tracking_uri=args.tracking_uri,
-        max_concurrent=args.max_concurrent,
-        command=command,
-    )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from mpc_clone.core.errors import InputError
@@ -78,6 +78,16 @@ class Budget:
     compose_ik_epochs: int = 40
     latency_decisions: int = 3_000
 
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, int) and value < 1:
+                raise InputError(f"--budget.{f.name} must be >= 1, got {value}")
+        if not self.scale_sizes or any(n < 0 for n in self.scale_sizes):
+            raise InputError(f"--budget.scale_sizes must be sizes >= 0 (0: the whole split), got {self.scale_sizes}")
+        if not self.fidelity_fractions or any(not 0 < f <= 1 for f in self.fidelity_fractions):
+            raise InputError(f"--budget.fidelity_fractions must be in (0, 1], got {self.fidelity_fractions}")
+
 
 FULL = Budget()
 QUICK = Budget(
@@ -106,7 +116,7 @@ QUICK = Budget(
 
 @dataclass
 class StudySettings:
-    """Every field has a flag (``mpc-clone study --help``).
+    """The settings of mpc-clone study: flags, and keys of a --config YAML file.
 
     Args:
         parts: the parts to run (:data:`PARTS`).
@@ -121,7 +131,8 @@ class StudySettings:
         tracking_uri: MLflow store (absolute; a relative sqlite path is made absolute).
         max_concurrent: trials at once (default: the cluster's CPUs; at most 4 on a SQLite store).
         configs: subset of the Table III configs (default: all 12).
-        budget: explicit budget (tests); overrides ``quick``.
+        budget: an explicit budget (``--budget.FIELD VALUE`` or a ``budget:`` mapping in ``--config``;
+            fields not given keep the full study's values); overrides ``quick``.
         command: the command line, for the report.
     """
 
@@ -138,7 +149,6 @@ class StudySettings:
     configs: tuple[str, ...] = ARCHITECTURES
     budget: Budget | None = None
     command: str = ""
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         bad = [p for p in self.parts if p not in PARTS]
@@ -149,6 +159,8 @@ class StudySettings:
             raise InputError(f"--configs must be among {','.join(ARCHITECTURES)}; got {unknown}")
         if self.runs is not None and self.runs < 1:
             raise InputError(f"--runs must be >= 1, got {self.runs}")
+        if self.max_concurrent is not None and self.max_concurrent < 1:
+            raise InputError(f"--max-concurrent must be >= 1, got {self.max_concurrent}")
 
     @property
     def n_runs(self) -> int:

@@ -80,37 +80,40 @@ def _checkpoint_of(spec: dict[str, Any], key: str) -> tuple[str, Any]:
 # ---------------------------------------------------------------------- LightningCLI
 def fit_args(spec: dict[str, Any]) -> list[str]:
     """The ``fit`` command line of a Lightning trial."""
+    from mpc_clone.workflows.fit_command import fit_command
     from mpc_clone.workflows.train_cli import config_path
 
-    args = ["fit", "--config", config_path(spec["model"])]
+    configs = [config_path(spec["model"])]
     if spec["recipe"] in ("paper", "study"):
-        args += ["--config", config_path("recipes/paper")]
-    args += ["--data.path", json.dumps(spec["data"]) if isinstance(spec["data"], list) else spec["data"]]
-    args += ["--seed_everything", str(spec["seed"]), "--data.observation", spec["observation"]]
-    args += ["--trainer.max_epochs", str(spec["epochs"]), "--model.init_args.loss", spec.get("loss", "mse")]
-    if spec["recipe"] == "study":  # the efficient recipe: cosine decay to the end, larger batches (README)
-        args += ["--model.init_args.lr_scheduler", "mpc_clone.lightning_modules.CosineToEnd"]
-    if spec.get("batch_size"):
-        args += ["--data.batch_size", str(spec["batch_size"])]
-    if spec.get("max_samples"):
-        args += ["--data.max_samples", str(spec["max_samples"])]
-    # the closed-loop callback: one worker inside the trial's CPU, no latency, figures for the UI
-    args += ["--trainer.callbacks.episodes", str(max(1, spec["eval_episodes"])), "--trainer.callbacks.workers", "1"]
-    args += ["--trainer.callbacks.latency_decisions", "0"]
-    if spec["recipe"] == "base":  # selection by closed loop on the validation seed
-        every = max(1, min(5, spec["epochs"]))
-        args += ["--trainer.callbacks.every_n_epochs", str(every)]
-        args += ["--trainer.callbacks.periodic_episodes", str(spec.get("periodic_episodes", 50))]
-    else:
-        args += ["--trainer.callbacks.every_n_epochs", "null"]
-    args += ["--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false"]
-    logger = "--trainer.logger.init_args."
-    tags = tr.child_tags(spec["parent"], spec["key"], spec["part"], **spec.get("tags", {}))
-    args += [f"{logger}experiment_name", spec["experiment"], f"{logger}run_name", spec["key"]]
-    args += [f"{logger}tracking_uri", spec["uri"], f"{logger}tags", json.dumps(tags), f"{logger}log_model", "false"]
-    args += ["--checkpoint.root", str(Path(spec["work"]) / "checkpoints")]
-    args += ["--trainer.callbacks+=mpc_clone.workflows.study.tune_report.TuneReport"]
-    return args + list(spec.get("extra_args", []))
+        configs.append(config_path("recipes/paper"))
+    base = spec["recipe"] == "base"  # selection by closed loop on the validation seed
+    return fit_command(
+        configs,
+        spec["data"],
+        seed=spec["seed"],
+        observation=spec["observation"],
+        max_epochs=spec["epochs"],
+        loss=spec.get("loss", "mse"),
+        # the efficient recipe: cosine decay to the end, larger batches (README)
+        lr_scheduler="mpc_clone.lightning_modules.CosineToEnd" if spec["recipe"] == "study" else None,
+        batch_size=spec.get("batch_size") or None,
+        max_samples=spec.get("max_samples") or None,
+        # the closed-loop callback: one worker inside the trial's CPU, no latency, figures for the UI
+        eval_episodes=spec["eval_episodes"],
+        eval_workers=1,
+        latency_decisions=0,
+        every_n_epochs=max(1, min(5, spec["epochs"])) if base else 0,
+        periodic_episodes=spec.get("periodic_episodes", 50) if base else None,
+        quiet=True,
+        experiment=spec["experiment"],
+        run_name=spec["key"],
+        tracking_uri=spec["uri"],
+        tags=tr.child_tags(spec["parent"], spec["key"], spec["part"], **spec.get("tags", {})),
+        log_model=False,
+        checkpoint_root=str(Path(spec["work"]) / "checkpoints"),
+        callbacks=["mpc_clone.workflows.study.tune_report.TuneReport"],
+        extra=spec.get("extra_args", []),
+    )
 
 
 def lightning_trial(spec: dict[str, Any]) -> str:
@@ -206,12 +209,15 @@ def dagger_trial(spec: dict[str, Any]) -> str:
     ckpt, bc_run = _checkpoint_of(spec, spec["from_key"])
     out = Path(spec["work"]) / "dagger" / spec["key"].replace("/", "_")
     shutil.rmtree(out, ignore_errors=True)  # a killed attempt's rounds: redone with the trial
-    extra = ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
-    extra += ["--trainer.callbacks.every_n_epochs", str(max(1, min(5, spec["epochs"])))]
-    extra += ["--trainer.callbacks.periodic_episodes", str(spec.get("periodic_episodes", 50))]
-    extra += ["--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false"]
-    extra += ["--trainer.logger.init_args.log_model", "false"]
-    extra += ["--checkpoint.root", str(Path(spec["work"]) / "checkpoints")]
+    fit_options = {  # one evaluator worker inside the trial's CPU, selection by closed loop
+        "eval_workers": 1,
+        "latency_decisions": 0,
+        "every_n_epochs": max(1, min(5, spec["epochs"])),
+        "periodic_episodes": spec.get("periodic_episodes", 50),
+        "quiet": True,
+        "log_model": False,
+        "checkpoint_root": str(Path(spec["work"]) / "checkpoints"),
+    }
     settings = DaggerSettings(
         checkpoint=ckpt,
         data=[spec["data"]],
@@ -227,7 +233,7 @@ def dagger_trial(spec: dict[str, Any]) -> str:
         patience=spec["rounds"],
         experiment=spec["experiment"],
         tracking_uri=spec["uri"],
-        extra_args=extra,
+        fit_options=fit_options,
         tags=tr.child_tags(spec["parent"], spec["key"], spec["part"], **spec.get("tags", {})),
     )
     result = run_dagger(Console(file=io.StringIO(), width=160), settings)

@@ -44,7 +44,7 @@ class TrialProgress(tune.Callback):
         self.total, self.done = total, 0
 
     def _print(self, text: str) -> None:
-        from mpc_clone.workflows.cli import make_console
+        from mpc_clone.workflows.console import make_console
 
         make_console().print(text)
 

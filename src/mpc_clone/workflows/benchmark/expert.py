@@ -11,6 +11,7 @@ seeded targets.
 
 from __future__ import annotations
 
+import argparse
 import time
 from dataclasses import dataclass
 
@@ -23,6 +24,24 @@ from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
+from mpc_clone.workflows import options
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    options.add_robot_arguments(p)
+    p.add_argument("--episodes", type=int, default=200, help="closed-loop episodes per actuation mode")
+    p.add_argument("--latency-episodes", type=int, default=10, help="episodes whose QPs are replayed")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
+
+
+def run(args: argparse.Namespace, console) -> None:
+    options.at_least(args.episodes, 1, "--episodes")
+    options.at_least(args.latency_episodes, 1, "--latency-episodes")
+    options.seed(args.seed)
+    robot = options.robot_from_args(args)
+    bench = bench_expert(robot, args.episodes, args.latency_episodes, args.seed, args.actuation)
+    render_expert_benchmark(bench, console)
 
 
 class _RecordingMPC:

@@ -15,6 +15,7 @@ per call and reports decisions per second (evaluation at scale).
 
 from __future__ import annotations
 
+import argparse
 import gc
 import json
 import tempfile
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.markup import escape
 
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
@@ -31,6 +33,7 @@ from mpc_clone.core.exported import export_robot, is_exported, load_exported, ma
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
+from mpc_clone.workflows import options
 
 ROWS = {
     "paper_mpc": "paper's MPC: Opti('conic'), box bounds, OSQP defaults",
@@ -187,6 +190,55 @@ def _bench(
     return result
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("policy", nargs="?", default=None, help="a checkpoint or an exported policy (optional)")
+    p.add_argument("--decisions", type=int, default=5000)
+    p.add_argument("--batch", type=int, default=1, help="observations per call (> 1: throughput, no MPC rows)")
+    p.add_argument(
+        "--block", type=int, default=1000, help="consecutive decisions per implementation in the rotation (1: cold)"
+    )
+    p.add_argument("--out", default=None, help="write the result as JSON")
+    p.add_argument("--log-to-run", action="store_true", help="log the result to the checkpoint's MLflow run")
+    options.add_robot_arguments(p)
+    p.add_argument(
+        "--force-robot", action="store_true", help="time a policy on a --robot other than the one it was trained on"
+    )
+
+
+def run(args: argparse.Namespace, console) -> None:
+    for flag in ("decisions", "batch", "block"):
+        options.at_least(getattr(args, flag), 1, f"--{flag}")
+    if args.out:
+        options.writable_file(args.out, "--out", overwrite=True)
+    robot = None
+    if args.robot is not None:
+        robot = options.robot_from_args(args)
+        if args.policy is not None:
+            trained, sha = policy_robot(args.policy, args.site)
+            options.refuse_other_robot(trained, sha, robot, args.policy, args.force_robot)
+    elif args.policy is not None:
+        policy_robot(args.policy, args.site)  # a missing or unreadable policy fails before the MPC rows
+    result = bench_latency(args.policy, robot=robot, decisions=args.decisions, batch=args.batch, block=args.block)
+    render_latency(console, result)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2))
+        console.print(f"wrote {escape(args.out)}")
+    if args.log_to_run:
+        console.print(log_latency(args.policy, result), markup=False)
+
+
+def policy_robot(policy: str, site: str = "ee_site") -> tuple[Robot | None, str | None]:
+    """The robot a checkpoint or an export was trained on (None when it records none) and its hash."""
+    if is_exported(policy) or Path(policy).is_dir():
+        manifest, folder = read_manifest(policy)
+        return export_robot(folder, site), manifest.get("robot_sha256")
+    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+
+    meta = checkpoint_meta(policy)
+    return (Robot.from_header(meta, site=site) if meta.get("robot_mjcf") else None), meta.get("robot_sha256")
+
+
 def render_latency(console, result: dict[str, Any]) -> None:
     from rich.table import Table
 
@@ -226,7 +278,10 @@ def log_latency(policy: str | None, result: dict[str, Any]) -> str:
         return "no MLflow run recorded for this policy: nothing logged"
     from mpc_clone.callbacks.tracking import default_tracking_uri
 
-    client = mlflow.MlflowClient(meta.get("mlflow_tracking_uri") or default_tracking_uri())
+    uri = meta.get("mlflow_tracking_uri") or default_tracking_uri()
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :]).is_file():
+        return f"not logged: the policy's MLflow store {uri} does not exist from {Path.cwd()}"
+    client = mlflow.MlflowClient(uri)
     for name, row in result["rows"].items():
         for k in ("p50", "p95", "p99", "mean"):
             client.log_metric(run_id, f"latency/{name}_{k}_us", row[k])

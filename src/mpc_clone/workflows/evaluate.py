@@ -1,7 +1,13 @@
-"""`mpc-clone evaluate`: one controller through the shared evaluator, beside the expert and the paper."""
+"""`mpc-clone evaluate`: one controller through the shared evaluator, beside the expert and the paper.
+
+Before the first episode: every count, the region, the output (never written over unless
+``--overwrite``), the policy (a checkpoint, an export with its parity record, or ``expert``) and
+its robot (a ``--robot`` other than the policy's own is refused unless ``--force-robot``).
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
 from dataclasses import replace
 from functools import partial
@@ -14,11 +20,83 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from mpc_clone import paper
-from mpc_clone.core.errors import InputError
+from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import EvalConfig, EvalResult, cost_ratio, evaluate, expert_factory, expert_reference
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
-from mpc_clone.core.sim import DEFAULT_ACTUATION
+from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
+from mpc_clone.core.targets import parse_region
+from mpc_clone.workflows import options
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", required=True, help="'expert', a checkpoint (.ckpt) written by fit, or an export")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--steps", type=int, default=150)
+    p.add_argument("--seed", type=int, default=0)
+    options.add_robot_arguments(p)
+    p.add_argument("--out", default=None, help="summary + per-episode JSON (never written over: see --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="write --out (and its .gif) over existing files")
+    p.add_argument("--protocol", choices=("paper", "random-start"), default="paper")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--actuation", choices=ACTUATION_MODES, default=None, help="default: the policy's data")
+    p.add_argument("--latency-decisions", type=int, default=2000, help="batch-1 decisions timed (0: skip)")
+    p.add_argument("--render", type=int, default=0, help="save a GIF of the first N episodes")
+    options.add_region_argument(p)
+    p.add_argument(
+        "--force-robot", action="store_true", help="evaluate a policy on a --robot other than the one it was trained on"
+    )
+    p.add_argument(
+        "--force-unchecked",
+        action="store_true",
+        help="evaluate an export whose manifest has no parity record (an interrupted or refused export)",
+    )
+
+
+def run(args: argparse.Namespace, console: Console) -> None:
+    options.seed(args.seed)
+    options.at_least(args.latency_decisions, 0, "--latency-decisions")
+    options.at_least(args.render, 0, "--render")
+    if args.region:
+        parse_region(args.region)
+    cfg = EvalConfig(
+        episodes=args.episodes,
+        steps=args.steps,
+        seed=args.seed,
+        protocol=args.protocol,
+        workers=args.workers,
+        sampler=args.region or "auto",
+    )  # checks the counts; the plant (actuation, control period) comes from the policy in run_evaluate
+    if args.out:
+        options.writable_file(args.out, "--out", overwrite=args.overwrite, hint=": pass --overwrite to replace it")
+        if args.render:
+            gif = Path(args.out).with_suffix(".gif")
+            options.writable_file(gif, "--out (its --render GIF)", overwrite=args.overwrite,
+                                  hint=": pass --overwrite to replace it")  # fmt: skip
+    run_evaluate(
+        console, args.policy, cfg, args.robot, args.site, args.out, args.actuation, args.latency_decisions,
+        args.render, joints=options.joint_names(args.joints), non_arm=args.non_arm, force_robot=args.force_robot,
+        force_unchecked=args.force_unchecked,
+    )  # fmt: skip
+
+
+def check_parity(manifest: dict[str, Any], folder: Path, force: bool) -> None:
+    """An export is trusted only with the parity record ``mpc-clone export`` writes last."""
+    if force:
+        return
+    parity = manifest.get("parity") or {}
+    scaled, tol = parity.get("max_scaled_diff") or parity.get("max_abs_diff"), parity.get("tolerance")
+    if not scaled or tol is None:
+        raise InputError(
+            f"{folder} has no parity record in its manifest.json (an interrupted or refused export?): export it"
+            " again, or pass --force-unchecked to evaluate it anyway"
+        )
+    bad = {f: d for f, d in scaled.items() if not d <= tol}
+    if bad:
+        raise InputError(
+            f"{folder} failed its parity check at export ({bad} above {tol:g}): export it again, or pass"
+            " --force-unchecked to evaluate it anyway"
+        )
 
 
 def resolve_controller(
@@ -28,39 +106,45 @@ def resolve_controller(
     actuation: str | None,
     joints: list[str] | None = None,
     non_arm: str | None = None,
+    force_robot: bool = False,
+    force_unchecked: bool = False,
 ):
     """(robot, factory, name, expert or None) for ``expert``, a checkpoint or an exported policy.
 
     ``expert`` is the plant and the expert the policy was trained against (from the checkpoint's
     dataset header or the export's manifest): the evaluation runs on that plant and compares
-    with that expert. ``actuation`` overrides its actuation mode."""
+    with that expert. ``actuation`` overrides its actuation mode. A ``robot_path`` whose robot is
+    not the policy's is refused unless ``force_robot``; an export without its parity record unless
+    ``force_unchecked``."""
     arm = {"joints": joints, "non_arm": non_arm or DEFAULT_NON_ARM}
     override = {"actuation": actuation} if actuation else {}
+    given = Robot(robot_path, site=site, **arm) if robot_path is not None else None
     if policy == "expert":  # the caller's expert (EvalConfig.expert), with ``actuation`` if given
-        return Robot(robot_path, site=site, **arm), None, "expert", None
+        return given or Robot(None, site=site, **arm), None, "expert", None
     path = Path(policy)
     from mpc_clone.core.exported import FORMAT_OF_SUFFIX, is_exported
 
-    if is_exported(path) or path.suffix in FORMAT_OF_SUFFIX:  # exported: no Lightning import on this path
+    if path.is_dir() or is_exported(path) or path.suffix in FORMAT_OF_SUFFIX:  # no Lightning import here
         from mpc_clone.core.exported import export_robot, load_exported, manifest_expert, read_manifest
 
-        manifest, folder = read_manifest(path)
-        robot = Robot(robot_path, site=site, **arm) if robot_path is not None else export_robot(folder, site)
-        if robot is None:
-            robot = Robot(None, site=site, **arm)
+        manifest, folder = read_manifest(path)  # a folder without manifest.json: named
+        check_parity(manifest, folder, force_unchecked)
+        trained = export_robot(folder, site)
+        if given is not None:
+            options.refuse_other_robot(trained, manifest.get("robot_sha256"), given, str(folder), force_robot)
+        robot = given or trained or Robot(None, site=site, **arm)
         fmt = None if path.is_file() else "numpy"
         name = f"{manifest.get('name', folder.name)} [{'numpy' if fmt else path.suffix.lstrip('.')}]"
+        load_exported(str(path), fmt, name=name)  # a corrupt file fails here, before any episode
         return robot, partial(load_exported, str(path), fmt, name=name), name, manifest_expert(manifest, **override)
     if path.suffix == ".ckpt" or path.is_file():
         from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
 
         meta = checkpoint_meta(path)
-        if robot_path is not None:
-            robot = Robot(robot_path, site=site, **arm)
-        elif meta.get("robot_mjcf"):  # the model (text, assets, joint selection) the data was made with
-            robot = Robot.from_header(meta, site=site)
-        else:
-            robot = Robot(None, site=site, **arm)
+        trained = Robot.from_header(meta, site=site) if meta.get("robot_mjcf") else None
+        if given is not None:
+            options.refuse_other_robot(trained, meta.get("robot_sha256"), given, str(path), force_robot)
+        robot = given or trained or Robot(None, site=site, **arm)
         if "actuation" in meta and "control_period" in meta:
             spec = replace(ExpertSpec.from_header(meta), **override)
         else:  # a checkpoint without its dataset header: the defaults
@@ -84,26 +168,42 @@ def run_evaluate(
     render: int = 0,
     joints: list[str] | None = None,
     non_arm: str | None = None,
+    force_robot: bool = False,
+    force_unchecked: bool = False,
 ) -> tuple[EvalResult, dict[str, Any]]:
-    robot, factory, name, spec = resolve_controller(policy, robot_path, site, actuation, joints, non_arm)
+    robot, factory, name, spec = resolve_controller(
+        policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked
+    )
     if spec is None:
         spec = replace(cfg.expert, actuation=actuation) if actuation else cfg.expert
     cfg = replace(cfg, expert=spec, record_qpos=render)
     if factory is None:  # the expert, on the plant being evaluated
         factory = expert_factory(cfg.expert)
-    with Progress(
-        TextColumn(f"[bold]evaluate {name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
-    ) as bar:
-        task = bar.add_task("episodes", total=cfg.episodes)
-        result = evaluate(
-            robot, factory, cfg, name, latency_decisions, on_progress=lambda d, t: bar.update(task, completed=d)
-        )
-    if name == "expert":
-        expert = json.loads(result.to_json())
-    else:
-        with console.status("expert on the same episodes (cached after the first run)"):
-            expert = expert_reference(robot, cfg, latency_decisions)
-        result.summary["cost_ratio"] = cost_ratio(result.episodes, expert)
+    done = 0
+    try:
+        with Progress(
+            TextColumn(f"[bold]evaluate {escape(name)}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=console,
+        ) as bar:
+            task = bar.add_task("episodes", total=cfg.episodes)
+
+            def progress(d: int, t: int) -> None:
+                nonlocal done
+                done = d
+                bar.update(task, completed=d)
+
+            result = evaluate(robot, factory, cfg, name, latency_decisions, on_progress=progress)
+        if name == "expert":
+            expert = json.loads(result.to_json())
+        else:
+            with console.status("expert on the same episodes (cached after the first run)"):
+                expert = expert_reference(robot, cfg, latency_decisions)
+            result.summary["cost_ratio"] = cost_ratio(result.episodes, expert)
+    except KeyboardInterrupt as exc:
+        raise Interrupted(f"evaluate stopped after {done} of {cfg.episodes} episodes; nothing written") from exc
     render_table(console, result.summary, expert)
     render_stops(console, result.summary)
     if name != "expert":
@@ -113,7 +213,7 @@ def run_evaluate(
         payload["expert_reference"] = {k: v for k, v in expert.items() if k != "per_episode"}
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(payload, indent=2))
-        console.print(f"wrote {out}")
+        console.print(f"wrote {escape(str(out))}")
     if render:
         import numpy as np
 
@@ -122,13 +222,13 @@ def run_evaluate(
         gif = Path(out).with_suffix(".gif") if out else Path(f"{name}-episodes.gif")
         episodes = [(np.array(e.qpos), np.array(e.target)) for e in result.episodes if e.qpos]
         if render_episodes(robot, episodes[:render], gif) is not None:
-            console.print(f"wrote {gif}")
+            console.print(f"wrote {escape(str(gif))}")
     return result, expert
 
 
 def render_stops(console: Console, summary: dict[str, Any]) -> None:
     """Why episodes ended 1 cm or more from their target, and how many target draws were rejected."""
-    who = summary.get("controller", "controller")
+    who = escape(str(summary.get("controller", "controller")))
     reasons = summary.get("stop_reasons")
     if reasons is not None:
         text = ", ".join(f"{k} {v}" for k, v in reasons.items()) if reasons else "none"

@@ -1,0 +1,168 @@
+"""What several commands share: the robot and region flags, and the checks a command runs on its
+flags and files before its first unit of work (each names the flag or file it refuses)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot
+
+REGION_HELP = (
+    "target region: auto (the paper's cylinder on its arm, joint space elsewhere), joint, cylindrical,"
+    " cylinder:R0,R1,Z0,Z1[,CX,CY] or box:X0,X1,Y0,Y1,Z0,Z1 (m, world frame)"
+)
+
+
+# ---------------------------------------------------------------------- shared flags
+def add_robot_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default=None, help="MJCF arm (default: the paper's 3-DOF arm)")
+    p.add_argument("--site", default="ee_site", help="end-effector site name")
+    p.add_argument(
+        "--joints",
+        default=None,
+        help="NAME,...: the arm's joints (default: every actuated hinge on the chain to the site)",
+    )
+    p.add_argument(
+        "--non-arm",
+        choices=NON_ARM_MODES,
+        default=DEFAULT_NON_ARM,
+        help="actuated joints that are not the arm's (a gripper): 'hold' them where they start with their own"
+        " actuator (default) or leave them 'free' (zero actuator force)",
+    )
+
+
+def add_region_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--region", default=None, help=REGION_HELP)
+
+
+def joint_names(text: str | Sequence[str] | None) -> list[str] | None:
+    """``--joints a,b`` (or a list) as names; None for the default selection."""
+    if not text:
+        return None
+    items = text.split(",") if isinstance(text, str) else list(text)
+    return [name.strip() for name in items if name.strip()] or None
+
+
+def robot_from_args(args: argparse.Namespace) -> Robot:
+    """The ``--robot/--site/--joints/--non-arm`` arm (loaded and checked: a bad MJCF fails here)."""
+    return Robot(args.robot, site=args.site, joints=joint_names(args.joints), non_arm=args.non_arm)
+
+
+# ---------------------------------------------------------------------- values
+def at_least(value: int | float, minimum: int | float, flag: str) -> None:
+    if not value >= minimum:
+        raise InputError(f"{flag} must be >= {minimum}, got {value}")
+
+
+def positive(value: float, flag: str) -> None:
+    if not (value > 0 and math.isfinite(value)):
+        raise InputError(f"{flag} must be a positive number, got {value}")
+
+
+def non_negative(value: float, flag: str) -> None:
+    if not (value >= 0 and math.isfinite(value)):
+        raise InputError(f"{flag} must be >= 0, got {value}")
+
+
+def fraction(value: float, flag: str) -> None:
+    if not 0 <= value <= 1:
+        raise InputError(f"{flag} must be in [0, 1], got {value}")
+
+
+def seed(value: int, flag: str = "--seed") -> None:
+    """NumPy seeds are non-negative integers."""
+    if not value >= 0:
+        raise InputError(f"{flag} must be >= 0, got {value}")
+
+
+def formats(text: str | Sequence[str], known: Sequence[str], flag: str = "--formats") -> tuple[str, ...]:
+    items = text.split(",") if isinstance(text, str) else list(text)
+    chosen = tuple(f.strip() for f in items if f.strip())
+    unknown = [f for f in chosen if f not in known]
+    if unknown or not chosen:
+        raise InputError(f"{flag} must be a non-empty subset of {','.join(known)}; got {list(chosen) or 'nothing'}")
+    return chosen
+
+
+# ---------------------------------------------------------------------- files
+def readable_file(path: str | Path, flag: str) -> Path:
+    """An existing file this process can open."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{flag} {p}: not found")
+    if not p.is_file():
+        raise InputError(f"{flag} {p}: not a file")
+    try:
+        with open(p, "rb"):
+            pass
+    except OSError as exc:
+        raise InputError(f"{flag} {p}: cannot be read ({exc.strerror})") from exc
+    return p
+
+
+def _writable_place(directory: Path, flag: str, target: Path) -> None:
+    """``directory`` exists (or can be made) and a file can be created in it; nothing is left."""
+    probe = directory.absolute()
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(f"{flag} {target}: {probe} is a file, not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as exc:
+        raise InputError(f"{flag} {target}: cannot write in {probe} ({exc.strerror or exc})") from exc
+
+
+def writable_file(path: str | Path, flag: str, overwrite: bool = False, hint: str = "") -> Path:
+    """A file to be written: not a directory, in a place that can be written, and (unless
+    ``overwrite``) not there yet (``hint`` says what to do instead)."""
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{flag} {p} is a directory, not a file")
+    if p.exists() and not overwrite:
+        raise InputError(f"{flag} {p} exists{hint or ': choose another ' + flag}")
+    _writable_place(p.parent, flag, p)
+    return p
+
+
+def writable_dir(path: str | Path, flag: str, empty: bool = False) -> Path:
+    """A directory to be written into (made if missing); with ``empty``, it must not hold files."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"{flag} {p} is a file, not a directory")
+    if empty and p.is_dir() and any(p.iterdir()):
+        raise InputError(f"{flag} {p} exists and is not empty: choose another {flag}")
+    _writable_place(p, flag, p)
+    return p
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    a, b = Path(a), Path(b)
+    if a.exists() and b.exists():
+        return os.path.samefile(a, b)
+    return a.absolute() == b.absolute()
+
+
+# ---------------------------------------------------------------------- a policy's robot
+def refuse_other_robot(trained: Robot | None, trained_sha: str | None, given: Robot, policy: str, force: bool) -> None:
+    """Refuse ``given`` (the ``--robot``) when it is not the robot ``policy`` was trained on (its
+    hash ``trained_sha``), unless ``force`` (``--force-robot``); the message says what differs."""
+    if force or not trained_sha or str(trained_sha) == given.sha256:
+        return
+    from mpc_clone.core.robot_diff import describe_difference, summary
+
+    if trained is not None:
+        what = summary(describe_difference(trained, given))
+    else:  # a record without the robot itself: only the hashes can be compared
+        what = f"robot sha256 {str(trained_sha)[:12]}… vs {given.sha256[:12]}…"
+    raise InputError(
+        f"--robot {given.source} is not the robot {policy} was trained on (trained vs --robot: {what});"
+        " pass --force-robot to run it there anyway"
+    )
