@@ -8,7 +8,8 @@ from typing import Any
 
 from rich.console import Console
 
-from mpc_clone.core.errors import InputError
+from mpc_clone.core.errors import InputError, Interrupted
+from mpc_clone.workflows import options
 from mpc_clone.workflows.study import tracking as tr
 from mpc_clone.workflows.study.settings import StudySettings
 
@@ -130,15 +131,12 @@ def _latency(s: StudySettings, parent: str, console: Console) -> dict[str, Any] 
 def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
     """Run (or with ``resume`` continue) the study and write the report."""
     from mpc_clone.core.ray_backend import cluster_cpus, init_ray
-    from mpc_clone.core.robot import Robot
-    from mpc_clone.workflows.study import plan
-    from mpc_clone.workflows.study.data import make_datasets
-    from mpc_clone.workflows.study.report import write_report
-    from mpc_clone.workflows.study.tune_runner import run_trials
 
     t0 = time.time()
     s, state = _load_state(s)
     work = s.work_dir
+    options.writable_dir(work, "--work")
+    options.writable_dir(s.out_dir, "--out")
     work.mkdir(parents=True, exist_ok=True)
     resources = init_ray(s.address)
     cpus = cluster_cpus()
@@ -149,12 +147,36 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
         state = {"parent_run_id": parent, "started": t0, "settings": json.loads(s.to_json()), "elapsed_s": 0.0}
     else:
         parent = state["parent_run_id"]
+        tr.retry(tr.client_for(s.uri).update_run, parent, "RUNNING")  # it ended KILLED or FAILED
         console.print(f"resuming study {parent} from {work / STATE}")
     (work / STATE).write_text(json.dumps(state, indent=2))
     console.rule(
         f"[bold]study {parent}: parts {','.join(s.parts)}, {s.n_runs} runs, Ray {int(resources.get('CPU', 0))}"
         f" CPUs, {limit} trials at once"
     )
+    try:
+        return _run(s, state, parent, limit, t0, console)
+    except BaseException as exc:  # the parent run ends KILLED or FAILED, never RUNNING (--resume reopens it)
+        status = "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED"
+        try:
+            tr.retry(tr.client_for(s.uri).set_terminated, parent, status)
+        except Exception:  # the store itself failing: the original error is the one to show
+            pass
+        if isinstance(exc, KeyboardInterrupt):
+            what = str(exc) or "the study stopped"
+            raise Interrupted(f"{what}; the study's state is in {work}: continue it with --resume") from exc
+        raise
+
+
+def _run(s: StudySettings, state: dict[str, Any], parent: str, limit: int, t0: float, console: Console) -> dict:
+    """Data, the expert, both phases of trials, latency, then the report and the parent run's end."""
+    from mpc_clone.core.robot import Robot
+    from mpc_clone.workflows.study import plan
+    from mpc_clone.workflows.study.data import make_datasets
+    from mpc_clone.workflows.study.report import write_report
+    from mpc_clone.workflows.study.tune_runner import run_trials
+
+    work = s.work_dir
     try:  # the wall time of every segment of a killed, crashed or resumed study adds up in study.json
         data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console)
         experts = _expert_runs(s, data, parent, console)

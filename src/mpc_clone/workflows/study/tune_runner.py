@@ -10,16 +10,28 @@
 * ``--resume``: ``Tuner.restore`` of the phase's experiment (finished trials are not run again,
   unfinished and errored ones are); a trial whose key already has a finished MLflow run returns it
   at once, so a driver killed between a trial's end and Tune's record loses and duplicates nothing.
+* Ctrl-C: Tune stops the trials and saves its state one last time, then returns as if done; the
+  trials it left unfinished make :func:`run_trials` raise :class:`Interrupted` (the study ends,
+  ``--resume`` continues it). Tune's own two log lines about it are left out (one line is ours).
 """
 
 from __future__ import annotations
 
+import logging
 import shutil
 from pathlib import Path
 from typing import Any
 
 from ray import tune
 from rich.console import Console
+
+from mpc_clone.core.errors import Interrupted
+
+_TUNE_STOP_NOTICES = ("Stop signal received", "Experiment has been interrupted")
+
+
+def _no_stop_notice(record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith(_TUNE_STOP_NOTICES)
 
 
 def trial_main(config: dict[str, Any]) -> None:
@@ -93,7 +105,16 @@ def run_trials(
                 failure_config=tune.FailureConfig(max_failures=1),
             ),
         )
-    grid = tuner.fit()
+    tune_log = logging.getLogger("ray.tune.tune")
+    tune_log.addFilter(_no_stop_notice)
+    try:
+        grid = tuner.fit()
+    finally:
+        tune_log.removeFilter(_no_stop_notice)
+    if grid.num_terminated + grid.num_errors < len(specs):  # Tune stopped on Ctrl-C (its SIGINT handler)
+        raise Interrupted(
+            f"{grid.num_terminated} of {len(specs)} trials of {name} finished (kept)"
+        )
     out: dict[str, Any] = {"_failed": []}
     for res in grid:
         key = res.config["trial"]["key"] if res.config else "?"
