@@ -118,9 +118,10 @@ def normalise(cls: type, argv: list[str]) -> list[str]:
             i += 1
             continue
         name, eq, value = token[2:].partition("=")
-        name = name.replace("-", "_")
+        tp = field_type(cls, name.replace("-", "_"))
+        if tp is not None or name.replace("-", "_") == "print_config":
+            name = name.replace("-", "_")  # an unknown flag keeps its spelling (named as typed)
         flag = f"--{name}"
-        tp = field_type(cls, name)
         item = _list_item(tp)
         if item is not None:
             values = [value] if eq else []
