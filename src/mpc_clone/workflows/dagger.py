@@ -207,9 +207,14 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
     meta = checkpoint_meta(s.checkpoint)
     info = validate(s.data)
     head = info.header
-    if meta.get("robot_sha256") and meta["robot_sha256"] != head["robot_sha256"]:
-        raise InputError(f"{s.checkpoint} was trained on another robot than {s.data}")
     robot = Robot.from_header(head)
+    if meta.get("robot_sha256") and meta["robot_sha256"] != head["robot_sha256"]:
+        from mpc_clone.core.robot_diff import describe_difference, summary
+
+        trained = Robot.from_header(meta) if meta.get("robot_mjcf") else None
+        what = summary(describe_difference(trained, robot)) if trained is not None else "their robot hashes differ"
+        raise InputError(f"{s.checkpoint} was trained on another robot than --data {s.data} (checkpoint vs data:"
+                         f" {what})")  # fmt: skip
     spec = ExpertSpec.from_header(head)
     observation = str(meta.get("observation", "cartesian"))
     parent = ParentRun(s)

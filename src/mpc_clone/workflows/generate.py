@@ -76,7 +76,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="DART: std of Gaussian noise on the executed action (action units); labels stay the clean MPC action",
     )
-    p.add_argument("--mpc", choices=MPC_KINDS, default="fast", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--mpc",
+        choices=MPC_KINDS,
+        default="fast",
+        help="MPC implementation: 'fast' (condensed QP, ours), 'reference' (Opti('conic'), strict OSQP settings)"
+        " or 'paper' (the paper's Opti('conic') as it ran)",
+    )
     p.add_argument(
         "--backend",
         choices=("local", "ray"),
