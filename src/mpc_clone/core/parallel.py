@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import pickle
-import signal
 from collections.abc import Callable
 from multiprocessing.pool import Pool
 from typing import Any
 
 from mpc_clone.core.errors import InputError
+from mpc_clone.core.interrupts import block_for_this_process
 
 
 def worker_context() -> mp.context.BaseContext:
@@ -39,7 +39,7 @@ def _init(initializer: Callable[..., None] | None, args: tuple) -> None:
     # Ctrl-C reaches the whole foreground process group: the parent alone handles it (and ends
     # the pool); a worker never sees it, so it prints no traceback and no native solver in it
     # (OSQP installs its own handler while it solves) catches it
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    block_for_this_process()
     one_thread()
     if initializer is not None:
         initializer(*args)
