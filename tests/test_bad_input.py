@@ -279,7 +279,11 @@ def test_ctrl_c_ends_evaluate_with_one_line_and_writes_nothing(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
         env=dict(os.environ, MPC_CLONE_CACHE=str(tmp_path / "cache")),
     )  # fmt: skip
-    time.sleep(12)
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    deadline = time.time() + 120
+    while time.time() < deadline and not (children.is_file() and children.read_text().split()):
+        time.sleep(0.1)  # the worker pool exists once the episodes are under way
+    time.sleep(3)
     os.killpg(proc.pid, signal.SIGINT)
     text, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, text + err
