@@ -101,9 +101,12 @@ def test_documented_spellings_reach_the_settings():
         (["dagger", "--checkpoint", "c", "--data", "a", "--config", "f", "--betas", "x"], "--betas takes float values"),
         (["demo", "--dart-noise", "x"], "--dart-noise: invalid value 'x' (expected float)"),
         (["demo", "--observation", "nonsense"], "--observation must be one of"),
+        (["generate", "--out", "x.h5"], "the following arguments are required: --episodes, --seed"),
+        (["evaluate", "--policy", "expert", "--episodes", "x"], "argument --episodes: invalid int value: 'x'"),
+        (["nonsense"], "argument COMMAND: invalid choice: 'nonsense'"),
     ],
 )
-def test_settings_errors_are_one_line_naming_the_flag(argv, message, tmp_path, capsys, monkeypatch):
+def test_mistakes_in_the_arguments_are_one_line_naming_the_flag(argv, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2
     out = capsys.readouterr().out

@@ -23,7 +23,7 @@ from importlib import import_module
 from rich.console import Console
 from rich.markup import escape
 
-from mpc_clone.core.errors import MpcCloneError
+from mpc_clone.core.errors import InputError, MpcCloneError
 from mpc_clone.workflows.console import make_console
 
 DESCRIPTION = "Clone an IK + MPC expert into neural-network policies for MuJoCo arms: one sub-command per job."
@@ -63,6 +63,13 @@ COMMANDS = (
 BY_NAME = {c.name: c for c in COMMANDS}
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, whose mistakes are one line (not a usage dump) through the error boundary."""
+
+    def error(self, message: str):
+        raise InputError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
 def command_module(command: Command):
     return import_module(f"mpc_clone.workflows.{command.module}")
 
@@ -71,8 +78,8 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     """The top-level parser for ``argv``: the chosen command's module adds its flags (the others
     are listed by name and help only)."""
     chosen = argv[0] if argv else None
-    parser = argparse.ArgumentParser(prog="mpc-clone", description=DESCRIPTION)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join(BY_NAME) + "}")
+    parser = Parser(prog="mpc-clone", description=DESCRIPTION)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for c in COMMANDS:
         # settings and LightningCLI commands read their own arguments (and answer their own --help)
         p = sub.add_parser(c.name, help=c.help, description=c.help, add_help=c.kind == "argparse")

@@ -29,7 +29,7 @@ BENCHMARKS = {
 
 def add_arguments(p: argparse.ArgumentParser, chosen: str | None = None) -> None:
     """The benchmarks as sub-commands; only ``chosen``'s module is imported for its flags."""
-    sub = p.add_subparsers(dest="what", required=True, metavar="{" + ",".join(BENCHMARKS) + "}")
+    sub = p.add_subparsers(dest="what", required=True, metavar="BENCHMARK")
     for name, text in BENCHMARKS.items():
         bp = sub.add_parser(name, help=text, description=text)
         if name == "train":
