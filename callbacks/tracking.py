@@ -1,8 +1,9 @@
 """MLflow wiring of the Lightning wing: a logger with the project's store defaults, and a
 config-saving callback (configs name them as ``mpc_clone.callbacks.MpcMLFlowLogger``).
 
-MLflow 3 refuses the plain ``./mlruns`` file store, so runs go to ``sqlite:///mlruns/mlflow.db``
-with artifacts under ``mlruns/artifacts`` (both inside the design card's ``mlruns/`` folder).
+The store helpers (default URI, artifact location, experiment kind) are :mod:`mpc_clone.tracking`,
+which the workflows use without Lightning. Runs go to ``sqlite:///mlruns/mlflow.db`` with
+artifacts under ``mlruns/artifacts`` (both inside the design card's ``mlruns/`` folder).
 Browse them with ``mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --host 127.0.0.1``.
 
 Every experiment the project creates or writes into is tagged ``mlflow.experimentKind =
@@ -14,7 +15,6 @@ source, the per-step HDF5 schema), which fills the runs table's Dataset column.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -24,53 +24,7 @@ from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.loggers.logger import rank_zero_experiment
 
-from mpc_clone.core.errors import InputError
-
-DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
-EXPERIMENT_KIND_TAG = "mlflow.experimentKind"  # read by MLflow 3's UI to choose the experiment's view
-MODEL_TRAINING_KIND = "custom_model_development"  # the UI's "Machine learning" kind: runs, charts
-
-
-def default_tracking_uri() -> str:
-    return os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
-
-
-def artifact_location_for(tracking_uri: str) -> str | None:
-    """``<dir of the sqlite file>/artifacts`` as an absolute file URI (None for other stores)."""
-    if tracking_uri.startswith("sqlite:///"):
-        db = Path(tracking_uri[len("sqlite:///") :])
-        db.parent.mkdir(parents=True, exist_ok=True)
-        return (db.parent.resolve() / "artifacts").as_uri()
-    return None
-
-
-def tag_model_training(client, experiment) -> None:
-    """Tag an experiment as model training, unless someone chose its kind explicitly (the UI writes
-    ``*_inferred`` / ``no_inferred_type`` values of its own guesses: those are replaced)."""
-    kind = experiment.tags.get(EXPERIMENT_KIND_TAG, "")
-    if not kind or kind.endswith("_inferred") or kind == "no_inferred_type":
-        client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING_KIND)
-
-
-def ensure_experiment(client, name: str, artifact_location: str | None = None) -> str:
-    """The id of the MLflow experiment ``name``, created if missing, tagged as model training."""
-    from mlflow.exceptions import MlflowException
-
-    exp = client.get_experiment_by_name(name)
-    if exp is None:
-        try:
-            return client.create_experiment(name, artifact_location, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING_KIND})
-        except MlflowException:  # created meanwhile by a concurrent run (parallel trials): use it
-            exp = client.get_experiment_by_name(name)
-            if exp is None:
-                raise
-    if exp.lifecycle_stage == "deleted":
-        raise InputError(
-            f"MLflow experiment {name!r} is deleted: restore it (mlflow experiments restore --experiment-id"
-            f" {exp.experiment_id}) or choose another experiment name"
-        )
-    tag_model_training(client, exp)
-    return exp.experiment_id
+from mpc_clone.tracking import artifact_location_for, default_tracking_uri, ensure_experiment, tag_model_training
 
 
 class MpcMLFlowLogger(MLFlowLogger):

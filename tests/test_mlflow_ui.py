@@ -9,8 +9,8 @@ from pathlib import Path
 import mlflow
 import pytest
 
-from mpc_clone.callbacks.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING_KIND, ensure_experiment
 from mpc_clone.core.dataset import validate
+from mpc_clone.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING_KIND, ensure_experiment
 from mpc_clone.workflows.train_cli import cli_main
 
 CONFIG = str(Path(__file__).parent.parent / "configs" / "mlp_small.yaml")

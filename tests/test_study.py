@@ -37,7 +37,7 @@ def ray_local():
 
 
 def _children(tmp, name: str):
-    from mpc_clone.workflows.study import tracking as tr
+    from mpc_clone import tracking as tr
 
     state = json.loads((tmp / "work" / "study.json").read_text())
     parent = state["parent_run_id"]
@@ -112,7 +112,7 @@ def test_a_resumed_study_reads_its_finished_latency_from_its_own_store(tmp_path,
     study's store: mlflow's process-wide default would open (and create) ./mlflow.db instead."""
     from rich.console import Console
 
-    from mpc_clone.workflows.study import tracking as tr
+    from mpc_clone import tracking as tr
     from mpc_clone.workflows.study.run import _latency
     from mpc_clone.workflows.study.settings import StudySettings
 
@@ -141,7 +141,7 @@ def test_a_quick_study_never_writes_over_the_committed_report(tmp_path):
 def test_a_trial_child_run_is_left_for_the_runner_to_mark_done(tmp_path):
     """A sklearn or compose trial's run holds its results but is marked done only by run_trial, so
     a trial killed after logging is still redone on --resume."""
-    from mpc_clone.workflows.study import tracking as tr
+    from mpc_clone import tracking as tr
     from mpc_clone.workflows.study.trials import _open_child
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"

@@ -224,7 +224,7 @@ def log_latency(policy: str | None, result: dict[str, Any]) -> str:
     run_id = meta.get("mlflow_run_id")
     if not run_id:
         return "no MLflow run recorded for this policy: nothing logged"
-    from mpc_clone.callbacks.tracking import default_tracking_uri
+    from mpc_clone.tracking import default_tracking_uri
 
     client = mlflow.MlflowClient(meta.get("mlflow_tracking_uri") or default_tracking_uri())
     for name, row in result["rows"].items():

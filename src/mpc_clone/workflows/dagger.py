@@ -106,7 +106,7 @@ class ParentRun:
     def __init__(self, s: DaggerSettings):
         import mlflow
 
-        from mpc_clone.callbacks.tracking import artifact_location_for, default_tracking_uri, ensure_experiment
+        from mpc_clone.tracking import artifact_location_for, default_tracking_uri, ensure_experiment
 
         uri = s.tracking_uri or default_tracking_uri()
         self.client = mlflow.MlflowClient(uri)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 from rich.console import Console
 
-from mpc_clone.callbacks.tracking import default_tracking_uri
 from mpc_clone.core.generation import PROFILES
 from mpc_clone.core.robot import Robot
+from mpc_clone.tracking import default_tracking_uri
 from mpc_clone.workflows.data_cli import run_generate
 
 

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mpc_clone.workflows.study import tracking as tr
+from mpc_clone import tracking as tr
 
 
 @dataclass
@@ -90,22 +89,6 @@ def stat(values: list[float]) -> Stat:
 
 def metric_stat(recs: list[Record], name: str) -> Stat:
     return stat([r.get(name) for r in recs])
-
-
-def artifact_text(run_id: str, path: str, uri: str) -> str | None:
-    """A text artifact of a run in the store ``uri`` (None when it cannot be read); the client is
-    given the store explicitly: mlflow's process-wide default would open (and create) another."""
-    import tempfile
-
-    import mlflow
-    from mlflow.exceptions import MlflowException
-
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            local = mlflow.MlflowClient(uri).download_artifacts(run_id, path, tmp)
-            return Path(local).read_text()
-    except (MlflowException, OSError):
-        return None
 
 
 def summary_of(recs: list[Record]) -> dict[str, Any]:

@@ -12,9 +12,10 @@ from pathlib import Path
 from rich.console import Console
 
 from mpc_clone import paper
+from mpc_clone.tracking import artifact_text
 from mpc_clone.workflows.study import figures as fg
 from mpc_clone.workflows.study.baselines import BASELINES, LABELS
-from mpc_clone.workflows.study.collect import Record, artifact_text, metric_stat, records, select, stat, summary_of
+from mpc_clone.workflows.study.collect import Record, metric_stat, records, select, stat, summary_of
 from mpc_clone.workflows.study.plan import OBS_SWEEP
 from mpc_clone.workflows.study.settings import ARCHITECTURES, HEADLINE, StudySettings
 

@@ -10,8 +10,8 @@ from typing import Any
 
 from rich.console import Console
 
+from mpc_clone import tracking as tr
 from mpc_clone.core.errors import InputError
-from mpc_clone.workflows.study import tracking as tr
 from mpc_clone.workflows.study.settings import StudySettings
 
 STATE = "study.json"
@@ -104,7 +104,7 @@ def _latency(s: StudySettings, parent: str, console: Console) -> dict[str, Any] 
     key = "latency/mlp_deep/cartesian/s0"
     done = tr.finished_run(s.uri, s.experiment_name, parent, key)
     if done is not None:
-        from mpc_clone.workflows.study.collect import artifact_text
+        from mpc_clone.tracking import artifact_text
 
         text = artifact_text(done.info.run_id, "study/latency.json", s.uri)
         if text is not None:

@@ -194,7 +194,7 @@ class StudySettings:
 def absolute_uri(uri: str | None) -> str:
     """The tracking URI with a relative ``sqlite:///`` path made absolute: Ray workers (and Tune's
     trial directories) must all reach the same file."""
-    from mpc_clone.callbacks.tracking import default_tracking_uri
+    from mpc_clone.tracking import default_tracking_uri
 
     uri = uri or default_tracking_uri()
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):

@@ -20,7 +20,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from mpc_clone.workflows.study import tracking as tr
+from mpc_clone import tracking as tr
 
 # MLflow metrics a trial reports back to Tune (and the report reads from MLflow)
 REPORTED = ("test/mse", "test/mae", "eval/success0.02", "eval/first_passage0.02", "eval/mean_final_error_m")
