@@ -15,6 +15,7 @@ source, the per-step HDF5 schema), which fills the runs table's Dataset column.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -24,11 +25,32 @@ from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.loggers.logger import rank_zero_experiment
 
-from mpc_clone.tracking import artifact_location_for, default_tracking_uri, ensure_experiment, tag_model_training
+from mpc_clone.core.errors import InputError
+from mpc_clone.tracking import (
+    FAILED,
+    FINISHED,
+    KILLED,
+    artifact_location_for,
+    client_for,
+    default_tracking_uri,
+    ensure_experiment,
+    tag_model_training,
+)
 
 
 class MpcMLFlowLogger(MLFlowLogger):
     """``MLFlowLogger`` defaulting to the project's SQLite store; checkpoints logged at the end.
+
+    Only ``MLFlowLogger``'s public API is used. Before Lightning's ``experiment`` first looks the
+    experiment up, the logger creates (or finds) it with an ``MlflowClient`` of its own through
+    :func:`mpc_clone.tracking.ensure_experiment`: created with its artifact location and tagged as
+    model training (so MLflow's UI opens it on runs and charts), refused in one message when it is
+    deleted; Lightning then finds it by name. For a reused run (``run_id``) the run's experiment is
+    tagged instead.
+
+    A run ends ``FINISHED``, ``FAILED`` when the fit raises, ``KILLED`` when it is interrupted
+    (Ctrl-C); a reused run keeps the status its own fit gave it (a failed ``test`` does not turn
+    the fit's run into a failed one).
 
     Args:
         experiment_name: MLflow experiment (one per study).
@@ -51,6 +73,7 @@ class MpcMLFlowLogger(MLFlowLogger):
         run_id: str | None = None,
     ) -> None:
         tracking_uri = tracking_uri or default_tracking_uri()
+        artifact_location = artifact_location or artifact_location_for(tracking_uri)
         super().__init__(
             experiment_name=experiment_name,
             run_name=run_name,
@@ -58,34 +81,57 @@ class MpcMLFlowLogger(MLFlowLogger):
             tags=tags,
             save_dir=None,
             log_model=log_model,
-            artifact_location=artifact_location or artifact_location_for(tracking_uri),
+            artifact_location=artifact_location,
             run_id=run_id,
         )
         self.attached = run_id is not None
-        self._kind_tagged = False
+        # the logger's own copy of what it was given (never Lightning's private attributes)
+        self._store = {"uri": tracking_uri, "experiment": experiment_name, "artifacts": artifact_location}
+        self._reused_run, self._prior_status = run_id, None
+        self._prepared = False
+
+    def _prepare_experiment(self) -> None:
+        """Create or find and tag the experiment (a reused run: its experiment), once."""
+        from mlflow.exceptions import MlflowException
+
+        client = client_for(self._store["uri"])
+        if self._reused_run is None:
+            ensure_experiment(client, self._store["experiment"], self._store["artifacts"])
+            return
+        try:
+            run = client.get_run(self._reused_run)
+        except MlflowException as exc:
+            raise InputError(
+                f"MLflow run {self._reused_run} (recorded in the checkpoint) is not in the store {self._store['uri']}:"
+                " pass --trainer.logger.init_args.tracking_uri of the fit's store, or --trainer.logger null"
+            ) from exc
+        self._prior_status = run.info.status
+        tag_model_training(client, client.get_experiment(run.info.experiment_id))
 
     @property
     @rank_zero_experiment
     def experiment(self):
-        """The ``MlflowClient``; on first use the experiment is created (or found) and tagged as
-        model training, so the UI opens it on runs and charts (for a reused run: its experiment)."""
-        if not self._initialized and self._run_id is None and self._experiment_id is None:
-            import mlflow
-
-            mlflow.set_tracking_uri(self._tracking_uri)
-            self._experiment_id = ensure_experiment(self._mlflow_client, self._experiment_name, self._artifact_location)
-            self._kind_tagged = True
-        client = super().experiment
-        if not self._kind_tagged:
-            tag_model_training(client, client.get_experiment(self._experiment_id))
-            self._kind_tagged = True
-        return client
+        """The ``MlflowClient`` (Lightning's); on first use the experiment is prepared first."""
+        if not self._prepared:
+            self._prepare_experiment()
+            self._prepared = True
+        return super().experiment
 
     def log_hyperparams(self, params: Any) -> None:
         """Log hparams on a new run only: a run reused by ``test``/``validate`` keeps the fit's
         parameters (MLflow forbids changing a param; the stage's config is logged as a file)."""
         if not self.attached:
             super().log_hyperparams(params)
+
+    def finalize(self, status: str = "success") -> None:
+        """End the run: Lightning passes ``"failed"`` for any exception and for Ctrl-C alike, from
+        inside its ``except`` block; an interrupt (``KeyboardInterrupt`` being handled) ends the
+        run ``KILLED``. A reused run gets back the status it had before this stage."""
+        if status == "failed" and isinstance(sys.exc_info()[1], KeyboardInterrupt):
+            status = KILLED
+        if self.attached and self._prior_status in (FINISHED, FAILED, KILLED):
+            status = self._prior_status
+        super().finalize(status)
 
 
 def flatten(tree: Any, prefix: str = "") -> dict[str, str]:
