@@ -37,7 +37,7 @@ from mpc_clone.core.evaluation import (
 )
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
-from mpc_clone.lightning_modules.closed_loop import ModulePolicy, load_checkpoint_policy
+from mpc_clone.lightning_modules.module_policy import ModulePolicy, load_checkpoint_policy
 
 PERIODIC_PREFIX = "val/"
 

@@ -17,7 +17,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 
 from mpc_clone.core.robot import ROBOT_HEADER_KEYS
-from mpc_clone.lightning_modules.closed_loop import CKPT_KEY
+from mpc_clone.lightning_modules.checkpoint_io import CKPT_KEY
 from mpc_clone.lightning_modules.injected import class_path
 
 

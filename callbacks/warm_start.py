@@ -9,7 +9,7 @@ from __future__ import annotations
 import lightning.pytorch as L
 from lightning.pytorch.callbacks import Callback
 
-from mpc_clone.lightning_modules.closed_loop import read_checkpoint
+from mpc_clone.lightning_modules.checkpoint_io import read_checkpoint
 
 
 class WarmStart(Callback):

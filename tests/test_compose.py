@@ -106,7 +106,7 @@ def test_compose_and_export_of_one_checkpoint_both_stay_in_its_mlflow_run(two_li
 
     import mlflow
 
-    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
     from mpc_clone.workflows.export import export
 
     ckpt, _ = two_link_checkpoint

@@ -310,7 +310,7 @@ def test_a_gru_module_runs_statefully_through_the_evaluator(paper_robot):
     import torch
 
     from mpc_clone.lightning_modules import BCPolicy, GRUNet
-    from mpc_clone.lightning_modules.closed_loop import ModulePolicy
+    from mpc_clone.lightning_modules.module_policy import ModulePolicy
 
     torch.manual_seed(0)
     module = BCPolicy(GRUNet(9, 3, hidden=8, layers=1))

@@ -9,7 +9,7 @@ import pytest
 
 from mpc_clone.core.evaluation import EvalConfig, evaluate
 from mpc_clone.core.exported import ExportError, load_exported
-from mpc_clone.lightning_modules.closed_loop import load_checkpoint_policy
+from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
 from mpc_clone.workflows.benchmark_latency import bench_latency
 from mpc_clone.workflows.cli import main
 from mpc_clone.workflows.export import export
@@ -126,7 +126,7 @@ def test_evaluation_uses_the_expert_the_policy_was_trained_against(checkpoints, 
     """The plant and the comparison expert come from the checkpoint's header or the manifest,
     every field of it (not only the actuation), and ``--actuation`` overrides just that."""
     from mpc_clone.core.expert import ExpertSpec
-    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
     from mpc_clone.workflows.evaluate_cli import resolve_controller
 
     ckpt = checkpoints["mlp_small"]

@@ -11,10 +11,12 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from mpc_clone.core.errors import MpcCloneError
 from mpc_clone.core.observation import OBS_MODES
 from mpc_clone.lightning_modules import MLP, BCPolicy, GRUNet
-from mpc_clone.lightning_modules.closed_loop import CheckpointError, ModulePolicy, load_module
+from mpc_clone.lightning_modules.checkpoint_io import CheckpointError, load_module
 from mpc_clone.lightning_modules.injected import describe
+from mpc_clone.lightning_modules.module_policy import ModulePolicy
 from mpc_clone.lightning_modules.normalizer import Normalizer
 
 D, N = 5, 3
@@ -176,6 +178,12 @@ def test_load_module_refuses_a_net_it_cannot_rebuild(tmp_path):
         load_module(path)
     with pytest.raises(CheckpointError, match="checkpoint not found"):
         load_module(tmp_path / "none.ckpt")
+    # a truncated file: one project error (the CLI's one boundary type) that names the file
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(path.read_bytes()[:3000])
+    with pytest.raises(CheckpointError, match=f"{truncated} is not a readable checkpoint") as err:
+        load_module(truncated)
+    assert isinstance(err.value, MpcCloneError) and "\n" not in str(err.value)
 
 
 def test_describe_records_classes_partials_and_nets():

@@ -12,7 +12,7 @@ import torch
 import yaml
 from lightning.pytorch.callbacks import RichProgressBar
 
-from mpc_clone.lightning_modules.closed_loop import load_module
+from mpc_clone.lightning_modules.checkpoint_io import load_module
 from mpc_clone.workflows.cli import main
 from mpc_clone.workflows.train_cli import cli_main, config_path
 

@@ -95,7 +95,8 @@ def _bench(
     if policy is not None and is_exported(policy):
         manifest, export_dir = read_manifest(policy)
     elif policy is not None:
-        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+        from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
+        from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
         from mpc_clone.workflows.export import export
 
         tmp = tempfile.TemporaryDirectory()
@@ -218,7 +219,7 @@ def log_latency(policy: str | None, result: dict[str, Any]) -> str:
     if policy is not None and is_exported(policy):
         meta, _ = read_manifest(policy)
     elif policy is not None:
-        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+        from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
 
         meta = checkpoint_meta(policy)
     run_id = meta.get("mlflow_run_id")

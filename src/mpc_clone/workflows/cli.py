@@ -249,7 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     """The error types that mean bad input (one message, exit 2); anything else is a bug."""
-    from mpc_clone.lightning_modules.closed_loop import CheckpointError
+    from mpc_clone.lightning_modules.checkpoint_io import CheckpointError
 
     return (MpcCloneError, CheckpointError)
 

@@ -35,7 +35,8 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, evaluate
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
-from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
+from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
 
 
 @dataclass

@@ -52,7 +52,8 @@ def resolve_controller(
         name = f"{manifest.get('name', folder.name)} [{'numpy' if fmt else path.suffix.lstrip('.')}]"
         return robot, partial(load_exported, str(path), fmt, name=name), name, manifest_expert(manifest, **override)
     if path.suffix == ".ckpt" or path.is_file():
-        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+        from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
+        from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
 
         meta = checkpoint_meta(path)
         if robot_path is not None:

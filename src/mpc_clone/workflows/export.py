@@ -28,7 +28,7 @@ from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported,
 from mpc_clone.core.observation import JOINT_GOAL_MODES, goal_dim
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules import BCPolicy
-from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
+from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta, load_module
 
 PARITY_TOLERANCE = 1e-5
 # float32 rounding grows with the magnitude of the terms summed: an output near 0 N*m can be the sum

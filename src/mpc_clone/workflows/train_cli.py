@@ -29,7 +29,7 @@ from mpc_clone.callbacks import MLflowSaveConfigCallback, RunCheckpoint
 from mpc_clone.core.errors import InputError
 from mpc_clone.datamodules import MPCDataModule
 from mpc_clone.lightning_modules import BCPolicy
-from mpc_clone.lightning_modules.closed_loop import CKPT_KEY, read_checkpoint
+from mpc_clone.lightning_modules.checkpoint_io import CKPT_KEY, read_checkpoint
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 HELD_OUT_STAGES = ("validate", "test", "predict")  # stages that must see the fit's held-out episodes

@@ -267,7 +267,7 @@ def dagger_trial(spec: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------- composed policy
 def compose_trial(spec: dict[str, Any]) -> str:
     from mpc_clone.core.exported import load_exported
-    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
     from mpc_clone.workflows.compose import compose
 
     ckpt, src = _checkpoint_of(spec, spec["from_key"])

@@ -1,8 +1,9 @@
-"""A LightningModule (or a checkpoint of one) as a closed-loop policy for the core evaluator.
+"""Reading the project's checkpoints: the whole dict, its ``mpc_clone`` section, the policy rebuilt.
 
-The evaluator speaks NumPy: ``observation``, ``window``, ``reset(batch)`` and
-``__call__(obs [B, d]) -> actions [B, n]``. This adapter turns a policy module into that, in eval
-mode, without gradients; a recurrent net's hidden state is carried by ``step`` between calls.
+A checkpoint written by ``fit`` (:class:`~mpc_clone.callbacks.RunCheckpoint`) is Lightning's dict
+plus a small ``mpc_clone`` section (:data:`CKPT_KEY`: MLflow run, policy and net classes,
+observation mode, view, window, dataset fingerprint, robot). Every failure to read one is a
+:class:`CheckpointError` naming the file, which the CLI reports in one line.
 """
 
 from __future__ import annotations
@@ -10,11 +11,10 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-import numpy as np
 import torch
 from jsonargparse import ArgumentParser
 
-from mpc_clone.core.robot import Robot
+from mpc_clone.core.errors import MpcCloneError
 
 from .injected import is_record
 from .policies import BCPolicy
@@ -22,45 +22,28 @@ from .policies import BCPolicy
 CKPT_KEY = "mpc_clone"
 
 
-class ModulePolicy:
-    """Wrap a trained :class:`BCPolicy` for the evaluator.
-
-    Args:
-        module: the trained policy (moved to CPU, put in eval mode).
-        name: name in the evaluation summary (default: the net's class name).
-    """
-
-    def __init__(self, module: BCPolicy, name: str | None = None):
-        self.module = module.to("cpu").eval()
-        self.observation = str(module.hparams.observation)
-        self.window = int(module.window)
-        self.input_dim = int(module.input_dim)
-        self.name = name or module.arch
-        bounds = module.action_bounds
-        self.action_bounds = None if bounds is None else tuple(b.detach().cpu().numpy() for b in bounds)
-
-    def reset(self, batch_size: int) -> None:
-        self.module.reset_state(batch_size)
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
-            return self.module.step(x).numpy().astype(np.float64)
+class CheckpointError(MpcCloneError):
+    """A checkpoint is missing, unreadable or not an mpc-clone checkpoint; the message names the file."""
 
 
-class CheckpointError(FileNotFoundError):
-    """A checkpoint is missing or not an mpc-clone checkpoint; the message names the problem."""
+def _short(exc: BaseException) -> str:
+    """The first sentence of a library's message (torch's run to several lines of advice)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    first = text.split(". ")[0]
+    return first if len(first) <= 200 else first[:197] + "..."
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """The whole checkpoint dict, or one clear error."""
+    """The whole checkpoint dict, or one :class:`CheckpointError` naming ``path``."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many types for a corrupt file
-        raise CheckpointError(f"{path} is not a readable checkpoint ({exc})") from exc
+    except Exception as exc:  # torch raises many types for a truncated or foreign file (OSError, RuntimeError...)
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint (truncated or not a torch file: {_short(exc)})"
+        ) from exc
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise CheckpointError(f"{path} is not a Lightning checkpoint")
     return ckpt
@@ -114,9 +97,3 @@ def load_module(path: str | Path) -> BCPolicy:
         raise CheckpointError(f"{path}: the policy cannot be rebuilt from its hyperparameters ({exc})") from exc
     module.load_state_dict(ckpt["state_dict"])
     return module
-
-
-def load_checkpoint_policy(path: str | Path, robot: Robot | None = None, name: str | None = None) -> ModulePolicy:
-    """Factory for the evaluator (module-level, so ``functools.partial`` of it pickles). Thread
-    counts are the caller's business (workers run on one thread, latency is timed on one)."""
-    return ModulePolicy(load_module(path), name=name or Path(path).stem)
