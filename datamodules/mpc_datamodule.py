@@ -24,7 +24,7 @@ from __future__ import annotations
 import lightning.pytorch as L
 import numpy as np
 import torch
-from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
+from torch.utils.data import DataLoader, Dataset
 
 from mpc_clone.core.dataset import EpisodeRecord, iter_episodes, resolve_paths, validate
 from mpc_clone.core.observation import build_observations, check_mode, obs_dim
@@ -33,7 +33,15 @@ VIEWS = ("flat", "sequence", "window")
 
 
 class _IndexedTensors(Dataset):
-    """A dataset whose items are whole batches: ``__getitem__`` takes a list of row indices."""
+    """Rows of in-memory tensors, fetched a whole batch at a time.
+
+    The DataLoader's batch sampler hands ``__getitems__`` the batch's row indices and gets the
+    batch back as one gather per tensor (no per-sample Python ``__getitem__`` and no collation of
+    samples). The loader is a plain ``DataLoader(batch_size=..., shuffle=...)``, so Lightning can
+    swap its sampler for a ``DistributedSampler`` under DDP and each rank still gets batches of
+    ``batch_size`` rows of its own shard (a ``BatchSampler`` passed as the loader's *sampler*, as
+    before, was replaced whole: every DDP batch was one row).
+    """
 
     def __init__(self, tensors: dict[str, torch.Tensor]):
         self.tensors = tensors
@@ -42,9 +50,17 @@ class _IndexedTensors(Dataset):
     def __len__(self) -> int:
         return self.length
 
-    def __getitem__(self, rows: list[int]) -> dict[str, torch.Tensor]:
+    def __getitem__(self, row: int) -> dict[str, torch.Tensor]:
+        return {k: v[row] for k, v in self.tensors.items()}
+
+    def __getitems__(self, rows: list[int]) -> dict[str, torch.Tensor]:
         idx = torch.as_tensor(rows, dtype=torch.long)
         return {k: v[idx] for k, v in self.tensors.items()}
+
+
+def _whole_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The loader's ``collate_fn``: ``__getitems__`` already returns the batch."""
+    return batch
 
 
 def split_episodes(keys: list, val_fraction: float, test_fraction: float, seed: int) -> dict[str, list]:
@@ -231,13 +247,13 @@ class MPCDataModule(L.LightningDataModule):
 
     # ------------------------------------------------------------------ loaders
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
-        data = _IndexedTensors(self.split_tensors(split))
-        base = RandomSampler(range(len(data))) if shuffle else SequentialSampler(range(len(data)))
-        sampler = BatchSampler(base, batch_size=self.batch_size, drop_last=False)
+        # the DataLoader's own RandomSampler/SequentialSampler and BatchSampler (so Lightning can put
+        # a DistributedSampler in their place under DDP, keeping batch_size); batches via __getitems__
         return DataLoader(
-            data,
-            sampler=sampler,
-            batch_size=None,  # items are whole batches already
+            _IndexedTensors(self.split_tensors(split)),
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            collate_fn=_whole_batch,
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
         )

@@ -165,3 +165,20 @@ def test_added_origins_train_only_and_held_out_groups_stay_out(tiny_dataset, tmp
     for split in ("val", "test"):
         torch.testing.assert_close(both.split_tensors(split)["obs"], base.split_tensors(split)["obs"])
     assert len(both.split_tensors("train")["obs"]) == 2 * len(base.split_tensors("train")["obs"])
+
+
+def test_loaders_keep_their_batch_size_when_lightning_shards_them_for_ddp(tiny_dataset):
+    """Under DDP Lightning rebuilds each loader with a DistributedSampler (the function below is the
+    one its strategy calls): every rank must still get batches of batch_size rows. (A BatchSampler
+    passed as the loader's sampler was replaced whole: DDP trained on batches of one row.)"""
+    from lightning.pytorch.utilities.data import _update_dataloader
+    from torch.utils.data import DistributedSampler
+
+    dm = _dm(tiny_dataset, batch_size=30)
+    for loader, rows in ((dm.train_dataloader(), 16 * 30), (dm.val_dataloader(), 2 * 30)):
+        assert [len(b["obs"]) for b in loader] == [30] * (rows // 30)
+        for rank in (0, 1):
+            shard = DistributedSampler(loader.dataset, num_replicas=2, rank=rank, shuffle=False)
+            batches = list(_update_dataloader(loader, shard))
+            assert [tuple(b["obs"].shape) for b in batches] == [(30, 9)] * (rows // 60)
+            assert all(b["act"].shape == (30, 3) for b in batches)
