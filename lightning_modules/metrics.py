@@ -120,3 +120,54 @@ def make_metrics(act_dim: int, prefix: str) -> MetricCollection:
     # wrongly merge per-joint metrics whose first batches coincide (e.g. identical columns). The
     # metrics are tiny, so sharing state buys nothing.
     return MetricCollection(metrics, prefix=prefix, compute_groups=False)
+
+
+class EpochAccumulator:
+    """One stage's epoch of a LightningModule: the row-weighted loss sum and the rows for its metrics.
+
+    Updating a ``MetricCollection`` of 11 metrics costs about as much as a third of a whole training
+    step of MLP_Deep at batch 64 (forward, backward, AdamW: ``mpc-clone benchmark train``), nearly
+    all of it per-call overhead. So the step keeps a reference to its (detached) predictions and
+    targets, and the collection is updated once per ``chunk_rows`` rows and at the end of the
+    epoch, with the rows concatenated. The metrics are sums over rows, so the epoch's values are
+    the ones a per-step update gives (to float rounding): every metric of every stage is still
+    computed on every valid row of the epoch.
+
+    Args:
+        chunk_rows: rows held before the collection is updated (bounds the memory held: about
+            ``chunk_rows * 2 * n`` floats).
+    """
+
+    def __init__(self, chunk_rows: int = 65536) -> None:
+        self.chunk_rows = chunk_rows
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the epoch (its loss and the rows not yet given to a collection)."""
+        self.loss_sum: Tensor | None = None
+        self.rows = 0
+        self._pending: list[tuple[Tensor, Tensor]] = []
+        self._pending_rows = 0
+
+    def add(self, loss: Tensor, preds: Tensor, targets: Tensor, metrics: MetricCollection) -> None:
+        """One step: ``loss`` (a mean over the step's rows) and its ``[K, n]`` predictions/targets."""
+        k = preds.shape[0]
+        weighted = loss.detach() * k  # weighted by the valid rows: the epoch loss is a per-row mean
+        self.loss_sum = weighted if self.loss_sum is None else self.loss_sum + weighted
+        self.rows += k
+        self._pending.append((preds.detach(), targets.detach()))
+        self._pending_rows += k
+        if self._pending_rows >= self.chunk_rows:
+            self.flush(metrics)
+
+    def flush(self, metrics: MetricCollection) -> None:
+        """Give the rows held so far to ``metrics`` (one update call)."""
+        if self._pending:
+            preds = torch.cat([p for p, _ in self._pending])
+            targets = torch.cat([t for _, t in self._pending])
+            metrics.update(preds, targets)
+        self._pending, self._pending_rows = [], 0
+
+    def loss_mean(self) -> Tensor | None:
+        """The epoch's loss, averaged over rows (None before any step)."""
+        return None if self.loss_sum is None else self.loss_sum / max(self.rows, 1)

@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from mpc_clone.core.observation import check_mode
 
 from .injected import describe
-from .metrics import make_metrics
+from .metrics import EpochAccumulator, make_metrics
 from .normalizer import Normalizer
 
 LOSSES = ("mse", "mae")
@@ -113,9 +113,9 @@ class BCPolicy(L.LightningModule):
         self.train_metrics = make_metrics(self.output_dim, prefix="train/")
         self.val_metrics = make_metrics(self.output_dim, prefix="val/")
         self.test_metrics = make_metrics(self.output_dim, prefix="test/")
-        # epoch loss as a plain (sum, rows) pair: a torchmetrics MeanMetric update costs ~0.2 ms a
-        # step inside Lightning's loop, more than the rest of the bookkeeping together
-        self._loss_acc: dict[str, list] = {stage: [None, 0] for stage in ("train", "val", "test")}
+        # the epoch loss (a plain row-weighted sum: a torchmetrics MeanMetric update costs ~0.2 ms a
+        # step) and the rows for the metrics, given to the collection in chunks (see EpochAccumulator)
+        self._epoch = {stage: EpochAccumulator() for stage in ("train", "val", "test")}
         self._h: Tensor | None = None  # closed-loop hidden state of a recurrent net
         self._batch_size: int | None = None
 
@@ -163,7 +163,7 @@ class BCPolicy(L.LightningModule):
 
         Statistics restored from a checkpoint (``stats_set`` is a buffer) are never overwritten.
         """
-        trainer = self._trainer
+        trainer = self._attached_trainer()
         datamodule = getattr(trainer, "datamodule", None) if trainer is not None else None
         self._check_data(datamodule)
         if bool(self.stats_set):
@@ -270,34 +270,42 @@ class BCPolicy(L.LightningModule):
         return loss, preds, act
 
     def _shared_step(self, batch: Mapping[str, Tensor], stage: str, batch_idx: int) -> Tensor:
-        """Update the stage's metrics and loss sum; log once per epoch (see ``_log_epoch``).
+        """One step of a stage: its loss for the optimiser; the loss and rows kept for the epoch.
 
-        ``self.log`` costs ~0.3 ms a call in Lightning 2.6, so logging the 11 metrics and the loss
-        every step tripled the epoch time of MLP_Deep (``mpc-clone benchmark train``). Metrics and
-        the loss mean are updated per step and logged at epoch end; the training step loss goes to
-        the progress bar every ``log_every_n_steps`` steps.
+        What is computed on what: ``<stage>/loss`` is the row-weighted mean of every step's loss
+        (on normalised actions), and every metric of the stage's collection is computed on every
+        valid row of the epoch, in raw units, logged once at the epoch's end. The collection is
+        updated in chunks of rows rather than every step (:class:`EpochAccumulator`: the same
+        values, without the per-call cost of 11 metric updates each step), and ``self.log`` is
+        called once per epoch (~0.3 ms a call in Lightning 2.6). The training step loss goes to the
+        progress bar and the logger every ``log_every_n_steps`` steps as ``train/loss_step``.
         """
         loss, preds, targets = self.model_step(batch)
-        getattr(self, f"{stage}_metrics").update(preds, targets)
-        # weighted by the number of valid rows, so the epoch loss is a per-step average
-        acc, rows = self._loss_acc[stage], preds.shape[0]
-        acc[0] = loss.detach() * rows if acc[0] is None else acc[0] + loss.detach() * rows
-        acc[1] += rows
+        self._epoch[stage].add(loss, preds, targets, getattr(self, f"{stage}_metrics"))
         if stage == "train" and batch_idx % self._log_every == 0:
             self.log("train/loss_step", loss.detach(), on_step=True, on_epoch=False, prog_bar=True)
         return loss
 
+    def _attached_trainer(self) -> L.Trainer | None:
+        """The Trainer, or None for a module used outside one (``self.trainer`` raises then)."""
+        try:
+            return self.trainer
+        except RuntimeError:
+            return None
+
     @property
     def _log_every(self) -> int:
-        return self._trainer.log_every_n_steps if self._trainer is not None else 50
+        trainer = self._attached_trainer()
+        return trainer.log_every_n_steps if trainer is not None else 50
 
     def _log_epoch(self, stage: str) -> None:
-        acc = self._loss_acc[stage]
-        if acc[0] is not None:
-            mean = acc[0] / max(acc[1], 1)
+        epoch, metrics = self._epoch[stage], getattr(self, f"{stage}_metrics")
+        epoch.flush(metrics)
+        mean = epoch.loss_mean()
+        if mean is not None:
             self.log(f"{stage}/loss", mean, on_step=False, on_epoch=True, prog_bar=stage != "test", sync_dist=True)
-        self._loss_acc[stage] = [None, 0]
-        self.log_dict(getattr(self, f"{stage}_metrics"), on_step=False, on_epoch=True)
+        epoch.reset()
+        self.log_dict(metrics, on_step=False, on_epoch=True)
 
     def training_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
         return self._shared_step(batch, "train", batch_idx)
@@ -307,6 +315,16 @@ class BCPolicy(L.LightningModule):
 
     def test_step(self, batch: Mapping[str, Tensor], batch_idx: int) -> Tensor:
         return self._shared_step(batch, "test", batch_idx)
+
+    # an epoch that an exception cut short leaves nothing for the next one
+    def on_train_epoch_start(self) -> None:
+        self._epoch["train"].reset()
+
+    def on_validation_epoch_start(self) -> None:
+        self._epoch["val"].reset()
+
+    def on_test_epoch_start(self) -> None:
+        self._epoch["test"].reset()
 
     def on_train_epoch_end(self) -> None:
         self._log_epoch("train")

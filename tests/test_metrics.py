@@ -102,3 +102,37 @@ def test_per_joint_metrics_not_merged_when_columns_coincide():
     out = coll.compute()
     assert out["mse_joint0"].item() == pytest.approx((1 + 4 + 0) / 3)
     assert out["mse_joint1"].item() == pytest.approx((1 + 4 + 9) / 3)
+
+
+def test_the_epoch_accumulator_gives_the_values_of_a_per_step_update():
+    """Rows held and given to the collection in chunks (and at the epoch's end) give every metric the
+    value that updating the collection every step gives; the loss is the row-weighted mean."""
+    from mpc_clone.lightning_modules.metrics import EpochAccumulator
+
+    rng = np.random.default_rng(2)
+    sizes = [64, 64, 17, 64, 40]  # a last short batch, as a real epoch has
+    steps = [
+        (torch.from_numpy(rng.normal(size=(k, 3)).astype(np.float32)), rng.normal(size=(k, 3)).astype(np.float32))
+        for k in sizes
+    ]
+    per_step, chunked = make_metrics(3, "train/"), make_metrics(3, "train/")
+    acc = EpochAccumulator(chunk_rows=100)  # flushes mid-epoch (after 128 and 209+ rows) and at the end
+    losses = []
+    for preds, t in steps:
+        target = torch.from_numpy(t)
+        per_step.update(preds, target)
+        loss = torch.mean((preds - target) ** 2)
+        losses.append((loss.item(), len(preds)))
+        acc.add(loss, preds, target, chunked)
+    assert acc.rows == sum(sizes)
+    acc.flush(chunked)
+    expected, got = per_step.compute(), chunked.compute()
+    assert set(got) == set(expected)
+    for key in expected:
+        assert got[key].item() == pytest.approx(expected[key].item(), rel=1e-5, abs=1e-7), key
+    weighted = sum(v * k for v, k in losses) / sum(sizes)
+    assert acc.loss_mean().item() == pytest.approx(weighted, rel=1e-6)
+    acc.reset()
+    assert acc.loss_mean() is None and acc.rows == 0
+    acc.flush(chunked)  # nothing held: no update
+    assert chunked.compute()["train/mse"].item() == pytest.approx(expected["train/mse"].item(), rel=1e-5)
