@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
 
             bench_generate(console, robot, args.episodes, args.seed)
         elif args.command == "benchmark" and args.what == "train":
-            from mpc_clone.workflows.benchmark_train import bench_train
+            from mpc_clone.workflows.benchmark.train import bench_train
 
             bench_train(args.data, epochs=args.epochs, batch_size=args.batch_size, console=console)
         elif args.command == "benchmark" and args.what == "latency":

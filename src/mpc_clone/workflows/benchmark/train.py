@@ -1,9 +1,9 @@
 """`mpc-clone benchmark train`: epoch time of Lightning ``fit`` against a bare PyTorch loop.
 
 Both sides run in this process on the same in-memory training tensors, the same MLP architecture
-and initial weights, the same batch size, optimiser and augmentation noise, so the ratio measures
-what the Lightning machinery (loops, hooks, ``self.log``/``log_dict``, the DataLoader path) costs on
-top of the arithmetic.
+and initial weights, the same batch size, optimiser and augmentation noise, on one thread, so the
+ratio measures what the Lightning system (loops, hooks, the DataLoader path, ``self.log``, and the
+module's own per-epoch metrics) costs on top of the arithmetic of training.
 
 Equal work on both sides:
 
@@ -12,22 +12,26 @@ Equal work on both sides:
   its ``train_dataloader`` (batches gathered by index) and ``on_after_batch_transfer`` (noise); the
   bare loop shuffles with ``torch.randperm`` each epoch, gathers the same tensors by index and draws
   the same fresh per-batch noise on a copy.
-* model: two :class:`~mpc_clone.lightning_modules.policies.BCPolicy` with an ``MLP``, built from the same seed
-  (identical weights) with the datamodule's normalisation statistics; the bare loop calls
+* model: two :class:`~mpc_clone.lightning_modules.policies.BCPolicy` with an ``MLP``, built from the
+  same seed (identical weights) with the datamodule's normalisation statistics; the bare loop calls
   ``model.model_step(batch)`` (loss in normalised space, as ``training_step`` does), ``backward``,
-  the optimiser from ``model.configure_optimizers()`` (AdamW) and ``zero_grad``.
-* metrics: the LightningModule updates its train ``MetricCollection`` every step and Lightning
-  computes/resets it at epoch end; that is part of the real training cost, so the bare loop does
-  the same (``train_metrics.update(preds, targets)`` per step, ``compute()`` + ``reset()`` per epoch)
-  and keeps the sample-weighted epoch loss that ``self.log(..., on_epoch=True)`` keeps.
+  the optimiser from ``model.configure_optimizers()`` (AdamW) and ``zero_grad``, and keeps the
+  row-weighted epoch loss (one multiply-add a step).
+* metrics: the bare loop computes none. The LightningModule computes its 11 train metrics on every
+  row of the epoch (given to the collection in chunks, see
+  :class:`~mpc_clone.lightning_modules.metrics.EpochAccumulator`): that cost is the Lightning
+  side's, so the ratio answers "what does training through the project's Lightning system cost
+  over the plainest loop that trains the same net".
 
 Timing: ``time.perf_counter``. The epochs are interleaved (a bare epoch runs in the timing
 callback's ``on_train_epoch_start``, outside the Lightning epoch being timed), so both sides see the
 same machine load. The first epoch of each side is a warm-up and is excluded; the reported figure
-is the median of the remaining epochs. A Lightning epoch is timed from ``on_train_epoch_start`` to
-the next ``on_train_epoch_start`` (``on_train_end`` for the last one), so it includes the epoch-end
-metric computation that Lightning runs after the ``on_train_epoch_end`` callbacks; the narrower
-``on_train_epoch_start`` to ``on_train_epoch_end`` window is reported as well.
+is the median of the remaining epochs, and ``paired_ratio`` the median of the ratios of each
+Lightning epoch to the bare epoch just before it (robust to load that changes during the run). A
+Lightning epoch is timed from ``on_train_epoch_start`` to the next ``on_train_epoch_start``
+(``on_train_end`` for the last one), so it includes the epoch-end metric computation that
+Lightning runs after the ``on_train_epoch_end`` callbacks; the narrower ``on_train_epoch_start`` to
+``on_train_epoch_end`` window is reported as well.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from mpc_clone.core.errors import InputError
 from mpc_clone.datamodules.mpc_datamodule import MPCDataModule
 from mpc_clone.lightning_modules import MLP, BCPolicy
 
@@ -55,8 +60,8 @@ class BareLoop:
     """Plain PyTorch training over ``dm.split_tensors("train")``, one :meth:`epoch` at a time.
 
     Per epoch: ``torch.randperm`` shuffle, index-gathered batches, fresh noise as the datamodule
-    draws it, ``model.model_step``, ``backward``, optimiser step, ``zero_grad``, train-metric update;
-    metric ``compute()`` + ``reset()`` at the end of the epoch.
+    draws it, ``model.model_step``, ``backward``, optimiser step, ``zero_grad``; the row-weighted
+    epoch loss. No metrics.
     """
 
     def __init__(self, dm: MPCDataModule, model: BCPolicy, batch_size: int) -> None:
@@ -69,11 +74,11 @@ class BareLoop:
         if not isinstance(optimizer, torch.optim.Optimizer):
             raise TypeError("the bare loop expects configure_optimizers() to return a bare optimiser")
         self.optimizer = optimizer
-        self.loss = float("nan")  # sample-weighted mean loss of the last epoch
+        self.loss = float("nan")  # row-weighted mean loss of the last epoch
 
     def epoch(self) -> float:
         """Run one epoch; returns its wall time in seconds."""
-        model, optimizer, metrics = self.model, self.optimizer, self.model.train_metrics
+        model, optimizer = self.model, self.optimizer
         obs_all, act_all, s, n_rows = self.obs, self.act, self.state_dim, len(self.obs)
         model.train()
         with torch.enable_grad():
@@ -88,14 +93,11 @@ class BareLoop:
                     obs[:, :s] += self.state_std * torch.randn_like(obs[:, :s])
                 if self.action_std > 0:
                     act = act + self.action_std * torch.randn_like(act)
-                loss, preds, targets = model.model_step({"obs": obs, "act": act})
+                loss, preds, _ = model.model_step({"obs": obs, "act": act})
                 loss.backward()
                 optimizer.step()
                 optimizer.zero_grad()
-                metrics.update(preds, targets)
                 loss_sum += loss.detach() * preds.shape[0]
-            metrics.compute()
-            metrics.reset()
             elapsed = time.perf_counter() - t0
         self.loss = float(loss_sum) / n_rows
         return elapsed
@@ -143,6 +145,14 @@ def median_after_warmup(times: Sequence[float]) -> float:
     if len(times) < 2:
         raise ValueError(f"need a warm-up epoch and at least one timed epoch, got {len(times)} epoch(s)")
     return statistics.median(times[1:])
+
+
+def paired_ratio(lightning: Sequence[float], bare: Sequence[float]) -> float:
+    """Median over the timed epochs of each Lightning epoch over the bare epoch run just before it."""
+    pairs = list(zip(lightning[1:], bare[1:], strict=True))
+    if not pairs:
+        raise ValueError("need a warm-up epoch and at least one timed epoch")
+    return statistics.median(a / b for a, b in pairs)
 
 
 def make_policy(dm: MPCDataModule, hidden_dims: Sequence[int], seed: int) -> BCPolicy:
@@ -221,13 +231,11 @@ def bench_train(
 ) -> dict:
     """Time an epoch of Lightning ``fit`` and of a bare PyTorch loop on the same data and model.
 
-    The bare loop does the work of ``BCPolicy.training_step`` without Lightning: the same batches
+    The bare loop is the plainest loop that trains the same net the same way: the same batches
     (index-gathered from the datamodule's train tensors, fresh paper noise per batch), the
-    ``model_step`` loss, backward, AdamW step, ``zero_grad``; and it updates the same train
-    ``MetricCollection`` every step (computed and reset once per epoch) because the Lightning side
-    does so too: the per-step metric update is part of this project's real training cost, so
-    leaving it out of one side would not compare equal work. What the bare loop does not do is
-    Lightning's own work: loops and hooks, ``self.log``/``log_dict`` bookkeeping, the DataLoader.
+    ``model_step`` loss, backward, AdamW step, ``zero_grad``, and no metrics. The Lightning side is
+    the project's system: Lightning's loops and hooks, the DataLoader, ``self.log``, and the
+    module's 11 train metrics on every row of the epoch.
 
     Args:
         data_path: HDF5 dataset (file, list or shard directory accepted by ``MPCDataModule``).
@@ -241,13 +249,19 @@ def bench_train(
 
     Returns:
         ``lightning_ms`` and ``bare_ms`` (median epoch), ``ratio`` (``lightning_ms / bare_ms``),
-        ``lightning_hook_ms`` (start-to-end hook window), ``lightning_steps_per_s``,
-        ``bare_steps_per_s``, ``samples``, ``batches``, ``batch_size``, ``epochs``, ``threads``,
-        ``log_every_n_steps``, per-epoch lists ``lightning_epochs_ms``/``bare_epochs_ms`` (warm-up
-        first) and ``lightning_loss``/``bare_loss`` (last epoch).
+        ``paired_ratio`` (median of per-epoch pairs), ``lightning_hook_ms`` (start-to-end hook
+        window), ``lightning_steps_per_s``, ``bare_steps_per_s``, ``samples``, ``batches``,
+        ``batch_size``, ``epochs``, ``threads``, ``log_every_n_steps``, per-epoch lists
+        ``lightning_epochs_ms``/``bare_epochs_ms`` (warm-up first) and
+        ``lightning_loss``/``bare_loss`` (last epoch).
+
+    Raises:
+        InputError: ``epochs`` or ``batch_size`` below 1 (before any work).
     """
     if epochs < 1:
-        raise ValueError(f"epochs must be >= 1, got {epochs}")
+        raise InputError(f"--epochs must be >= 1 (one warm-up epoch runs before the timed ones), got {epochs}")
+    if batch_size < 1:
+        raise InputError(f"--batch-size must be >= 1, got {batch_size}")
     console = console or Console()
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -286,6 +300,7 @@ def bench_train(
         "lightning_steps_per_s": batches / lit_s,
         "bare_steps_per_s": batches / bare_s,
         "ratio": lit_s / bare_s,
+        "paired_ratio": paired_ratio(main["lightning"], main["bare"]),
         "lightning_epochs_ms": [t * 1e3 for t in main["lightning"]],
         "bare_epochs_ms": [t * 1e3 for t in main["bare"]],
         "lightning_loss": main["loss"],
@@ -316,7 +331,7 @@ def print_result(console: Console, r: dict) -> None:
         return f"{n / ms * 1e3:.0f}"
 
     table.add_row(
-        "Lightning fit (the real system)",
+        "Lightning fit (the project's system, train metrics included)",
         f"{r['lightning_ms']:.1f}",
         rate(r["lightning_ms"], r["batches"]),
         rate(r["lightning_ms"], r["samples"]),
@@ -325,7 +340,7 @@ def print_result(console: Console, r: dict) -> None:
         f"{r['lightning_loss']:.4f}",
     )
     table.add_row(
-        "bare PyTorch loop",
+        "bare PyTorch loop (no metrics)",
         f"{r['bare_ms']:.1f}",
         rate(r["bare_ms"], r["batches"]),
         rate(r["bare_ms"], r["samples"]),
@@ -335,7 +350,8 @@ def print_result(console: Console, r: dict) -> None:
     )
     console.print(table)
     console.print(
-        f"ratio Lightning/bare = {r['ratio']:.3f}: Lightning {r['lightning_ms']:.1f} ms/epoch (epoch start to"
-        f" next start; hook window {r['lightning_hook_ms']:.1f} ms), bare {r['bare_ms']:.1f} ms/epoch;"
+        f"ratio Lightning/bare = {r['ratio']:.3f} (median of per-epoch pairs {r['paired_ratio']:.3f}):"
+        f" Lightning {r['lightning_ms']:.1f} ms/epoch (epoch start to next start; hook window"
+        f" {r['lightning_hook_ms']:.1f} ms), bare loop without metrics {r['bare_ms']:.1f} ms/epoch;"
         f" log_every_n_steps={r['log_every_n_steps']}"
     )
