@@ -15,7 +15,11 @@ source, the per-step HDF5 schema), which fills the runs table's Dataset column.
 from __future__ import annotations
 
 import json
+import math
+import re
 import sys
+import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +28,7 @@ import yaml
 from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.loggers.logger import rank_zero_experiment
+from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
 from mpc_clone.core.errors import InputError
 from mpc_clone.tracking import (
@@ -52,6 +57,13 @@ class MpcMLFlowLogger(MLFlowLogger):
     (Ctrl-C); a reused run keeps the status its own fit gave it (a failed ``test`` does not turn
     the fit's run into a failed one).
 
+    Metrics are written in batches: an SQLite write costs tens of milliseconds (48 ms median on
+    this 2-core machine), so writing ``train/loss_step`` every ``log_every_n_steps`` steps cost a
+    fit of MLP_Deep ~10 % of its epoch time. Each metric keeps the step and the time at which
+    Lightning logged it; the batch is written on the first call, then once ``flush_every_s`` has
+    passed, and when the run ends (also when it fails or is interrupted). The UI shows a point up
+    to ``flush_every_s`` late; a process killed with ``kill -9`` loses at most that much.
+
     Args:
         experiment_name: MLflow experiment (one per study).
         run_name: run name shown in the UI.
@@ -60,6 +72,8 @@ class MpcMLFlowLogger(MLFlowLogger):
         log_model: log checkpoints as artifacts (``True``: best and last at the end of fit).
         artifact_location: artifact root of a new experiment (default beside the SQLite file).
         run_id: log into this existing run (``test`` after ``fit`` does this from the checkpoint).
+        flush_every_s: seconds between two writes of the metrics logged meanwhile (0: write each
+            ``log_metrics`` call at once, as Lightning's logger does).
     """
 
     def __init__(
@@ -71,7 +85,10 @@ class MpcMLFlowLogger(MLFlowLogger):
         log_model: bool = True,
         artifact_location: str | None = None,
         run_id: str | None = None,
+        flush_every_s: float = 10.0,
     ) -> None:
+        if flush_every_s < 0:
+            raise InputError(f"--trainer.logger.init_args.flush_every_s must be >= 0, got {flush_every_s}")
         tracking_uri = tracking_uri or default_tracking_uri()
         artifact_location = artifact_location or artifact_location_for(tracking_uri)
         super().__init__(
@@ -89,6 +106,9 @@ class MpcMLFlowLogger(MLFlowLogger):
         self._store = {"uri": tracking_uri, "experiment": experiment_name, "artifacts": artifact_location}
         self._reused_run, self._prior_status = run_id, None
         self._prepared = False
+        self.flush_every_s = float(flush_every_s)
+        self._pending: list = []  # mlflow.entities.Metric, written by flush()
+        self._last_flush = -math.inf
 
     def _prepare_experiment(self) -> None:
         """Create or find and tag the experiment (a reused run: its experiment), once."""
@@ -123,12 +143,54 @@ class MpcMLFlowLogger(MLFlowLogger):
         if not self.attached:
             super().log_hyperparams(params)
 
+    @rank_zero_only
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        """Keep ``metrics`` (named and stamped as Lightning's logger does) for the next batch write."""
+        if self.flush_every_s == 0:
+            super().log_metrics(metrics, step)
+            return
+        from mlflow.entities import Metric
+
+        timestamp_ms = int(time.time() * 1000)
+        for key, value in metrics.items():
+            if isinstance(value, str):
+                continue  # Lightning's logger discards these too
+            name = re.sub("[^a-zA-Z0-9_/. -]+", "", key)  # MLflow's allowed characters, as Lightning's logger
+            if name != key:
+                rank_zero_warn(
+                    "MLFlow only allows '_', '/', '.' and ' ' special characters in metric name."
+                    f" Replacing {key} with {name}.",
+                    category=RuntimeWarning,
+                )
+            self._pending.append(Metric(key=name, value=float(value), timestamp=timestamp_ms, step=step or 0))
+        if time.monotonic() - self._last_flush >= self.flush_every_s:
+            self.flush()
+
+    @rank_zero_only
+    def flush(self) -> None:
+        """Write the metrics logged since the last write (in batches of MLflow's 1000)."""
+        pending, self._pending = self._pending, []
+        self._last_flush = time.monotonic()
+        if not pending:  # nothing to write: never creates a run
+            return
+        for i in range(0, len(pending), 1000):
+            self.experiment.log_batch(run_id=self.run_id, metrics=pending[i : i + 1000])
+
     def finalize(self, status: str = "success") -> None:
-        """End the run: Lightning passes ``"failed"`` for any exception and for Ctrl-C alike, from
-        inside its ``except`` block; an interrupt (``KeyboardInterrupt`` being handled) ends the
-        run ``KILLED``. A reused run gets back the status it had before this stage."""
-        if status == "failed" and isinstance(sys.exc_info()[1], KeyboardInterrupt):
-            status = KILLED
+        """Write the metrics still held, then end the run: Lightning passes ``"failed"`` for any
+        exception and for Ctrl-C alike, from inside its ``except`` block; an interrupt
+        (``KeyboardInterrupt`` being handled) ends the run ``KILLED``. A reused run gets back the
+        status it had before this stage."""
+        interrupted = isinstance(sys.exc_info()[1], KeyboardInterrupt)
+        if status == "failed":
+            held = len(self._pending)
+            try:  # the fit's own error is the one to show, not a store that cannot be written
+                self.flush()
+            except Exception as exc:
+                rank_zero_warn(f"MLflow: {held} metric values of the failed run could not be written ({exc})")
+            status = KILLED if interrupted else status
+        else:
+            self.flush()
         if self.attached and self._prior_status in (FINISHED, FAILED, KILLED):
             status = self._prior_status
         super().finalize(status)
