@@ -1,4 +1,5 @@
 from .closed_loop_eval import ClosedLoopEvalCallback, eval_metrics
+from .progress import MpcProgressBar
 from .run_checkpoint import RunCheckpoint, run_metadata
 from .tracking import MLflowSaveConfigCallback, MpcMLFlowLogger
 from .warm_start import WarmStart
@@ -7,6 +8,7 @@ __all__ = [
     "ClosedLoopEvalCallback",
     "MLflowSaveConfigCallback",
     "MpcMLFlowLogger",
+    "MpcProgressBar",
     "RunCheckpoint",
     "WarmStart",
     "eval_metrics",

@@ -25,7 +25,7 @@ from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import RichProgressBar
 from lightning.pytorch.cli import ArgsType, LightningCLI
 
-from mpc_clone.callbacks import MLflowSaveConfigCallback, RunCheckpoint
+from mpc_clone.callbacks import MLflowSaveConfigCallback, MpcProgressBar, RunCheckpoint
 from mpc_clone.core.errors import InputError
 from mpc_clone.datamodules import MPCDataModule
 from mpc_clone.lightning_modules import BCPolicy
@@ -172,8 +172,9 @@ def cli_main(args: ArgsType = None, run: bool = True) -> MpcCLI:
             subclass_mode_model=True,
             auto_configure_optimizers=False,  # the optimiser and scheduler are the model's own arguments
             save_config_callback=MLflowSaveConfigCallback,
-            # the model summary is Lightning's default (RichModelSummary when rich is installed)
-            trainer_defaults={"callbacks": [RichProgressBar()]},
+            # the model summary is Lightning's default (RichModelSummary when rich is installed); the
+            # bar is Lightning's RichProgressBar redrawn 4 times a second, not on every batch
+            trainer_defaults={"callbacks": [MpcProgressBar()]},
             seed_everything_default=0,
             args=args,
             run=run,

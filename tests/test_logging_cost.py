@@ -1,0 +1,67 @@
+"""What the CLI's fit pays per step besides training: a progress bar redrawn a few times a second,
+MLflow metrics written in batches (same names, steps and values, fewer SQLite writes)."""
+
+from __future__ import annotations
+
+import mlflow
+import pytest
+from lightning.pytorch.callbacks import RichProgressBar
+
+from mpc_clone.callbacks import MpcMLFlowLogger, MpcProgressBar
+
+
+def test_the_bar_passes_on_a_batch_only_when_its_period_has_passed_or_the_loop_ends(monkeypatch):
+    seen = []
+    monkeypatch.setattr(RichProgressBar, "on_train_batch_end", lambda self, tr, pl, out, b, i: seen.append(i))
+    monkeypatch.setattr(MpcProgressBar, "total_train_batches", property(lambda self: 10))
+    bar = MpcProgressBar(updates_per_second=1e-4)  # a period of hours: only the first and the last batch
+    for i in range(10):
+        bar.on_train_batch_end(None, None, None, None, i)
+    assert seen == [0, 9]
+    seen.clear()
+    every = MpcProgressBar(updates_per_second=1e9)  # a period shorter than a call: every batch
+    for i in range(10):
+        every.on_train_batch_end(None, None, None, None, i)
+    assert seen == list(range(10))
+    assert isinstance(bar, RichProgressBar)  # --trainer.enable_progress_bar false still removes it
+    with pytest.raises(ValueError, match="updates_per_second"):
+        MpcProgressBar(updates_per_second=0)
+
+
+@pytest.fixture(scope="module")
+def uri(tmp_path_factory):
+    return f"sqlite:///{tmp_path_factory.mktemp('store')}/mlflow.db"
+
+
+def _history(uri, run_id, key):
+    return [(m.step, m.value) for m in mlflow.MlflowClient(uri).get_metric_history(run_id, key)]
+
+
+def test_metrics_are_held_between_writes_and_all_written_when_the_run_ends(uri):
+    logger = MpcMLFlowLogger("batched", tracking_uri=uri, flush_every_s=3600, log_model=False)
+    logger.log_metrics({"train/loss_step": 1.0}, step=0)  # the first call writes at once
+    run_id = logger.run_id
+    assert _history(uri, run_id, "train/loss_step") == [(0, 1.0)]
+    with pytest.warns(RuntimeWarning, match="Replacing eval/success@0.02 with eval/success0.02"):
+        for step in (50, 100):
+            logger.log_metrics({"train/loss_step": step / 100, "eval/success@0.02": 0.5}, step=step)
+        assert _history(uri, run_id, "train/loss_step") == [(0, 1.0)]  # held: no write meanwhile
+        logger.log_metrics({"eval/success@0.02": 0.75}, step=150)
+    logger.finalize("success")
+    client = mlflow.MlflowClient(uri)
+    assert client.get_run(run_id).info.status == "FINISHED"
+    assert _history(uri, run_id, "train/loss_step") == [(0, 1.0), (50, 0.5), (100, 1.0)]
+    assert _history(uri, run_id, "eval/success0.02") == [(50, 0.5), (100, 0.5), (150, 0.75)]
+
+
+def test_flush_every_0_writes_every_call_and_a_failed_run_still_gets_its_metrics(uri):
+    now = MpcMLFlowLogger("batched", tracking_uri=uri, flush_every_s=0, log_model=False)
+    now.log_metrics({"a": 1.0}, step=0)
+    now.log_metrics({"a": 2.0}, step=1)
+    assert _history(uri, now.run_id, "a") == [(0, 1.0), (1, 2.0)]
+    held = MpcMLFlowLogger("batched", tracking_uri=uri, flush_every_s=3600, log_model=False)
+    held.log_metrics({"a": 1.0}, step=0)
+    held.log_metrics({"a": 2.0}, step=1)
+    held.finalize("failed")
+    assert _history(uri, held.run_id, "a") == [(0, 1.0), (1, 2.0)]
+    assert mlflow.MlflowClient(uri).get_run(held.run_id).info.status == "FAILED"
