@@ -33,7 +33,9 @@ class MpcProgressBar(RichProgressBar):
         self._last_update = -float("inf")
 
     def _due(self, batch_idx: int, total: float | int) -> bool:
-        """Whether this batch updates the bar: the period has passed, or it is the loop's last."""
+        """Whether this batch updates the bar: the period has passed, or it is the loop's last.
+        (Called only when the bar is enabled: on the other DDP ranks it is not, and its totals are
+        unknown there.)"""
         now = time.monotonic()
         if now - self._last_update >= self.period or batch_idx + 1 >= total:
             self._last_update = now
@@ -42,21 +44,20 @@ class MpcProgressBar(RichProgressBar):
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:  # fmt: skip
-        if self._due(batch_idx, self.total_train_batches):
+        if not self.is_disabled and self._due(batch_idx, self.total_train_batches):
             super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
 
     def on_validation_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                                 batch_idx: int, dataloader_idx: int = 0) -> None:  # fmt: skip
-        total = self.total_val_batches_current_dataloader
-        if self._due(batch_idx, total):
+        if not self.is_disabled and self._due(batch_idx, self.total_val_batches_current_dataloader):
             super().on_validation_batch_end(trainer, pl_module, outputs, batch, batch_idx, dataloader_idx)
 
     def on_test_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                           batch_idx: int, dataloader_idx: int = 0) -> None:  # fmt: skip
-        if self._due(batch_idx, self.total_test_batches_current_dataloader):
+        if not self.is_disabled and self._due(batch_idx, self.total_test_batches_current_dataloader):
             super().on_test_batch_end(trainer, pl_module, outputs, batch, batch_idx, dataloader_idx)
 
     def on_predict_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                              batch_idx: int, dataloader_idx: int = 0) -> None:  # fmt: skip
-        if self._due(batch_idx, self.total_predict_batches_current_dataloader):
+        if not self.is_disabled and self._due(batch_idx, self.total_predict_batches_current_dataloader):
             super().on_predict_batch_end(trainer, pl_module, outputs, batch, batch_idx, dataloader_idx)
