@@ -1,3 +1,3 @@
-from .mpc_datamodule import VIEWS, MPCDataModule, split_episodes
+from .mpc_datamodule import VIEWS, MPCDataModule, split_episodes, split_sizes
 
-__all__ = ["MPCDataModule", "VIEWS", "split_episodes"]
+__all__ = ["MPCDataModule", "VIEWS", "split_episodes", "split_sizes"]

@@ -27,7 +27,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from mpc_clone.core.dataset import EpisodeRecord, iter_episodes, resolve_paths, validate
-from mpc_clone.core.observation import build_observations, check_mode, obs_dim
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.observation import OBS_MODES, build_observations, obs_dim
 
 VIEWS = ("flat", "sequence", "window")
 
@@ -63,17 +64,34 @@ def _whole_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return batch
 
 
-def split_episodes(keys: list, val_fraction: float, test_fraction: float, seed: int) -> dict[str, list]:
-    """Seeded split of episode keys (ints or tuples) into train / val / test (sorted lists)."""
+def split_sizes(n: int, val_fraction: float, test_fraction: float) -> tuple[int, int, int]:
+    """``(train, val, test)`` episode counts of a split of ``n``: ``round(fraction * n)`` for each
+    held-out split, and at least one episode for a positive fraction (so a small file never gets an
+    empty validation split, on which no checkpoint is ever selected). Refused with one
+    :class:`~mpc_clone.core.errors.InputError` when that leaves no training episode."""
     if not (0 <= val_fraction < 1 and 0 <= test_fraction < 1 and val_fraction + test_fraction < 1):
-        raise ValueError(f"bad split fractions val={val_fraction}, test={test_fraction}")
-    ordered = sorted(keys)
-    order = [ordered[i] for i in np.random.default_rng(seed).permutation(len(ordered))]
-    n = len(order)
-    n_val = int(round(val_fraction * n))
-    n_test = int(round(test_fraction * n))
+        raise InputError(
+            f"--data.val_fraction {val_fraction} and --data.test_fraction {test_fraction}: each must be in [0, 1)"
+            " and their sum below 1"
+        )
+    n_val = max(int(round(val_fraction * n)), 1 if val_fraction > 0 else 0)
+    n_test = max(int(round(test_fraction * n)), 1 if test_fraction > 0 else 0)
     if n - n_val - n_test < 1:
-        raise ValueError(f"{n} episodes are too few for a split with val={val_fraction}, test={test_fraction}")
+        needed = 1 + (val_fraction > 0) + (test_fraction > 0)
+        raise InputError(
+            f"{n} episode(s) are too few for a split with --data.val_fraction {val_fraction} and --data.test_fraction"
+            f" {test_fraction}: it needs at least {needed} (one per split); generate more episodes or set a"
+            " fraction to 0"
+        )
+    return n - n_val - n_test, n_val, n_test
+
+
+def split_episodes(keys: list, val_fraction: float, test_fraction: float, seed: int) -> dict[str, list]:
+    """Seeded split of episode keys (ints or tuples) into train / val / test (sorted lists); the
+    sizes are :func:`split_sizes`."""
+    ordered = sorted(keys)
+    _, n_val, n_test = split_sizes(len(ordered), val_fraction, test_fraction)
+    order = [ordered[i] for i in np.random.default_rng(seed).permutation(len(ordered))]
     return {
         "test": sorted(order[:n_test]),
         "val": sorted(order[n_test : n_test + n_val]),
@@ -125,11 +143,22 @@ class MPCDataModule(L.LightningDataModule):
         num_workers: int = 0,
     ) -> None:
         super().__init__()
+        # checked here, before a Trainer or an MLflow run exists, each as one message naming its flag
         if view not in VIEWS:
-            raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
-        check_mode(observation)
+            raise InputError(f"--data.view must be one of {', '.join(VIEWS)}, got {view!r}")
+        if observation not in OBS_MODES:
+            raise InputError(f"--data.observation must be one of {', '.join(OBS_MODES)}, got {observation!r}")
         if view == "window" and window < 1:
-            raise ValueError(f"window must be >= 1, got {window}")
+            raise InputError(f"--data.window must be >= 1, got {window}")
+        if batch_size < 1:
+            raise InputError(f"--data.batch_size must be >= 1, got {batch_size}")
+        if max_samples is not None and max_samples < 1:
+            raise InputError(f"--data.max_samples must be >= 1 (or null for all), got {max_samples}")
+        if state_noise_std < 0 or action_noise_std < 0:
+            raise InputError(
+                f"--data.state_noise_std ({state_noise_std}) and --data.action_noise_std ({action_noise_std}) must"
+                " be >= 0"
+            )
         self.save_hyperparameters()
         self.path = path
         window = window if view == "window" else 1  # one state per sample in the other views
@@ -142,6 +171,8 @@ class MPCDataModule(L.LightningDataModule):
         # validated here, before a Trainer or an MLflow run exists: bad data fails with one message
         # and leaves nothing behind; the header gives obs_dim/act_dim for the CLI's argument links
         self.info = validate(path)
+        # the split is over episode groups, at most one per episode: too few episodes fail here
+        split_sizes(self.info.episodes, val_fraction, test_fraction)
         header = self.info.header
         self.header = header
         self.n_joints = int(header["n_joints"])
@@ -222,7 +253,7 @@ class MPCDataModule(L.LightningDataModule):
         if "mask" in train:
             obs, act = obs[train["mask"]], act[train["mask"]]
         if len(obs) < 2:
-            raise ValueError("the training split has fewer than 2 valid steps: generate more episodes")
+            raise InputError("the training split has fewer than 2 valid steps: generate more episodes")
         return {
             "obs_mean": obs.mean(0).double(),
             "obs_std": obs.std(0).double(),

@@ -182,3 +182,26 @@ def test_loaders_keep_their_batch_size_when_lightning_shards_them_for_ddp(tiny_d
             batches = list(_update_dataloader(loader, shard))
             assert [tuple(b["obs"].shape) for b in batches] == [(30, 9)] * (rows // 60)
             assert all(b["act"].shape == (30, 3) for b in batches)
+
+
+def test_every_split_with_a_positive_fraction_gets_an_episode():
+    """round(0.1 * n) is 0 below 6 episodes: such files trained with an empty validation split (no
+    best checkpoint, no word). Now each held-out split gets at least one episode; every split that
+    rounding already made non-empty is unchanged."""
+    from mpc_clone.core.errors import InputError
+    from mpc_clone.datamodules import split_sizes
+
+    assert split_sizes(20, 0.1, 0.1) == (16, 2, 2)
+    assert split_sizes(4, 0.1, 0.1) == (2, 1, 1) and split_sizes(5, 0.1, 0.1) == (3, 1, 1)
+    assert split_sizes(3, 0.1, 0.1) == (1, 1, 1) and split_sizes(2, 0.1, 0.0) == (1, 1, 0)
+    assert split_sizes(4, 0.0, 0.0) == (4, 0, 0)  # a fraction of 0 is an empty split on purpose
+    for n in range(6, 300):
+        old = (n - round(0.1 * n) - round(0.1 * n), round(0.1 * n), round(0.1 * n))
+        assert split_sizes(n, 0.1, 0.1) == old
+    with pytest.raises(InputError, match="2 episode\\(s\\) are too few .* needs at least 3"):
+        split_sizes(2, 0.1, 0.1)
+    with pytest.raises(InputError, match="--data.val_fraction 0.9 and --data.test_fraction 0.2"):
+        split_sizes(20, 0.9, 0.2)
+    keys = [(0, i) for i in range(4)]
+    s = split_episodes(keys, 0.1, 0.1, 0)
+    assert sorted(s["train"] + s["val"] + s["test"]) == keys and len(s["val"]) == len(s["test"]) == 1
