@@ -30,7 +30,8 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
-from mpc_clone.core.observation import check_mode
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.observation import OBS_MODES
 
 from .injected import describe
 from .metrics import EpochAccumulator, make_metrics
@@ -78,17 +79,18 @@ class BCPolicy(L.LightningModule):
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-        check_mode(observation)
+            raise InputError(f"--model.loss must be one of {', '.join(LOSSES)}, got {loss!r}")
+        if observation not in OBS_MODES:
+            raise InputError(f"--model.observation must be one of {', '.join(OBS_MODES)}, got {observation!r}")
         if input_window < 1:
-            raise ValueError(f"input_window must be >= 1, got {input_window}")
+            raise InputError(f"input_window must be >= 1, got {input_window}")
         try:
             self.input_dim, self.output_dim = int(net.input_dim), int(net.output_dim)
         except AttributeError as exc:
             raise TypeError(f"the net ({type(net).__name__}) must expose input_dim and output_dim") from exc
         self.recurrent = bool(getattr(net, "recurrent", False))
         if self.recurrent and input_window != 1:
-            raise ValueError(f"a recurrent net takes the sequence view: input_window must be 1, got {input_window}")
+            raise InputError(f"a recurrent net takes the sequence view: input_window must be 1, got {input_window}")
         self.window = int(input_window)
         self.view = "sequence" if self.recurrent else ("window" if self.window > 1 else "flat")
         self.net = net
@@ -186,16 +188,16 @@ class BCPolicy(L.LightningModule):
         """Refuse a datamodule whose view, window or observation this policy cannot consume."""
         view = getattr(datamodule, "view", None)
         if view is not None and view != self.view:
-            raise ValueError(
+            raise InputError(
                 f"{self.arch} (window={self.window}) trains on the {self.view!r} view but the data has"
                 f" view={view!r}: set --data.view {self.view}"
             )
         window = getattr(datamodule, "window", self.window)
         if window != self.window:
-            raise ValueError(f"model input_window={self.window} but data window={window}: they must match")
+            raise InputError(f"model input_window={self.window} but data window={window}: they must match")
         observation = getattr(datamodule, "observation", None)
         if observation is not None and observation != self.hparams.observation:
-            raise ValueError(f"model observation={self.hparams.observation!r} but data observation={observation!r}")
+            raise InputError(f"model observation={self.hparams.observation!r} but data observation={observation!r}")
 
     # ----------------------------------------------------------------- forward
     def net_forward(self, obs_n: Tensor) -> Tensor:
@@ -355,7 +357,7 @@ class BCPolicy(L.LightningModule):
             per_epoch = self.hparams.lr_interval == "epoch"
             length = self.trainer.max_epochs if per_epoch else self.trainer.estimated_stepping_batches
             if length is None or length < 1:
-                raise ValueError(f"{type(scheduler).__name__} needs a finite trainer.max_epochs")
+                raise InputError(f"{type(scheduler).__name__} needs a finite --trainer.max_epochs")
             scheduler.set_length(length)
         config: dict[str, Any] = {"scheduler": scheduler, "interval": self.hparams.lr_interval}
         if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):

@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from mpc_clone.core.errors import InputError
+
 
 class CosineToEnd(torch.optim.lr_scheduler.LambdaLR):
     """Cosine decay from the optimiser's learning rate to ``floor`` times it, over the whole fit.
@@ -25,7 +27,7 @@ class CosineToEnd(torch.optim.lr_scheduler.LambdaLR):
 
     def __init__(self, optimizer: torch.optim.Optimizer, floor: float = 0.0) -> None:
         if not 0.0 <= floor <= 1.0:
-            raise ValueError(f"floor must be in [0, 1], got {floor}")
+            raise InputError(f"CosineToEnd: floor must be in [0, 1], got {floor}")
         self.floor, self.length = floor, 1
         super().__init__(optimizer, self._factor)
 

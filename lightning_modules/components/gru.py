@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
+from mpc_clone.core.errors import InputError
+
 
 class GRUNet(nn.Module):
     """Stacked GRU (batch first) followed by a linear layer applied at every time step.
@@ -27,7 +29,7 @@ class GRUNet(nn.Module):
     ) -> None:
         super().__init__()
         if layers < 1:
-            raise ValueError(f"layers must be >= 1, got {layers}")
+            raise InputError(f"GRUNet: layers must be >= 1, got {layers}")
         self.input_dim, self.output_dim = int(input_dim), int(output_dim)
         self.hidden, self.layers, self.dropout = int(hidden), int(layers), float(dropout)
         self.gru = nn.GRU(

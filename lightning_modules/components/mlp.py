@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
+from mpc_clone.core.errors import InputError
+
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
     "tanh": nn.Tanh,
@@ -41,9 +43,9 @@ class MLP(nn.Module):
     ) -> None:
         super().__init__()
         if activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r}; choose from {sorted(_ACTIVATIONS)}")
+            raise InputError(f"MLP: unknown activation {activation!r}; choose from {sorted(_ACTIVATIONS)}")
         if not 0.0 <= dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+            raise InputError(f"MLP: dropout must be in [0, 1), got {dropout}")
         self.input_dim, self.output_dim = int(input_dim), int(output_dim)
         self.hidden_dims = [int(h) for h in hidden_dims]
         self.activation, self.dropout = activation, float(dropout)
