@@ -90,6 +90,10 @@ class MpcMLFlowLogger(MLFlowLogger):
         if flush_every_s < 0:
             raise InputError(f"--trainer.logger.init_args.flush_every_s must be >= 0, got {flush_every_s}")
         tracking_uri = tracking_uri or default_tracking_uri()
+        # what building the logger creates (MLflow's client makes the SQLite file and its folder at
+        # once), so that a command refused before its run starts can take it back: discard_new_store()
+        db = Path(tracking_uri[len("sqlite:///") :]) if tracking_uri.startswith("sqlite:///") else None
+        self._new_store = [p for p in (db, db.parent) if p is not None and not p.exists()] if db else []
         artifact_location = artifact_location or artifact_location_for(tracking_uri)
         super().__init__(
             experiment_name=experiment_name,
@@ -127,6 +131,17 @@ class MpcMLFlowLogger(MLFlowLogger):
             ) from exc
         self._prior_status = run.info.status
         tag_model_training(client, client.get_experiment(run.info.experiment_id))
+
+    def discard_new_store(self) -> None:
+        """Remove the SQLite store (and its folder) that building this logger created, if no run was
+        ever started in it: a command refused before its first unit of work leaves nothing behind."""
+        if self._prepared:
+            return
+        for path in self._new_store:  # the file first, then its folder if nothing else is in it
+            if path.is_file():
+                path.unlink()
+            elif path.is_dir() and not any(path.iterdir()):
+                path.rmdir()
 
     @property
     @rank_zero_experiment

@@ -1,5 +1,6 @@
-"""What the CLI's fit pays per step besides training: a progress bar redrawn a few times a second,
-MLflow metrics written in batches (same names, steps and values, fewer SQLite writes)."""
+"""The CLI's logger and progress bar: what a fit pays per step besides training (a bar redrawn a few
+times a second, MLflow metrics written in batches: same names, steps and values, fewer SQLite
+writes), and how a run reused by test/validate ends."""
 
 from __future__ import annotations
 
@@ -65,3 +66,19 @@ def test_flush_every_0_writes_every_call_and_a_failed_run_still_gets_its_metrics
     held.finalize("failed")
     assert _history(uri, held.run_id, "a") == [(0, 1.0), (1, 2.0)]
     assert mlflow.MlflowClient(uri).get_run(held.run_id).info.status == "FAILED"
+
+
+def test_a_reused_run_keeps_the_status_of_its_fit_and_a_missing_one_is_one_error(uri):
+    from mpc_clone.core.errors import InputError
+
+    fit = MpcMLFlowLogger("reused", tracking_uri=uri, log_model=False)
+    fit.log_metrics({"val/loss": 1.0}, step=0)
+    fit.finalize("success")
+    stage = MpcMLFlowLogger("reused", tracking_uri=uri, run_id=fit.run_id, log_model=False)
+    stage.log_metrics({"test/mse": 2.0}, step=0)
+    stage.finalize("failed")  # a test of the checkpoint that failed: the fit itself did not
+    run = mlflow.MlflowClient(uri).get_run(fit.run_id)
+    assert run.info.status == "FINISHED" and run.data.metrics["test/mse"] == 2.0
+    gone = MpcMLFlowLogger("reused", tracking_uri=uri, run_id="0" * 32, log_model=False)
+    with pytest.raises(InputError, match=f"MLflow run {'0' * 32} .* is not in the store"):
+        gone.experiment  # noqa: B018 (the property does the work)
