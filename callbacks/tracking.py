@@ -1,8 +1,9 @@
 """MLflow wiring of the Lightning wing: a logger with the project's store defaults, and a
 config-saving callback (configs name them as ``mpc_clone.callbacks.MpcMLFlowLogger``).
 
-MLflow 3 refuses the plain ``./mlruns`` file store, so runs go to ``sqlite:///mlruns/mlflow.db``
-with artifacts under ``mlruns/artifacts`` (both inside the design card's ``mlruns/`` folder).
+The store helpers (default URI, artifact location, experiment kind) are :mod:`mpc_clone.tracking`,
+which the workflows use without Lightning. Runs go to ``sqlite:///mlruns/mlflow.db`` with
+artifacts under ``mlruns/artifacts`` (both inside the design card's ``mlruns/`` folder).
 Browse them with ``mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --host 127.0.0.1``.
 
 Every experiment the project creates or writes into is tagged ``mlflow.experimentKind =
@@ -14,7 +15,11 @@ source, the per-step HDF5 schema), which fills the runs table's Dataset column.
 from __future__ import annotations
 
 import json
-import os
+import math
+import re
+import sys
+import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -23,58 +28,41 @@ import yaml
 from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.loggers.logger import rank_zero_experiment
+from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
 from mpc_clone.core.errors import InputError
-
-DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
-EXPERIMENT_KIND_TAG = "mlflow.experimentKind"  # read by MLflow 3's UI to choose the experiment's view
-MODEL_TRAINING_KIND = "custom_model_development"  # the UI's "Machine learning" kind: runs, charts
-
-
-def default_tracking_uri() -> str:
-    return os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
-
-
-def artifact_location_for(tracking_uri: str) -> str | None:
-    """``<dir of the sqlite file>/artifacts`` as an absolute file URI (None for other stores)."""
-    if tracking_uri.startswith("sqlite:///"):
-        db = Path(tracking_uri[len("sqlite:///") :])
-        db.parent.mkdir(parents=True, exist_ok=True)
-        return (db.parent.resolve() / "artifacts").as_uri()
-    return None
-
-
-def tag_model_training(client, experiment) -> None:
-    """Tag an experiment as model training, unless someone chose its kind explicitly (the UI writes
-    ``*_inferred`` / ``no_inferred_type`` values of its own guesses: those are replaced)."""
-    kind = experiment.tags.get(EXPERIMENT_KIND_TAG, "")
-    if not kind or kind.endswith("_inferred") or kind == "no_inferred_type":
-        client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING_KIND)
-
-
-def ensure_experiment(client, name: str, artifact_location: str | None = None) -> str:
-    """The id of the MLflow experiment ``name``, created if missing, tagged as model training."""
-    from mlflow.exceptions import MlflowException
-
-    exp = client.get_experiment_by_name(name)
-    if exp is None:
-        try:
-            return client.create_experiment(name, artifact_location, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING_KIND})
-        except MlflowException:  # created meanwhile by a concurrent run (parallel trials): use it
-            exp = client.get_experiment_by_name(name)
-            if exp is None:
-                raise
-    if exp.lifecycle_stage == "deleted":
-        raise InputError(
-            f"MLflow experiment {name!r} is deleted: restore it (mlflow experiments restore --experiment-id"
-            f" {exp.experiment_id}) or choose another experiment name"
-        )
-    tag_model_training(client, exp)
-    return exp.experiment_id
+from mpc_clone.tracking import (
+    FAILED,
+    FINISHED,
+    KILLED,
+    artifact_location_for,
+    client_for,
+    default_tracking_uri,
+    ensure_experiment,
+    tag_model_training,
+)
 
 
 class MpcMLFlowLogger(MLFlowLogger):
     """``MLFlowLogger`` defaulting to the project's SQLite store; checkpoints logged at the end.
+
+    Only ``MLFlowLogger``'s public API is used. Before Lightning's ``experiment`` first looks the
+    experiment up, the logger creates (or finds) it with an ``MlflowClient`` of its own through
+    :func:`mpc_clone.tracking.ensure_experiment`: created with its artifact location and tagged as
+    model training (so MLflow's UI opens it on runs and charts), refused in one message when it is
+    deleted; Lightning then finds it by name. For a reused run (``run_id``) the run's experiment is
+    tagged instead.
+
+    A run ends ``FINISHED``, ``FAILED`` when the fit raises, ``KILLED`` when it is interrupted
+    (Ctrl-C); a reused run keeps the status its own fit gave it (a failed ``test`` does not turn
+    the fit's run into a failed one).
+
+    Metrics are written in batches: an SQLite write costs tens of milliseconds (48 ms median on
+    this 2-core machine), so writing ``train/loss_step`` every ``log_every_n_steps`` steps cost a
+    fit of MLP_Deep ~10 % of its epoch time. Each metric keeps the step and the time at which
+    Lightning logged it; the batch is written on the first call, then once ``flush_every_s`` has
+    passed, and when the run ends (also when it fails or is interrupted). The UI shows a point up
+    to ``flush_every_s`` late; a process killed with ``kill -9`` loses at most that much.
 
     Args:
         experiment_name: MLflow experiment (one per study).
@@ -84,6 +72,8 @@ class MpcMLFlowLogger(MLFlowLogger):
         log_model: log checkpoints as artifacts (``True``: best and last at the end of fit).
         artifact_location: artifact root of a new experiment (default beside the SQLite file).
         run_id: log into this existing run (``test`` after ``fit`` does this from the checkpoint).
+        flush_every_s: seconds between two writes of the metrics logged meanwhile (0: write each
+            ``log_metrics`` call at once, as Lightning's logger does).
     """
 
     def __init__(
@@ -95,8 +85,16 @@ class MpcMLFlowLogger(MLFlowLogger):
         log_model: bool = True,
         artifact_location: str | None = None,
         run_id: str | None = None,
+        flush_every_s: float = 10.0,
     ) -> None:
+        if flush_every_s < 0:
+            raise InputError(f"--trainer.logger.init_args.flush_every_s must be >= 0, got {flush_every_s}")
         tracking_uri = tracking_uri or default_tracking_uri()
+        # what building the logger creates (MLflow's client makes the SQLite file and its folder at
+        # once), so that a command refused before its run starts can take it back: discard_new_store()
+        db = Path(tracking_uri[len("sqlite:///") :]) if tracking_uri.startswith("sqlite:///") else None
+        self._new_store = [p for p in (db, db.parent) if p is not None and not p.exists()] if db else []
+        artifact_location = artifact_location or artifact_location_for(tracking_uri)
         super().__init__(
             experiment_name=experiment_name,
             run_name=run_name,
@@ -104,34 +102,113 @@ class MpcMLFlowLogger(MLFlowLogger):
             tags=tags,
             save_dir=None,
             log_model=log_model,
-            artifact_location=artifact_location or artifact_location_for(tracking_uri),
+            artifact_location=artifact_location,
             run_id=run_id,
         )
         self.attached = run_id is not None
-        self._kind_tagged = False
+        # the logger's own copy of what it was given (never Lightning's private attributes)
+        self._store = {"uri": tracking_uri, "experiment": experiment_name, "artifacts": artifact_location}
+        self._reused_run, self._prior_status = run_id, None
+        self._prepared = False
+        self.flush_every_s = float(flush_every_s)
+        self._pending: list = []  # mlflow.entities.Metric, written by flush()
+        self._last_flush = -math.inf
+
+    def _prepare_experiment(self) -> None:
+        """Create or find and tag the experiment (a reused run: its experiment), once."""
+        from mlflow.exceptions import MlflowException
+
+        client = client_for(self._store["uri"])
+        if self._reused_run is None:
+            ensure_experiment(client, self._store["experiment"], self._store["artifacts"])
+            return
+        try:
+            run = client.get_run(self._reused_run)
+        except MlflowException as exc:
+            raise InputError(
+                f"MLflow run {self._reused_run} (recorded in the checkpoint) is not in the store {self._store['uri']}:"
+                " pass --trainer.logger.init_args.tracking_uri of the fit's store, or --trainer.logger null"
+            ) from exc
+        self._prior_status = run.info.status
+        tag_model_training(client, client.get_experiment(run.info.experiment_id))
+
+    def discard_new_store(self) -> None:
+        """Remove the SQLite store (and its folder) that building this logger created, if no run was
+        ever started in it: a command refused before its first unit of work leaves nothing behind."""
+        if self._prepared:
+            return
+        for path in self._new_store:  # the file first, then its folder if nothing else is in it
+            if path.is_file():
+                path.unlink()
+            elif path.is_dir() and not any(path.iterdir()):
+                path.rmdir()
 
     @property
     @rank_zero_experiment
     def experiment(self):
-        """The ``MlflowClient``; on first use the experiment is created (or found) and tagged as
-        model training, so the UI opens it on runs and charts (for a reused run: its experiment)."""
-        if not self._initialized and self._run_id is None and self._experiment_id is None:
-            import mlflow
-
-            mlflow.set_tracking_uri(self._tracking_uri)
-            self._experiment_id = ensure_experiment(self._mlflow_client, self._experiment_name, self._artifact_location)
-            self._kind_tagged = True
-        client = super().experiment
-        if not self._kind_tagged:
-            tag_model_training(client, client.get_experiment(self._experiment_id))
-            self._kind_tagged = True
-        return client
+        """The ``MlflowClient`` (Lightning's); on first use the experiment is prepared first."""
+        if not self._prepared:
+            self._prepare_experiment()
+            self._prepared = True
+        return super().experiment
 
     def log_hyperparams(self, params: Any) -> None:
         """Log hparams on a new run only: a run reused by ``test``/``validate`` keeps the fit's
         parameters (MLflow forbids changing a param; the stage's config is logged as a file)."""
         if not self.attached:
             super().log_hyperparams(params)
+
+    @rank_zero_only
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        """Keep ``metrics`` (named and stamped as Lightning's logger does) for the next batch write."""
+        if self.flush_every_s == 0:
+            super().log_metrics(metrics, step)
+            return
+        from mlflow.entities import Metric
+
+        timestamp_ms = int(time.time() * 1000)
+        for key, value in metrics.items():
+            if isinstance(value, str):
+                continue  # Lightning's logger discards these too
+            name = re.sub("[^a-zA-Z0-9_/. -]+", "", key)  # MLflow's allowed characters, as Lightning's logger
+            if name != key:
+                rank_zero_warn(
+                    "MLFlow only allows '_', '/', '.' and ' ' special characters in metric name."
+                    f" Replacing {key} with {name}.",
+                    category=RuntimeWarning,
+                )
+            self._pending.append(Metric(key=name, value=float(value), timestamp=timestamp_ms, step=step or 0))
+        if time.monotonic() - self._last_flush >= self.flush_every_s:
+            self.flush()
+
+    @rank_zero_only
+    def flush(self) -> None:
+        """Write the metrics logged since the last write (in batches of MLflow's 1000)."""
+        pending, self._pending = self._pending, []
+        self._last_flush = time.monotonic()
+        if not pending:  # nothing to write: never creates a run
+            return
+        for i in range(0, len(pending), 1000):
+            self.experiment.log_batch(run_id=self.run_id, metrics=pending[i : i + 1000])
+
+    def finalize(self, status: str = "success") -> None:
+        """Write the metrics still held, then end the run: Lightning passes ``"failed"`` for any
+        exception and for Ctrl-C alike, from inside its ``except`` block; an interrupt
+        (``KeyboardInterrupt`` being handled) ends the run ``KILLED``. A reused run gets back the
+        status it had before this stage."""
+        interrupted = isinstance(sys.exc_info()[1], KeyboardInterrupt)
+        if status == "failed":
+            held = len(self._pending)
+            try:  # the fit's own error is the one to show, not a store that cannot be written
+                self.flush()
+            except Exception as exc:
+                rank_zero_warn(f"MLflow: {held} metric values of the failed run could not be written ({exc})")
+            status = KILLED if interrupted else status
+        else:
+            self.flush()
+        if self.attached and self._prior_status in (FINISHED, FAILED, KILLED):
+            status = self._prior_status
+        super().finalize(status)
 
 
 def flatten(tree: Any, prefix: str = "") -> dict[str, str]:

@@ -36,7 +36,7 @@ FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisio
 @pytest.fixture(scope="module")
 def exported(tiny_dataset, tmp_path_factory):
     """A tiny MLP_Small checkpoint (joint_error input) fitted into a temporary SQLite store, exported."""
-    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
     from mpc_clone.workflows.export import export
     from mpc_clone.workflows.train_cli import cli_main, config_path
 

@@ -100,14 +100,6 @@ def _one_blas_thread() -> None:
         os.environ.setdefault(var, "1")
 
 
-def _user_errors() -> tuple[type[BaseException], ...]:
-    """The error types that mean bad input (one message, exit 2); anything else is a bug. The
-    wing's checkpoint errors count when the wing was loaded (a command that never read a
-    checkpoint does not import Lightning for this)."""
-    wing = sys.modules.get("mpc_clone.lightning_modules.closed_loop")
-    return (MpcCloneError, wing.CheckpointError) if wing is not None else (MpcCloneError,)
-
-
 def dispatch(argv: list[str], console: Console, from_command_line: bool) -> None:
     command = BY_NAME.get(argv[0]) if argv else None
     if command is not None and command.kind == "lightning":
@@ -150,7 +142,7 @@ def _ending(exc: BaseException, console: Console) -> int:
             return int(exc.code or 0)
         console.print(str(exc.code), soft_wrap=True, markup=False)
         return 1
-    if isinstance(exc, _user_errors()):
+    if isinstance(exc, (MpcCloneError,)):
         console.print(f"[bold red]error:[/bold red] {escape(str(exc))}", soft_wrap=True, highlight=False)
         return 2
     traceback.print_exception(exc)

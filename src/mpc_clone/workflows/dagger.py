@@ -36,7 +36,8 @@ from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, evaluate
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.robot import Robot
-from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
+from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
 from mpc_clone.workflows import options
 
 SETTINGS_FLAG = "--settings"  # --config is the rounds' training config (documented before this file flag)
@@ -157,7 +158,7 @@ class ParentRun:
     def __init__(self, s: DaggerSettings):
         import mlflow
 
-        from mpc_clone.callbacks.tracking import artifact_location_for, default_tracking_uri, ensure_experiment
+        from mpc_clone.tracking import artifact_location_for, default_tracking_uri, ensure_experiment
 
         uri = s.tracking_uri or default_tracking_uri()
         self.client = mlflow.MlflowClient(uri)

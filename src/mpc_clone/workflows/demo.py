@@ -85,8 +85,8 @@ def main(argv: list[str], console: Console) -> None:
 
 def run_demo(console: Console, s: DemoSettings) -> dict:
     from mpc_clone.callbacks import ClosedLoopEvalCallback
-    from mpc_clone.callbacks.tracking import default_tracking_uri
     from mpc_clone.core import interrupts
+    from mpc_clone.tracking import default_tracking_uri
     from mpc_clone.workflows.evaluate import render_table
     from mpc_clone.workflows.fit_command import fit_command
     from mpc_clone.workflows.train_cli import cli_main, config_path

@@ -41,7 +41,7 @@ from mpc_clone.core.observation import JOINT_GOAL_MODES, goal_dim
 from mpc_clone.core.robot import Robot
 from mpc_clone.export_writers import write_formats
 from mpc_clone.lightning_modules import BCPolicy
-from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_module
+from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta, load_module
 from mpc_clone.workflows import options
 
 PARITY_TOLERANCE = 1e-5

@@ -88,7 +88,8 @@ def _bench(
     if policy is not None and is_exported(policy):
         manifest, export_dir = read_manifest(policy)
     elif policy is not None:
-        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta, load_checkpoint_policy
+        from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
+        from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
         from mpc_clone.workflows.export import export
 
         tmp = tempfile.TemporaryDirectory()
@@ -223,7 +224,7 @@ def policy_robot(policy: str, site: str = "ee_site") -> tuple[Robot | None, str 
     if is_exported(policy) or Path(policy).is_dir():
         manifest, folder = read_manifest(policy)
         return export_robot(folder, site), manifest.get("robot_sha256")
-    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
 
     meta = checkpoint_meta(policy)
     return (Robot.from_header(meta, site=site) if meta.get("robot_mjcf") else None), meta.get("robot_sha256")
@@ -260,13 +261,13 @@ def log_latency(policy: str | None, result: dict[str, Any]) -> str:
     if policy is not None and is_exported(policy):
         meta, _ = read_manifest(policy)
     elif policy is not None:
-        from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+        from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
 
         meta = checkpoint_meta(policy)
     run_id = meta.get("mlflow_run_id")
     if not run_id:
         return "no MLflow run recorded for this policy: nothing logged"
-    from mpc_clone.callbacks.tracking import default_tracking_uri
+    from mpc_clone.tracking import default_tracking_uri
 
     uri = meta.get("mlflow_tracking_uri") or default_tracking_uri()
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :]).is_file():

@@ -6,9 +6,8 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
-from mpc_clone.workflows.study import tracking as tr
+from mpc_clone import tracking as tr
 
 # text artifacts a report section reads, by (group, model) of the trial's key
 ARTIFACTS = {("fid", "dagger"): ("study/dagger_curve.json",)}
@@ -49,7 +48,7 @@ def records(uri: str, experiment: str, parent: str) -> list[Record]:
         group, model, variant = (parts + ["", "", ""])[:3]
         seed = int(parts[-1][1:]) if parts[-1].startswith("s") and parts[-1][1:].isdigit() else 0
         rid = run.info.run_id
-        texts = {p: t for p in ARTIFACTS.get((group, model), ()) if (t := artifact_text(rid, p, uri)) is not None}
+        texts = {p: t for p in ARTIFACTS.get((group, model), ()) if (t := tr.artifact_text(rid, p, uri)) is not None}
         metrics = dict(run.data.metrics)
         out[key] = Record(key, group, model, variant, seed, rid, metrics, tags, episodes(rid, metrics, uri), texts)
     return list(out.values())
@@ -63,7 +62,7 @@ def episodes(run_id: str, metrics: dict[str, float], uri: str) -> int | None:
         return int(metrics[EPISODES])
     if not any(k.startswith("eval/success") for k in metrics):
         return None
-    text = artifact_text(run_id, EVAL_JSON, uri)
+    text = tr.artifact_text(run_id, EVAL_JSON, uri)
     try:
         n = json.loads(text).get("episodes") if text else None
     except (ValueError, AttributeError):
@@ -77,19 +76,3 @@ def select(recs: list[Record], group: str, model: str | None = None, variant: st
         for r in recs
         if r.group == group and (model is None or r.model == model) and (variant is None or r.variant == variant)
     ]
-
-
-def artifact_text(run_id: str, path: str, uri: str) -> str | None:
-    """A text artifact of a run in the store ``uri`` (None when it cannot be read); the client is
-    given the store explicitly: mlflow's process-wide default would open (and create) another."""
-    import tempfile
-
-    import mlflow
-    from mlflow.exceptions import MlflowException
-
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            local = mlflow.MlflowClient(uri).download_artifacts(run_id, path, tmp)
-            return Path(local).read_text()
-    except (MlflowException, OSError):
-        return None

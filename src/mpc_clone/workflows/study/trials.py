@@ -20,7 +20,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from mpc_clone.workflows.study import tracking as tr
+from mpc_clone import tracking as tr
 
 # MLflow metrics a trial reports back to Tune (and the report reads from MLflow)
 REPORTED = ("test/mse", "test/mae", "eval/success0.02", "eval/first_passage0.02", "eval/mean_final_error_m")
@@ -250,7 +250,7 @@ def dagger_trial(spec: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------- composed policy
 def compose_trial(spec: dict[str, Any]) -> str:
     from mpc_clone.core.exported import load_exported
-    from mpc_clone.lightning_modules.closed_loop import checkpoint_meta
+    from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
     from mpc_clone.workflows.compose import compose
 
     ckpt, src = _checkpoint_of(spec, spec["from_key"])
