@@ -431,7 +431,7 @@ def test_records_from_the_study_runs(monkeypatch):
     asked = []
     monkeypatch.setattr(tr, "children", lambda uri, experiment, parent: runs)
     monkeypatch.setattr(
-        collect, "artifact_text", lambda rid, path, uri: asked.append((rid, path)) or texts.get((rid, path))
+        tr, "artifact_text", lambda rid, path, uri: asked.append((rid, path)) or texts.get((rid, path))
     )
     got = {r.key: r for r in collect.records("sqlite:///x.db", "e", "p")}
     assert sorted(got) == [
