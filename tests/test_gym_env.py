@@ -20,10 +20,11 @@ import mpc_clone.envs  # noqa: F401  (registers the id)
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import EvalConfig, evaluate, expert_factory, specs_for
 from mpc_clone.core.expert import ExpertSpec
-from mpc_clone.core.exported import load_exported, write_formats
+from mpc_clone.core.exported import load_exported
 from mpc_clone.core.observation import obs_dim
 from mpc_clone.core.robot import Robot, asset_path
 from mpc_clone.envs import REACH_ID, PolicyRunner, split_observation
+from mpc_clone.export_writers import write_formats
 
 ARM7 = asset_path("arm7dof_table.xml")
 # check_env's advice on spaces that are not [-1, 1]; every other warning is a failure
