@@ -27,6 +27,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
+from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import (
     TOLERANCES,
     VALIDATION_SEED,
@@ -35,7 +36,9 @@ from mpc_clone.core.evaluation import (
     evaluate,
     evaluate_with_expert,
 )
+from mpc_clone.core.evaluation.cache import evaluate_expert_cached
 from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.module_policy import ModulePolicy, load_checkpoint_policy
 
@@ -56,6 +59,7 @@ def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, fl
     out[f"{prefix}mean_final_error_m"] = summary["mean_final_error_m"]
     out[f"{prefix}mean_tracking_error_m"] = summary["mean_tracking_error_m"]
     out[f"{prefix}failed_episodes"] = float(summary["failed_episodes"])
+    out[f"{prefix}episodes"] = float(summary["episodes"])  # what the rates are counted on
     for k, v in (summary.get("latency_us") or {}).items():
         out[f"{prefix}latency_us_{k}"] = v
     return {k: float(v) for k, v in out.items() if v is not None}
@@ -78,6 +82,9 @@ class ClosedLoopEvalCallback(Callback):
         latency_decisions: batch-1 decisions timed at the end of fit (0 to skip).
         figures: log the figures to the run.
         render: episodes to render into a GIF artifact when an off-screen backend exists.
+        expert_ahead: compute the final evaluation's expert (the same episodes, cached) in one
+            background process while the model trains, so that the end of fit does not wait for
+            it: one more CPU during training (the demo's default; off where trials share CPUs).
     """
 
     def __init__(
@@ -94,10 +101,11 @@ class ClosedLoopEvalCallback(Callback):
         latency_decisions: int = 2000,
         figures: bool = True,
         render: int = 0,
+        expert_ahead: bool = False,
     ) -> None:
         super().__init__()
         if every_n_epochs and validation_seed == seed:
-            raise ValueError(
+            raise InputError(
                 f"validation_seed ({validation_seed}) equals the final evaluation's seed: model selection would see"
                 " the reported episodes; choose another validation_seed"
             )
@@ -107,6 +115,8 @@ class ClosedLoopEvalCallback(Callback):
         self.every_n_epochs, self.periodic_episodes = every_n_epochs, periodic_episodes
         self.workers, self.latency_decisions = workers, latency_decisions
         self.figures, self.render = figures, render
+        self.expert_ahead = expert_ahead
+        self._ahead: tuple[Any, Any] | None = None  # (pool, async result) of the expert computed ahead
         self.result: EvalResult | None = None
         self.expert: dict[str, Any] | None = None
         self._last: dict[str, float] | None = None  # the latest periodic evaluation
@@ -138,12 +148,12 @@ class ClosedLoopEvalCallback(Callback):
         for cb in trainer.checkpoint_callbacks:
             monitor = str(getattr(cb, "monitor", None) or "")
             if monitor in self._periodic_keys() and not self.every_n_epochs:
-                raise ValueError(
+                raise InputError(
                     f"the checkpoint monitors {monitor!r} but ClosedLoopEvalCallback.every_n_epochs is not set:"
                     " set --trainer.callbacks.every_n_epochs (or monitor val/loss)"
                 )
             if monitor.startswith("eval/"):
-                raise ValueError(
+                raise InputError(
                     f"the checkpoint monitors {monitor!r}, a metric of the final evaluation (report seed): select on"
                     f" the periodic evaluation's {PERIODIC_PREFIX}success@... (validation seed) instead"
                 )
@@ -180,6 +190,26 @@ class ClosedLoopEvalCallback(Callback):
                 trainer.logger.log_metrics(dict(last), step=trainer.global_step)
 
     # ------------------------------------------------------------------ end of fit
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """With ``expert_ahead``: the final evaluation's expert starts now, in a background process
+        (its cache file is what :func:`evaluate_with_expert` reads at the end of fit)."""
+        if not (self.expert_ahead and trainer.is_global_zero) or trainer.fast_dev_run:
+            return
+        robot, cfg = self._robot_and_config(trainer, self.episodes, self.seed)
+        pool = make_pool(1)
+        self._ahead = (pool, pool.apply_async(evaluate_expert_cached, (robot, replace(cfg, workers=1, record_qpos=0))))
+
+    def _join_ahead(self) -> None:
+        """End the background process (done by now, or not needed: its file is read under a lock)."""
+        if self._ahead is not None:
+            pool, _ = self._ahead
+            self._ahead = None
+            pool.terminate()
+            pool.join()
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        self._join_ahead()
+
     def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not trainer.is_global_zero:
             return
@@ -196,9 +226,10 @@ class ClosedLoopEvalCallback(Callback):
             cfg = replace(cfg, workers=1)
             policy = ModulePolicy(pl_module, name=name)
             factory = lambda _r: policy  # noqa: E731
-        try:
+        try:  # the expert's part waits on the cache lock of the one computed ahead, if any
             self.result, self.expert = evaluate_with_expert(robot, factory, cfg, name, self.latency_decisions)
         finally:
+            self._join_ahead()
             pl_module.to(device)
             pl_module.train(was_training)
         summary = self.result.summary

@@ -28,13 +28,17 @@ class DemoSettings:
 
     Args:
         data: the dataset to make (reused, or completed, when it is there).
-        episodes: expert episodes of the dataset (400: 60,000 labelled steps).
+        episodes: expert episodes of the dataset (300: 45,000 labelled steps).
         dart_noise: DART noise on the executed action, rad/s^2 (0: plain expert rollouts; the label
             is the MPC's clean action at the visited state; 1.0 measured 0.99-1.01x the expert's
             mean final error with this recipe).
         seed: seed of the data's targets and starts.
         workers: worker processes of the data and the evaluation.
-        max_epochs: epochs of the fit.
+        max_epochs: epochs of the fit (cosine decay to the end; the last epoch's weights are the
+            policy: no periodic evaluation).
+        batch_size: training batch (512 with lr 0.003: 4x fewer steps than the base config's 64,
+            the same closed loop, README "The demo").
+        lr: AdamW's learning rate.
         eval_episodes: closed-loop episodes of the final evaluation (report seed 0).
         observation: the policy's input; joint_error ([q, qd, q_des - q], IK once per target) is
             the recipe measured best in closed loop (README "Fidelity"), cartesian the paper's.
@@ -47,11 +51,13 @@ class DemoSettings:
     """
 
     data: str = "data/demo.h5"
-    episodes: int = 400
+    episodes: int = 300
     dart_noise: float = 1.0
     seed: int = 0
     workers: int = 2
     max_epochs: int = 15
+    batch_size: int = 512
+    lr: float = 0.003
     eval_episodes: int = 200
     observation: str = "joint_error"
     experiment: str = "demo"
@@ -63,10 +69,12 @@ class DemoSettings:
 
     def check(self) -> Robot:
         """Every value and the dataset's place, before any work; returns the robot."""
-        for flag in ("episodes", "workers", "max_epochs", "eval_episodes"):
+        for flag in ("episodes", "workers", "max_epochs", "eval_episodes", "batch_size"):
             options.at_least(getattr(self, flag), 1, f"--{flag.replace('_', '-')}")
         options.seed(self.seed)
         options.non_negative(self.dart_noise, "--dart-noise")
+        if not self.lr > 0:
+            raise InputError(f"--lr must be > 0, got {self.lr}")
         if self.observation not in OBS_MODES:
             raise InputError(f"--observation must be one of {', '.join(OBS_MODES)}, got {self.observation!r}")
         if self.non_arm not in NON_ARM_MODES:
@@ -106,10 +114,14 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
     t_data = time.perf_counter() - t0
 
     console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
+    # the last epoch's weights (no periodic evaluation to select on); the final evaluation's expert
+    # computed in the background while the model trains (the fit uses one CPU)
     args = fit_command(
         [config_path("mlp_deep")], str(path), observation=s.observation, max_epochs=s.max_epochs,
-        eval_episodes=s.eval_episodes, experiment=s.experiment, run_name=f"demo_mlp_deep_{s.observation}",
-        tracking_uri=s.tracking_uri,
+        batch_size=s.batch_size, eval_episodes=s.eval_episodes, every_n_epochs=0, experiment=s.experiment,
+        run_name=f"demo_mlp_deep_{s.observation}", tracking_uri=s.tracking_uri,
+        extra=["--model.init_args.optimizer.init_args.lr", str(s.lr), "--checkpoint.monitor", "null",
+               "--trainer.callbacks.expert_ahead", "true"],
     )  # fmt: skip
     try:
         cli = cli_main(args)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -44,20 +45,35 @@ def evaluate_expert_cached(
     (``on_progress(episodes done, total)`` while it is computed; not called on a cache hit)."""
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = cache / f"expert-{expert_cache_key(robot, cfg)}.json"
-    if path.is_file():
-        try:
-            return json.loads(path.read_text())
-        except json.JSONDecodeError:
-            path.unlink()  # a torn write: recompute
-    cfg = replace(cfg, record_qpos=0, record_trajectories=False)
-    result = evaluate(
-        robot, expert_factory(cfg.expert), cfg, name="expert", latency_decisions=0, on_progress=on_progress
-    )
+    cached = _read(path)
+    if cached is not None:
+        return cached
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(result.to_json(with_episodes=True))
-    tmp.replace(path)
+    # one process computes, the others wait for its file (the demo computes the expert while it
+    # trains; parallel study trials ask for the same episodes)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cached = _read(path)  # computed while this process waited
+        if cached is not None:
+            return cached
+        cfg = replace(cfg, record_qpos=0, record_trajectories=False)
+        result = evaluate(
+            robot, expert_factory(cfg.expert), cfg, name="expert", latency_decisions=0, on_progress=on_progress
+        )
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(result.to_json(with_episodes=True))
+        tmp.replace(path)
     return json.loads(path.read_text())
+
+
+def _read(path: Path) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        path.unlink(missing_ok=True)  # a torn write: recompute
+        return None
 
 
 def expert_reference(
