@@ -119,6 +119,8 @@ class ArmDynamics:
     * ``rnea(q, qd, qdd) -> tau``: rigid-body inverse dynamics with armature and gravity,
       ``M(q) qdd + c(q, qd)`` (no passive forces);
     * ``mass_matrix(q) -> M`` (n, n), armature included (``mj_fullM``'s arm block);
+    * ``mass_times(q, qdd) -> M(q) qdd`` by the RNEA without gravity and velocity (cheaper than
+      forming ``M``: what an implicit integrator needs);
     * ``bias(q, qd) -> c``: gravity, Coriolis and centrifugal torques (``qfrc_bias``);
     * ``passive(q, qd)``: damping and spring torques (``qfrc_passive``, negative when braking);
     * ``inverse(q, qd, qdd) = rnea - passive``: the torque that gives ``qdd`` (``qfrc_inverse``);
@@ -164,6 +166,8 @@ class ArmDynamics:
         self.fk = ca.Function("fk", [q], [p], ["q"], ["p"])
         self.rnea = ca.Function("rnea", [q, qd, qdd], [rnea], ["q", "qd", "qdd"], ["tau"])
         self.mass_matrix = ca.Function("mass_matrix", [q], [mass], ["q"], ["M"])
+        inertial = self.rnea_expr(q, zero, qdd, poses, axes, gravity=False)  # M(q) qdd without forming M
+        self.mass_times = ca.Function("mass_times", [q, qdd], [inertial], ["q", "qdd"], ["tau"])
         self.bias = ca.Function("bias", [q, qd], [bias], ["q", "qd"], ["bias"])
         self.passive = ca.Function("passive", [q, qd], [passive], ["q", "qd"], ["passive"])
         self.inverse = ca.Function("inverse", [q, qd, qdd], [rnea - passive], ["q", "qd", "qdd"], ["tau"])

@@ -1,0 +1,187 @@
+"""The nonlinear-MPC expert: a Cartesian target per episode, one NMPC solve per control step.
+
+Same shape as :class:`mpc_clone.core.expert.Expert` (``set_target`` / ``set_joint_target`` per
+episode, ``act(sim) -> Decision``, ``robot``), so :func:`mpc_clone.core.expert.run_expert_episode`
+runs it unchanged (:func:`run_nmpc_episode`), and :class:`NMPCExpertSpec` mirrors
+:class:`~mpc_clone.core.expert.ExpertSpec` (``make_sim``, ``make_expert``, ``to_dict`` /
+``from_dict``, ``fingerprint``). No IK runs at decision time: the NMPC's cost is the
+end-effector's Cartesian error through the forward kinematics in CasADi.
+
+The plant is :class:`~mpc_clone.core.sim.ArmSim` in the NMPC's actuation mode; the action ``u``
+(what a dataset stores and a policy clones) is, in the default ``bias`` mode, the joint torque
+beyond ``qfrc_bias`` that the simulation adds at every physics substep.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from mpc_clone.core.episodes import EpisodeSpec
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.expert import Decision, Trajectory, run_expert_episode
+from mpc_clone.core.nmpc import NMPC, NMPCParams, NMPCSolution
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.sim import ArmSim
+from mpc_clone.core.stall import StallParams
+
+EXPERT_KIND = "nmpc"
+
+
+@dataclass(frozen=True)
+class NMPCExpertSpec:
+    """Everything the NMPC expert's decisions depend on, and the plant it was designed for.
+
+    Args:
+        nmpc: model, weights, limits and solver (its ``dt`` is set to ``control_period``).
+        control_period: seconds a control is held; also the NMPC's period.
+        friction_compensation: the simulation's dry-friction feed-forward (``computed_torque``
+            only; the ``bias`` plant has none).
+    """
+
+    nmpc: NMPCParams = field(default_factory=NMPCParams)
+    control_period: float = 0.05
+    friction_compensation: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.control_period > 0:
+            raise InputError(f"control period must be > 0 s, got {self.control_period}")
+        if self.nmpc.dt != self.control_period:
+            object.__setattr__(self, "nmpc", replace(self.nmpc, dt=float(self.control_period)))
+
+    @property
+    def actuation(self) -> str:
+        return self.nmpc.actuation
+
+    def make_sim(self, robot: Robot) -> ArmSim:
+        """The plant the NMPC's model describes."""
+        return ArmSim(
+            robot,
+            self.actuation,
+            self.control_period,
+            friction_compensation=self.friction_compensation,
+            torque_margin=self.nmpc.torque_margin,
+        )
+
+    def make_expert(self, robot: Robot) -> NMPCExpert:
+        return NMPCExpert(robot, self)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": EXPERT_KIND, **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NMPCExpertSpec:
+        """Inverse of :meth:`to_dict`."""
+        d = dict(d)
+        kind = d.pop("kind", EXPERT_KIND)
+        if kind != EXPERT_KIND:
+            raise InputError(f"not an NMPC expert (kind {kind!r})")
+        nmpc = NMPCParams(**d.pop("nmpc", {}))
+        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        return cls(nmpc=nmpc, **known)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def fingerprint(self) -> str:
+        """Short hash of every parameter and of the CasADi build that solves the problem (its IPOPT
+        and MUMPS decide the iterates; the package version is added by callers that cache)."""
+        text = self.to_json() + "\0casadi " + ca.__version__
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class NMPCExpert:
+    """The NMPC controller of one arm; build it through :meth:`NMPCExpertSpec.make_expert`.
+
+    Args:
+        robot: the arm.
+        spec: the expert (default parameters when ``None``).
+    """
+
+    def __init__(self, robot: Robot, spec: NMPCExpertSpec | None = None):
+        self.robot = robot
+        self.spec = spec or NMPCExpertSpec()
+        self.mpc = NMPC(robot, self.spec.nmpc)
+        self.p_des: np.ndarray | None = None
+        self.last: NMPCSolution | None = None  # the last solve (plan, predicted states, status)
+
+    def set_target(self, p_des: np.ndarray) -> None:
+        """Aim at the Cartesian point ``p_des`` (3,); a new episode (the next solve starts cold)."""
+        p_des = np.asarray(p_des, dtype=float)
+        if p_des.shape != (3,) or not np.all(np.isfinite(p_des)):
+            raise InputError(f"an NMPC target is a finite 3-vector, got {p_des!r}")
+        self.p_des = p_des
+        self.mpc.reset()
+
+    def set_joint_target(self, q_des: np.ndarray) -> None:
+        """A joint goal, as the pipeline passes the sampler's IK answer: aim at its end-effector
+        position ``fk(q_des)`` (the NMPC chooses its own joint path and final posture)."""
+        self.set_target(self.robot.fk(np.asarray(q_des, dtype=float)))
+
+    def reset(self) -> None:
+        """Forget the warm start (the target stays)."""
+        self.mpc.reset()
+
+    def torque_bounds(self, sim: ArmSim) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the applied joint torque the NMPC may plan with, from the actuators' interval
+        at the simulation's current state (margin and frictionloss taken off)."""
+        lo, hi = sim.torque_interval()
+        return self.mpc.torque_interval(lo, hi, self.robot.frictionloss)
+
+    def act(self, sim: ArmSim) -> Decision:
+        """One NMPC decision at the simulation's current state (zero when the solve failed)."""
+        if self.p_des is None:
+            raise RuntimeError("NMPCExpert.act called before set_target")
+        if sim.actuation != self.spec.actuation:
+            raise InputError(
+                f"the NMPC models the {self.spec.actuation!r} plant but the simulation runs {sim.actuation!r}"
+            )
+        lo, hi = self.torque_bounds(sim)
+        sol = self.mpc.solve(sim.state(), self.p_des, lo, hi)
+        self.last = sol
+        if sol.status == "User_Requested_Stop":  # Ctrl-C inside IPOPT: end the command, never a label
+            raise KeyboardInterrupt
+        u = sol.u if sol.solved else np.zeros(self.robot.n)
+        sim.last_solved = bool(sol.solved)
+        return Decision(u=u, solved=bool(sol.solved), solve_time_s=sol.solve_time_s)
+
+
+def run_nmpc_episode(
+    expert: NMPCExpert,
+    sim: ArmSim,
+    spec: EpisodeSpec,
+    steps: int = 150,
+    stop_tol: float | None = None,
+    executed_noise: np.ndarray | None = None,
+    stall: StallParams | None = None,
+) -> Trajectory:
+    """One closed-loop episode of the NMPC expert on ``spec`` (the same runner as the linear
+    expert's; the sampler's IK answer is what the stall diagnosis compares joint errors with, and
+    the NMPC aims at its end-effector position, within the sampler's 0.1 mm of the target).
+
+    Args:
+        expert: the NMPC expert.
+        sim: its plant (:meth:`NMPCExpertSpec.make_sim`).
+        spec: the episode (target, start).
+        steps: control steps.
+        stop_tol: stop at the first entry into this tolerance (the paper's data profile), or run on.
+        executed_noise: DART noise ``(steps, n)`` on the executed action.
+        stall: stall diagnosis (``None``: run the full horizon whatever happens).
+    """
+    return run_expert_episode(
+        expert,
+        sim,
+        spec.target.position,
+        spec.q0,
+        spec.qd0,
+        steps=steps,
+        stop_tol=stop_tol,
+        ik=spec.target.ik,
+        executed_noise=executed_noise,
+        stall=stall,
+    )

@@ -1,0 +1,158 @@
+"""The nonlinear MPC: limits, its model against the simulation, warm starts, a closed-loop episode."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from mpc_clone.core.episodes import make_episode
+from mpc_clone.core.errors import InputError
+from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.nmpc import NMPC, NMPCParams
+from mpc_clone.core.nmpc_expert import NMPCExpert, NMPCExpertSpec, run_nmpc_episode
+from mpc_clone.core.robot import Robot
+from mpc_clone.core.sim import ArmSim
+from mpc_clone.core.targets import make_sampler
+
+FAR = np.array([-0.35, 0.1, 0.25])  # behind and low: the shoulder's torque limit binds from rest
+
+
+@pytest.fixture(scope="module")
+def bias_expert(paper_robot) -> NMPCExpert:
+    return NMPCExpertSpec().make_expert(paper_robot)
+
+
+@pytest.fixture(scope="module")
+def frictionless_robot(paper_robot) -> Robot:
+    xml = paper_robot.xml.replace('frictionloss="0.1"', 'frictionloss="0"')
+    assert xml != paper_robot.xml
+    return Robot(xml=xml)
+
+
+def _plan_torques(mpc: NMPC, sol) -> np.ndarray:
+    """Applied joint torque at every node of a plan, by the NMPC's own model function."""
+    return np.array([np.array(mpc.applied_torque(sol.states[k], sol.plan[k])).ravel() for k in range(len(sol.plan))])
+
+
+def test_the_plan_respects_torque_position_and_velocity_limits(paper_robot, bias_expert):
+    expert = bias_expert
+    sim = expert.spec.make_sim(paper_robot)
+    sim.reset(paper_robot.home)
+    expert.set_target(FAR)
+    binding = 0
+    for _ in range(4):
+        lo, hi = expert.torque_bounds(sim)
+        # the actuators' +-5 N*m less the 10 % margin and the 0.1 N*m frictionloss
+        np.testing.assert_allclose(hi, 5.0 * 0.9 - 0.1)
+        np.testing.assert_allclose(lo, -hi)
+        dec = expert.act(sim)
+        sol = expert.last
+        assert dec.solved and sol.solved, sol.status
+        tau = _plan_torques(expert.mpc, sol)
+        assert np.all(tau <= hi + 1e-6) and np.all(tau >= lo - 1e-6)
+        binding += int(np.sum(np.isclose(tau, hi, atol=1e-4) | np.isclose(tau, lo, atol=1e-4)))
+        q, qd = sol.states[1:, :3], sol.states[1:, 3:]
+        assert np.all(q >= paper_robot.lower - 1e-6) and np.all(q <= paper_robot.upper + 1e-6)
+        assert np.all(np.abs(qd) <= expert.spec.nmpc.velocity_limit + 1e-6)
+        # the executed torque is the plan's first torque: the bias plant adds qfrc_bias to u
+        np.testing.assert_allclose(dec.u + sim.bias(), tau[0], atol=1e-6)
+        info = sim.step(dec.u)
+        assert info.saturated == 0  # the margin absorbs the change of the bias within the period
+    assert binding > 0  # the torque limit really was active
+
+
+def test_a_velocity_limit_binds(paper_robot):
+    params = NMPCParams(velocity_limit=0.4, horizon=10)
+    expert = NMPCExpert(paper_robot, NMPCExpertSpec(nmpc=params))
+    sim = expert.spec.make_sim(paper_robot)
+    sim.reset(paper_robot.home)
+    expert.set_target(FAR)
+    peak = 0.0
+    for _ in range(8):
+        expert.act(sim)
+        sol = expert.last
+        assert sol.solved
+        assert np.all(np.abs(sol.states[1:, 3:]) <= 0.4 + 1e-6)
+        peak = max(peak, float(np.abs(sol.states[1:, 3:]).max()))
+        sim.step(sol.u)
+    assert peak > 0.4 - 1e-4  # active, not merely satisfied
+
+
+@pytest.mark.parametrize("actuation,q_tol,qd_tol", [("bias", 2e-5, 1e-4), ("computed_torque", 1e-4, 3e-3)])
+def test_the_model_predicts_what_the_simulation_does(frictionless_robot, actuation, q_tol, qd_tol):
+    """Without MuJoCo's frictionloss (a constraint force the model leaves out) the NMPC's predicted
+    state one period ahead is what ArmSim.step(u) produces: in ``bias`` mode to 1e-5 (the model
+    includes how MuJoCo's integrator takes positions and damping); in ``computed_torque`` mode
+    the implicit damping's ``(M + h D)^-1 M u`` against the model's ``u`` leaves ~0.4 % of the
+    velocity change."""
+    spec = NMPCExpertSpec(nmpc=NMPCParams(actuation=actuation, horizon=8))
+    expert = spec.make_expert(frictionless_robot)
+    sim = spec.make_sim(frictionless_robot)
+    sim.reset(np.array([0.3, -0.4, 0.8]), np.array([0.5, -0.3, 0.2]))
+    expert.set_target(FAR)
+    for _ in range(3):
+        dec = expert.act(sim)
+        predicted = expert.last.states[1]
+        sim.step(dec.u)
+        err = np.abs(sim.state() - predicted)
+        assert err[:3].max() < q_tol and err[3:].max() < qd_tol, err
+
+
+def test_warm_start_keeps_the_optimum_and_saves_iterations(paper_robot, bias_expert):
+    expert = bias_expert
+    sim = expert.spec.make_sim(paper_robot)
+    sim.reset(paper_robot.home)
+    expert.set_target(FAR)
+    for _ in range(5):
+        sim.step(expert.act(sim).u)
+    lo, hi = expert.torque_bounds(sim)
+    warm = expert.mpc.solve(sim.state(), FAR, lo, hi, warm=True)
+    cold = expert.mpc.solve(sim.state(), FAR, lo, hi, warm=False)
+    assert warm.solved and cold.solved
+    np.testing.assert_allclose(warm.u, cold.u, atol=1e-5)
+    np.testing.assert_allclose(warm.plan, cold.plan, atol=1e-4)
+    assert abs(warm.cost - cold.cost) <= 1e-6 * max(1.0, abs(cold.cost))
+    assert warm.iterations < cold.iterations, (warm.iterations, cold.iterations)
+
+
+def test_a_closed_loop_episode_ends_at_its_target(paper_robot, bias_expert):
+    spec = make_episode(paper_robot, make_sampler("auto", IKSolver(paper_robot)), seed=0, index=3, stream=1)
+    sim = bias_expert.spec.make_sim(paper_robot)
+    traj = run_nmpc_episode(bias_expert, sim, spec, steps=60)
+    assert traj.solved.all() and not traj.unstable
+    assert traj.final_error < 0.005, traj.final_error
+    assert np.all(np.abs(traj.torques) <= paper_robot.torque_limit + 1e-9)
+    assert traj.actions.shape == (60, 3) and traj.states.shape == (60, 6)
+    # no IK at run time: the expert's target is the Cartesian point (within the sampler's 0.1 mm)
+    assert np.linalg.norm(bias_expert.p_des - spec.target.position) < 1e-4
+
+
+def test_spec_round_trip_and_fingerprint():
+    spec = NMPCExpertSpec(nmpc=NMPCParams(position_weight=500.0), control_period=0.04)
+    assert spec.nmpc.dt == 0.04
+    back = NMPCExpertSpec.from_dict(spec.to_dict())
+    assert back == spec and back.fingerprint() == spec.fingerprint()
+    assert spec.to_dict()["kind"] == "nmpc"
+    other = replace(spec, nmpc=replace(spec.nmpc, velocity_limit=2.0))
+    assert other.fingerprint() != spec.fingerprint()
+    with pytest.raises(InputError, match="kind"):
+        NMPCExpertSpec.from_dict({**spec.to_dict(), "kind": "linear"})
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [({"solver": "snopt"}, "solver"), ({"actuation": "torque"}, "actuation"), ({"horizon": 0}, "horizon")],
+)
+def test_bad_parameters_are_input_errors(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        NMPCParams(**kwargs)
+
+
+def test_the_expert_refuses_another_plant_and_a_bad_target(paper_robot, bias_expert):
+    with pytest.raises(InputError, match="3-vector"):
+        bias_expert.set_target(np.array([0.3, 0.1]))
+    bias_expert.set_target(FAR)
+    sim = ArmSim(paper_robot, "computed_torque")
+    sim.reset(paper_robot.home)
+    with pytest.raises(InputError, match="bias"):
+        bias_expert.act(sim)
