@@ -156,3 +156,32 @@ def test_the_expert_refuses_another_plant_and_a_bad_target(paper_robot, bias_exp
     sim.reset(paper_robot.home)
     with pytest.raises(InputError, match="bias"):
         bias_expert.act(sim)
+
+
+@pytest.mark.parametrize("solver,hessian", [("ipopt", "exact"), ("sqp", "cost")])
+def test_ctrl_c_inside_a_solve_ends_the_run_and_never_becomes_a_label(paper_robot, solver, hessian):
+    """IPOPT swallows CasADi's KeyboardInterruptException into a failed status (which the expert
+    would turn into a zero action) and sqpmethod raises it as a RuntimeError: both must come out
+    as KeyboardInterrupt."""
+    import os
+    import signal
+    import threading
+
+    spec = NMPCExpertSpec(nmpc=NMPCParams(solver=solver, hessian=hessian, horizon=10))
+    expert = spec.make_expert(paper_robot)
+    sim = spec.make_sim(paper_robot)
+    sim.reset(paper_robot.home)
+    expert.set_target(FAR)
+    labels = []
+    timer = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            for _ in range(2000):  # cold solves back to back: the signal lands inside one
+                expert.mpc.reset()
+                dec = expert.act(sim)
+                assert dec.solved, expert.last.status
+                labels.append(dec.u)
+    finally:
+        timer.cancel()
+    assert 0 < len(labels) < 2000

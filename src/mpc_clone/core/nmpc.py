@@ -17,7 +17,7 @@ The optimal control problem, built once per arm in CasADi and solved every contr
     the torque limits.
 
   The continuous dynamics are integrated over each period by Gauss-Legendre collocation
-  (degree 3 by default, order 6) in **implicit** form: the residual ``M(q_c) a_c - u_k -
+  (degree 2 by default, order 4) in **implicit** form: the residual ``M(q_c) a_c - u_k -
   passive(q_c, qd_c)`` at each collocation point needs the mass matrix but never its inverse, so
   every constraint is a small function of a few variables and its derivatives stay cheap. (An
   explicit RK4 over the forward dynamics was measured first: its exact Hessian through four
@@ -53,7 +53,9 @@ from mpc_clone.core.robot import Robot
 
 NMPC_ACTUATIONS = ("bias", "computed_torque")
 NMPC_SOLVERS = ("ipopt", "sqp")
-SOLVED_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SUCCESS", "Solve_Succeeded")
+NMPC_HESSIANS = ("exact", "cost")
+# what IPOPT returns when an exception (CasADi's Ctrl-C check among them) ended its solve
+INTERRUPTED = "NonIpopt_Exception_Thrown"
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,9 @@ class NMPCParams:
         velocity_limit: ``|qd|`` bound in rad/s on every node.
         torque_margin: fraction of each torque interval's half-width left unused.
         solver: ``ipopt`` or ``sqp``.
+        hessian: ``exact`` (the Lagrangian's) or ``cost`` (the objective's alone, without the
+            constraints' curvature: the same optimum, measured 1.6x cheaper per step on the paper
+            arm at the same iteration count, but it stalls on the redundant 7-DOF arm).
         tol: solver tolerance (IPOPT ``tol``; SQP primal and dual tolerances).
         max_iter: iterations per solve.
     """
@@ -82,7 +87,7 @@ class NMPCParams:
     actuation: str = "bias"
     dt: float = 0.05
     horizon: int = 20
-    degree: int = 3
+    degree: int = 2
     position_weight: float = 1000.0
     velocity_weight: float = 1.0
     effort_weight: float = 0.1
@@ -92,6 +97,7 @@ class NMPCParams:
     velocity_limit: float = 3.0
     torque_margin: float = 0.1
     solver: str = "ipopt"
+    hessian: str = "exact"
     tol: float = 1e-8
     max_iter: int = 200
 
@@ -100,6 +106,8 @@ class NMPCParams:
             raise InputError(f"NMPC actuation must be one of {NMPC_ACTUATIONS}, got {self.actuation!r}")
         if self.solver not in NMPC_SOLVERS:
             raise InputError(f"NMPC solver must be one of {NMPC_SOLVERS}, got {self.solver!r}")
+        if self.hessian not in NMPC_HESSIANS:
+            raise InputError(f"NMPC hessian must be one of {NMPC_HESSIANS}, got {self.hessian!r}")
         if self.horizon < 1 or self.degree < 1 or self.max_iter < 1:
             raise InputError("NMPC horizon, degree and max_iter must be >= 1")
         if not (self.dt > 0 and self.velocity_limit > 0 and 0 <= self.torque_margin < 1):
@@ -267,8 +275,18 @@ class NMPC:
         self._torque_reps = len(torque_rows)
         self._solvers = {"cold": self._solver(warm=False), "warm": self._solver(warm=True)}
 
+    def _cost_hessian(self, upper: bool) -> ca.Function:
+        """The objective's Hessian alone, in the signature nlpsol expects of ``hess_lag`` (IPOPT
+        takes the upper triangle, sqpmethod the symmetric matrix)."""
+        x, par, g = self._nlp["x"], self._nlp["p"], self._nlp["g"]
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+        hess = lam_f * ca.hessian(self._nlp["f"], x)[0]
+        hess = ca.triu(hess) if upper else hess
+        return ca.Function("nlp_hess_l", [x, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess"])
+
     def _solver(self, warm: bool) -> ca.Function:
         p = self.params
+        extra = {"hess_lag": self._cost_hessian(p.solver == "ipopt")} if p.hessian == "cost" else {}
         if p.solver == "ipopt":
             opts = {
                 "print_time": False,
@@ -283,7 +301,7 @@ class NMPC:
                     warm_start_mult_bound_push=1e-9,
                     mu_init=1e-6,
                 )
-            return ca.nlpsol("nmpc", "ipopt", self._nlp, opts)
+            return ca.nlpsol("nmpc", "ipopt", self._nlp, {**opts, **extra})
         opts = {
             "qpsol": "qrqp",
             "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
@@ -297,7 +315,7 @@ class NMPC:
             "print_time": False,
             "error_on_fail": False,
         }
-        return ca.nlpsol("nmpc", "sqpmethod", self._nlp, opts)
+        return ca.nlpsol("nmpc", "sqpmethod", self._nlp, {**opts, **extra})
 
     # ------------------------------------------------------------------ solving
     def reset(self) -> None:
@@ -363,9 +381,18 @@ class NMPC:
             stage = np.concatenate([x0, np.zeros(n), np.tile(rest, self._points)])
             args["x0"] = np.concatenate([np.tile(stage, p.horizon), x0])
         solver = self._solvers[kind]
-        sol = solver(**args)
+        try:
+            sol = solver(**args)
+        except RuntimeError as exc:  # sqpmethod passes Ctrl-C on as a RuntimeError
+            if "KeyboardInterrupt" in str(exc):
+                raise KeyboardInterrupt from exc
+            raise
         stats = solver.stats()
         status = str(stats.get("return_status", ""))
+        if status == INTERRUPTED:
+            # IPOPT catches CasADi's KeyboardInterruptException and returns this status; an
+            # interrupted solve must end the command, never become a label
+            raise KeyboardInterrupt(f"NMPC solve interrupted ({status})")
         solved = bool(stats.get("success", False))
         xs = np.array(sol["x"]).ravel()
         elapsed = time.perf_counter() - t0

@@ -144,8 +144,6 @@ class NMPCExpert:
         lo, hi = self.torque_bounds(sim)
         sol = self.mpc.solve(sim.state(), self.p_des, lo, hi)
         self.last = sol
-        if sol.status == "User_Requested_Stop":  # Ctrl-C inside IPOPT: end the command, never a label
-            raise KeyboardInterrupt
         u = sol.u if sol.solved else np.zeros(self.robot.n)
         sim.last_solved = bool(sol.solved)
         return Decision(u=u, solved=bool(sol.solved), solve_time_s=sol.solve_time_s)
