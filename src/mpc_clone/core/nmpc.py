@@ -273,7 +273,11 @@ class NMPC:
         self._gblock = (len(lbg) - 2 * n) // p.horizon
         self._torque_rows = (np.array(torque_rows)[:, None] + np.arange(n)).ravel()
         self._torque_reps = len(torque_rows)
-        self._solvers = {"cold": self._solver(warm=False), "warm": self._solver(warm=True)}
+        cold = self._solver(None)
+        # sqpmethod takes a warm start through its inputs alone; IPOPT needs its warm-start options,
+        # so a second instance that reuses the first one's derivatives (built once: most of the
+        # construction time)
+        self._solvers = {"cold": cold, "warm": cold if p.solver == "sqp" else self._solver(cold)}
 
     def _cost_hessian(self, upper: bool) -> ca.Function:
         """The objective's Hessian alone, in the signature nlpsol expects of ``hess_lag`` (IPOPT
@@ -284,9 +288,14 @@ class NMPC:
         hess = ca.triu(hess) if upper else hess
         return ca.Function("nlp_hess_l", [x, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess"])
 
-    def _solver(self, warm: bool) -> ca.Function:
+    def _solver(self, cold: ca.Function | None) -> ca.Function:
+        """The cold solver (``cold=None``), or IPOPT's warm-start twin of ``cold``."""
         p = self.params
+        warm = cold is not None
         extra = {"hess_lag": self._cost_hessian(p.solver == "ipopt")} if p.hessian == "cost" else {}
+        if warm:
+            extra = {k: cold.get_function(f) for k, f in
+                     (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f"))}  # fmt: skip
         if p.solver == "ipopt":
             opts = {
                 "print_time": False,

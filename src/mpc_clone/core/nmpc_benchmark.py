@@ -41,6 +41,7 @@ class Measured:
     clamped_fraction: float  # clamped (joint, substep) pairs / all
     seconds_per_episode: float
     iterations: float  # mean solver iterations per decision (nan: not reported)
+    reasons: dict[str, int]  # why episodes ended outside 1 cm (core/stall.py), counted
 
     def success(self, tol: float) -> float:
         return float(np.mean(self.final_errors < tol))
@@ -52,13 +53,14 @@ class Measured:
         return (
             f"{self.name:<28} {ok}  {100 * np.mean(self.final_errors):7.3f}  {w50:8.3f} {w99:8.3f}"
             f"  {c50:8.3f} {c99:8.3f}  {self.unsolved:5d}  {100 * self.clamped_fraction:6.2f}"
-            f"  {self.seconds_per_episode:7.2f}  {self.iterations:5.1f}"
+            f"  {self.seconds_per_episode:7.2f}  {self.iterations:5.1f}  "
+            + (" ".join(f"{k}:{v}" for k, v in sorted(self.reasons.items())) or "-")
         )
 
 
 HEADER = (
     f"{'expert':<28} {'<0.5cm':>6} {'<1cm':>6} {'<2cm':>6}  {'mean cm':>7}  {'wall p50':>8} {'p99 ms':>8}"
-    f"  {'cpu p50':>8} {'p99 ms':>8}  {'fail':>5}  {'clamp%':>6}  {'s/ep':>7}  {'iters':>5}"
+    f"  {'cpu p50':>8} {'p99 ms':>8}  {'fail':>5}  {'clamp%':>6}  {'s/ep':>7}  {'iters':>5}  misses"
 )
 
 
@@ -96,6 +98,7 @@ def measure(
     expert = _CpuTimed(make_expert())
     sim = make_sim()
     errors, wall, unsolved, clamped = [], [], 0, 0
+    reasons: dict[str, int] = {}
     t0 = time.perf_counter()
     for spec in specs:
         traj = run_expert_episode(
@@ -105,11 +108,13 @@ def measure(
         wall.append(traj.solve_time_s)
         unsolved += int(np.sum(~traj.solved))
         clamped += int(np.sum(traj.saturated))
+        if traj.stop_reason:
+            reasons[traj.stop_reason] = reasons.get(traj.stop_reason, 0) + 1
     elapsed = time.perf_counter() - t0
     total = len(specs) * steps * substeps * n
     iters = float(np.mean(expert.iterations)) if expert.iterations and not np.isnan(expert.iterations[0]) else np.nan
     return Measured(name, np.array(errors), np.concatenate(wall), np.array(expert.cpu), unsolved,
-                    clamped / total, elapsed / len(specs), iters)  # fmt: skip
+                    clamped / total, elapsed / len(specs), iters, reasons)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
