@@ -41,80 +41,19 @@ for the measured choice.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import casadi as ca
-import mujoco
 import numpy as np
 
 from mpc_clone.core.dynamics import ArmDynamics
-from mpc_clone.core.errors import InputError
+from mpc_clone.core.nmpc_ocp import NMPC_ACTUATIONS, NMPC_HESSIANS, NMPC_SOLVERS, NMPCParams, transcribe
 from mpc_clone.core.robot import Robot
 
-NMPC_ACTUATIONS = ("bias", "computed_torque")
-NMPC_SOLVERS = ("ipopt", "sqp")
-NMPC_HESSIANS = ("exact", "cost")
+__all__ = ["NMPC", "NMPC_ACTUATIONS", "NMPC_HESSIANS", "NMPC_SOLVERS", "NMPCParams", "NMPCSolution"]
+
 # what IPOPT returns when an exception (CasADi's Ctrl-C check among them) ended its solve
 INTERRUPTED = "NonIpopt_Exception_Thrown"
-
-
-@dataclass(frozen=True)
-class NMPCParams:
-    """Everything an NMPC decision depends on besides the robot (see the module docstring).
-
-    Args:
-        actuation: the plant mode the model matches (``bias`` or ``computed_torque``).
-        dt: control period in s (the simulation's; the expert spec sets it).
-        horizon: N control periods.
-        degree: Gauss-Legendre collocation points per period.
-        position_weight: w_p, stage weight of the squared Cartesian error (1/m^2).
-        velocity_weight: w_v, stage weight of the squared joint velocity.
-        effort_weight: w_u, stage weight of the squared decision ``u`` (a torque in ``bias``
-            mode, an acceleration in ``computed_torque`` mode).
-        terminal_position_weight: w_pN.
-        terminal_velocity_weight: w_vN.
-        posture_weight: w_post, pull towards the home pose (resolves redundancy; 0: off).
-        velocity_limit: ``|qd|`` bound in rad/s on every node.
-        torque_margin: fraction of each torque interval's half-width left unused.
-        solver: ``ipopt`` or ``sqp``.
-        hessian: ``exact`` (the Lagrangian's) or ``cost`` (the objective's alone, without the
-            constraints' curvature: the same optimum, measured 1.6x cheaper per step on the paper
-            arm at the same iteration count, but it stalls on the redundant 7-DOF arm).
-        tol: solver tolerance (IPOPT ``tol``; SQP primal and dual tolerances).
-        max_iter: iterations per solve.
-    """
-
-    actuation: str = "bias"
-    dt: float = 0.05
-    horizon: int = 20
-    degree: int = 2
-    position_weight: float = 1000.0
-    velocity_weight: float = 1.0
-    effort_weight: float = 0.1
-    terminal_position_weight: float = 10000.0
-    terminal_velocity_weight: float = 10.0
-    posture_weight: float = 0.0
-    velocity_limit: float = 3.0
-    torque_margin: float = 0.1
-    solver: str = "ipopt"
-    hessian: str = "exact"
-    tol: float = 1e-8
-    max_iter: int = 200
-
-    def __post_init__(self) -> None:
-        if self.actuation not in NMPC_ACTUATIONS:
-            raise InputError(f"NMPC actuation must be one of {NMPC_ACTUATIONS}, got {self.actuation!r}")
-        if self.solver not in NMPC_SOLVERS:
-            raise InputError(f"NMPC solver must be one of {NMPC_SOLVERS}, got {self.solver!r}")
-        if self.hessian not in NMPC_HESSIANS:
-            raise InputError(f"NMPC hessian must be one of {NMPC_HESSIANS}, got {self.hessian!r}")
-        if self.horizon < 1 or self.degree < 1 or self.max_iter < 1:
-            raise InputError("NMPC horizon, degree and max_iter must be >= 1")
-        if not (self.dt > 0 and self.velocity_limit > 0 and 0 <= self.torque_margin < 1):
-            raise InputError("NMPC dt and velocity_limit must be > 0 and torque_margin in [0, 1)")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass
@@ -129,24 +68,6 @@ class NMPCSolution:
     cost: float
 
 
-def _collocation(degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """(C, D) of Gauss-Legendre collocation: ``C[j, r]`` the derivative of Lagrange basis ``j`` at
-    point ``r`` (points 0 = interval start, 1..d), ``D[j]`` basis ``j`` at the interval end."""
-    tau = np.append(0.0, ca.collocation_points(degree, "legendre"))
-    c = np.zeros((degree + 1, degree + 1))
-    d = np.zeros(degree + 1)
-    for j in range(degree + 1):
-        basis = np.poly1d([1.0])
-        for r in range(degree + 1):
-            if r != j:
-                basis *= np.poly1d([1.0, -tau[r]]) / (tau[j] - tau[r])
-        d[j] = basis(1.0)
-        deriv = np.polyder(basis)
-        for r in range(degree + 1):
-            c[j, r] = deriv(tau[r])
-    return c, d
-
-
 class NMPC:
     """The NMPC of one arm; build once (a second or so), then :meth:`solve` every control step.
 
@@ -158,126 +79,18 @@ class NMPC:
     def __init__(self, robot: Robot, params: NMPCParams | None = None):
         self.robot = robot
         self.params = p = params or NMPCParams()
-        self.n = n = robot.n
+        self.n = robot.n
         self.dyn = dyn = ArmDynamics(robot)
-        # computed_torque without joint springs: qdd = u exactly, the period's map is linear and exact
-        self.exact_linear = p.actuation == "computed_torque" and not np.any(dyn.stiffness)
-        self._points = 0 if self.exact_linear else p.degree  # collocation points per period
-        self._block = 3 * n + self._points * 3 * n  # variables (and constraints) per stage
-        # MuJoCo's Euler and implicit integrators update the position with the new velocity: over
-        # a period its position is the exact one plus h_sim/2 times the velocity change
-        self._sim_step = float(robot.timestep)
-        opt = robot.model.opt
-        self._semi_implicit = int(opt.integrator) != int(mujoco.mjtIntegrator.mjINT_RK4)
-        euler = int(opt.integrator) == int(mujoco.mjtIntegrator.mjINT_EULER)
-        eulerdamp_off = bool(opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP))
-        self._implicit_damping = self._semi_implicit and not (euler and eulerdamp_off)
-        self._build(dyn)
-        self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-
-    # ------------------------------------------------------------------ problem
-    def _model_functions(self, dyn: ArmDynamics) -> tuple[ca.Function, ca.Function]:
-        """(residual(x, a, u), applied torque(x, u)) of the chosen actuation mode."""
-        n, p = self.n, self.params
-        x, a, u = ca.SX.sym("x", 2 * n), ca.SX.sym("a", n), ca.SX.sym("u", n)
-        q, qd = x[:n], x[n:]
-        damping = ca.DM(dyn.damping)
-        if p.actuation == "bias":
-            # MuJoCo's integrators (but RK4) take the damping force at the substep's new velocity:
-            # over a period that is the continuous force at qd + h_sim/2 qdd
-            implicit = 0.5 * self._sim_step * damping if self._implicit_damping else ca.DM.zeros(n)
-            residual = dyn.mass_times(q, a) + implicit * a - u - dyn.passive(q, qd)
-            torque = u + dyn.bias(q, qd)
-        else:
-            springs = np.any(dyn.stiffness)
-            residual = dyn.mass_times(q, a - u) - (dyn.passive(q, qd) + damping * qd) if springs else a - u
-            torque = dyn.rnea(q, qd, u) + damping * qd
-        return ca.Function("residual", [x, a, u], [residual]), ca.Function("torque", [x, u], [torque])
-
-    def _build(self, dyn: ArmDynamics) -> None:
-        n, p, robot = self.n, self.params, self.robot
-        residual, torque = self._model_functions(dyn)
-        self.applied_torque = torque
-        d = self._points
-        c_mat, d_vec = _collocation(max(d, 1))
-        h = p.dt
-        x0 = ca.SX.sym("x0", 2 * n)
-        p_des = ca.SX.sym("p_des", 3)
-        q_home = ca.DM(robot.home)
-        x_sym, a_sym, u_sym = ca.SX.sym("x", 2 * n), ca.SX.sym("a", n), ca.SX.sym("u", n)
-        err = dyn.fk(x_sym[:n]) - p_des
-        stage = (
-            p.position_weight * ca.sumsqr(err)
-            + p.velocity_weight * ca.sumsqr(x_sym[n:])
-            + p.posture_weight * ca.sumsqr(x_sym[:n] - q_home)
-        )
-        terminal = p.terminal_position_weight * ca.sumsqr(err) + p.terminal_velocity_weight * ca.sumsqr(x_sym[n:])
-        self.stage_cost = ca.Function("stage_cost", [x_sym, u_sym, p_des], [stage + p.effort_weight * ca.sumsqr(u_sym)])
-        self.terminal_cost = ca.Function("terminal_cost", [x_sym, p_des], [terminal])
-        del a_sym
-        # layout: stage k = [x_k, u_k, (x_kr, a_kr) for r = 1..d], then x_N; x_0 is pinned to the
-        # parameter by an equality, so every stage has the same shape (what structure-exploiting
-        # solvers detect, and what the warm start shifts)
-        w, lbw, ubw, g, lbg, ubg = [], [], [], [], [], []
-        torque_rows: list[int] = []
-        inf = np.inf
-        x_lo = np.concatenate([robot.lower, np.full(n, -p.velocity_limit)])
-        x_hi = np.concatenate([robot.upper, np.full(n, p.velocity_limit)])
-        xs = [ca.SX.sym(f"x_{k}", 2 * n) for k in range(p.horizon + 1)]
-        g.append(xs[0] - x0)
-        lbg += [0.0] * (2 * n)
-        ubg += [0.0] * (2 * n)
-        cost = 0
-        for k in range(p.horizon):
-            xk, xn = xs[k], xs[k + 1]
-            uk = ca.SX.sym(f"u_{k}", n)
-            xc = [ca.SX.sym(f"xc_{k}_{r}", 2 * n) for r in range(1, d + 1)]
-            ac = [ca.SX.sym(f"ac_{k}_{r}", n) for r in range(1, d + 1)]
-            w += [xk, uk, *[v for pair in zip(xc, ac, strict=True) for v in pair]]
-            lbw += ([-inf] * (2 * n) if k == 0 else list(x_lo)) + [-inf] * (n + 3 * n * d)
-            ubw += ([inf] * (2 * n) if k == 0 else list(x_hi)) + [inf] * (n + 3 * n * d)
-            pts = [xk, *xc]
-            if self.exact_linear:  # constant acceleration over the period
-                end = ca.vertcat(xk[:n] + h * xk[n:] + 0.5 * h * h * uk, xk[n:] + h * uk)
-            else:
-                end = sum(d_vec[j] * pts[j] for j in range(d + 1))
-            if self._semi_implicit:  # MuJoCo's position update uses the new velocity: + h_sim/2 dqd
-                end = end + ca.vertcat(0.5 * self._sim_step * (xn[n:] - xk[n:]), ca.DM.zeros(n))
-            g.append(xn - end)  # the state at the period's end
-            lbg += [0.0] * (2 * n)
-            ubg += [0.0] * (2 * n)
-            # the applied torque at the period's start (its bounds are set every solve); in
-            # computed_torque mode also at its end, since the plant's M(q) u + bias + D qd moves
-            # with qd within the period (the bias plant's u + bias(q, qd) hardly does)
-            for x_at in (xk, xn) if p.actuation == "computed_torque" else (xk,):
-                torque_rows.append(len(lbg))
-                g.append(torque(x_at, uk))
-                lbg += [-inf] * n
-                ubg += [inf] * n
-            for r in range(1, d + 1):
-                slope = sum(c_mat[j, r] * pts[j] for j in range(d + 1))  # h * dx/dt at point r
-                # the acceleration at each point is a variable of its own: the nonlinear residual
-                # then depends on (q_r, qd_r, a_r, u_k) only, which keeps its derivatives local
-                g.append(slope - h * ca.vertcat(pts[r][n:], ac[r - 1]))
-                g.append(residual(pts[r], ac[r - 1], uk))
-                lbg += [0.0] * (3 * n)
-                ubg += [0.0] * (3 * n)
-            cost += self.stage_cost(xk, uk, p_des)
-        w.append(xs[-1])
-        lbw += list(x_lo)
-        ubw += list(x_hi)
-        cost += self.terminal_cost(xs[-1], p_des)
-        self._nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x0, p_des), "f": cost, "g": ca.vertcat(*g)}
-        self._lbw, self._ubw = np.array(lbw), np.array(ubw)
-        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._gblock = (len(lbg) - 2 * n) // p.horizon
-        self._torque_rows = (np.array(torque_rows)[:, None] + np.arange(n)).ravel()
-        self._torque_reps = len(torque_rows)
+        self.ocp = ocp = transcribe(robot, dyn, p)
+        self.exact_linear = ocp.points == 0
+        self.applied_torque, self.stage_cost, self.terminal_cost = ocp.applied_torque, ocp.stage_cost, ocp.terminal_cost
+        self._nlp = ocp.nlp
         cold = self._solver(None)
         # sqpmethod takes a warm start through its inputs alone; IPOPT needs its warm-start options,
         # so a second instance that reuses the first one's derivatives (built once: most of the
         # construction time)
         self._solvers = {"cold": cold, "warm": cold if p.solver == "sqp" else self._solver(cold)}
+        self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def _cost_hessian(self, upper: bool) -> ca.Function:
         """The objective's Hessian alone, in the signature nlpsol expects of ``hess_lag`` (IPOPT
@@ -365,13 +178,14 @@ class NMPC:
         if tau_lo is None or tau_hi is None:
             lim = self.robot.torque_limit
             tau_lo, tau_hi = self.torque_interval(-lim, lim, self.robot.frictionloss)
-        lbg, ubg = self._lbg.copy(), self._ubg.copy()
-        lbg[self._torque_rows] = np.tile(tau_lo, self._torque_reps)
-        ubg[self._torque_rows] = np.tile(tau_hi, self._torque_reps)
+        ocp = self.ocp
+        lbg, ubg = ocp.lbg.copy(), ocp.ubg.copy()
+        lbg[ocp.torque_rows] = np.tile(tau_lo, ocp.torque_reps)
+        ubg[ocp.torque_rows] = np.tile(tau_hi, ocp.torque_reps)
         args = {
             "p": np.concatenate([x0, np.asarray(p_des, dtype=float)]),
-            "lbx": self._lbw,
-            "ubx": self._ubw,
+            "lbx": ocp.lbw,
+            "ubx": ocp.ubw,
             "lbg": lbg,
             "ubg": ubg,
         }
@@ -379,7 +193,7 @@ class NMPC:
             self._warm = None
             return self._failed("non-finite state" if not np.all(np.isfinite(x0)) else "infeasible bounds", t0)
         kind = "warm" if warm and self._warm is not None else "cold"
-        b, gb, nx = self._block, self._gblock, 2 * n
+        b, gb, nx = ocp.block, ocp.gblock, 2 * n
         if kind == "warm":
             xs, lg, lx = self._warm
             args["x0"] = self._shift(xs, b, nx)
@@ -387,7 +201,7 @@ class NMPC:
             args["lam_g0"] = np.concatenate([lg[:nx], self._shift(lg[nx:], gb, 0)])
         else:
             rest = np.concatenate([x0, np.zeros(n)])  # at x0, no acceleration
-            stage = np.concatenate([x0, np.zeros(n), np.tile(rest, self._points)])
+            stage = np.concatenate([x0, np.zeros(n), np.tile(rest, ocp.points)])
             args["x0"] = np.concatenate([np.tile(stage, p.horizon), x0])
         solver = self._solvers[kind]
         try:
