@@ -185,3 +185,29 @@ def test_ctrl_c_inside_a_solve_ends_the_run_and_never_becomes_a_label(paper_robo
     finally:
         timer.cancel()
     assert 0 < len(labels) < 2000
+
+
+def test_the_7dof_arm_with_held_fingers_plans_within_its_limits():
+    """n = 7, fingers held as rigid mass, 87 / 12 N*m actuators: a short horizon keeps the build small."""
+    from mpc_clone.core.robot import asset_path
+
+    robot = Robot(asset_path("arm7dof_table.xml"))
+    spec = NMPCExpertSpec(nmpc=NMPCParams(horizon=4, degree=1))
+    expert = spec.make_expert(robot)
+    sim = spec.make_sim(robot)
+    sim.reset(robot.home)
+    start = robot.fk(robot.home)
+    expert.set_target(start + np.array([0.1, 0.1, -0.1]))
+    for _ in range(3):
+        lo, hi = expert.torque_bounds(sim)
+        np.testing.assert_allclose(hi, np.array([87.0] * 4 + [12.0] * 3) * 0.9 - robot.frictionloss)
+        dec = expert.act(sim)
+        sol = expert.last
+        assert dec.solved, sol.status
+        tau = _plan_torques(expert.mpc, sol)
+        assert np.all(tau <= hi + 1e-6) and np.all(tau >= lo - 1e-6)
+        assert np.all(sol.states[1:, :7] >= robot.lower - 1e-6) and np.all(sol.states[1:, :7] <= robot.upper + 1e-6)
+        info = sim.step(dec.u)
+        assert not info.unstable and info.saturated == 0
+    # moving towards the target
+    assert np.linalg.norm(sim.ee_pos() - expert.p_des) < np.linalg.norm(start - expert.p_des)

@@ -33,9 +33,25 @@ The optimal control problem, built once per arm in CasADi and solved every contr
 * **Warm start** every solve after the first of an episode from the previous solution shifted
   by one period (primal and duals, the last block repeated); :meth:`NMPC.reset` starts cold.
 
-Solvers (``solver``): ``ipopt`` (interior point, MUMPS) or ``sqp`` (CasADi's ``sqpmethod`` with
-its active-set QP solver ``qrqp`` and an exact, convexified Hessian). See ``NMPCParams.solver``
-for the measured choice.
+Solvers (``solver`` x ``hessian``): ``ipopt`` (interior point, MUMPS) or ``sqp`` (CasADi's
+``sqpmethod`` on its active-set QP solver ``qrqp``), each with the ``exact`` Hessian of the
+Lagrangian (``sqp`` convexifies it by eigenvalue reflection) or the ``cost`` Hessian alone (a
+Gauss-Newton-like positive semidefinite matrix: convex QPs, cheaper evaluations). Measured on 20
+paper-protocol episodes of the paper arm (``python -m mpc_clone.core.nmpc_benchmark --episodes
+20 --no-linear --solver S --set hessian=H``, CPU time per decision at p50, one process):
+
+=================  =========  ==========  =========  ======
+solver / Hessian   < 0.5 cm   mean error  CPU p50    iters
+=================  =========  ==========  =========  ======
+ipopt / exact      100 %      0.146 cm    22.4 ms    3.2
+ipopt / cost       100 %      0.146 cm    10.4 ms    3.5
+sqp / exact        15 %       54.8 cm     51.3 ms    (2555 failed solves of 3000)
+sqp / cost         100 %      0.146 cm    7.9 ms     2.4
+=================  =========  ==========  =========  ======
+
+On the 7-DOF arm only ``ipopt / exact`` is dependable (the cost-only Hessian leaves the redundant
+arm's constraint curvature out: IPOPT ran into its iteration limit and ``sqp / cost`` took more
+than ten times as long), so it is the default; ``sqp / cost`` is the fast choice on the 3-DOF arm.
 """
 
 from __future__ import annotations

@@ -51,10 +51,10 @@ class NMPCParams:
         posture_weight: w_post, pull towards the home pose (resolves redundancy; 0: off).
         velocity_limit: ``|qd|`` bound in rad/s on every node.
         torque_margin: fraction of each torque interval's half-width left unused.
-        solver: ``ipopt`` or ``sqp``.
+        solver: ``ipopt`` or ``sqp`` (see :mod:`mpc_clone.core.nmpc` for the measured choice).
         hessian: ``exact`` (the Lagrangian's) or ``cost`` (the objective's alone, without the
-            constraints' curvature: the same optimum, measured 1.6x cheaper per step on the paper
-            arm at the same iteration count, but it stalls on the redundant 7-DOF arm).
+            constraints' curvature; the KKT conditions and so the optimum are unchanged, only the
+            path to it).
         tol: solver tolerance (IPOPT ``tol``; SQP primal and dual tolerances).
         max_iter: iterations per solve.
     """
