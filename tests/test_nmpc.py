@@ -211,3 +211,18 @@ def test_the_7dof_arm_with_held_fingers_plans_within_its_limits():
         assert not info.unstable and info.saturated == 0
     # moving towards the target
     assert np.linalg.norm(sim.ee_pos() - expert.p_des) < np.linalg.norm(start - expert.p_des)
+
+
+def test_an_episode_depends_on_the_episode_alone(paper_robot):
+    """Labels are bit-identical whatever the expert solved before (the warm start is reset per
+    episode), so data made by any number of workers is the same."""
+    sampler = make_sampler("auto", IKSolver(paper_robot))
+    first, other = (make_episode(paper_robot, sampler, seed=5, index=i, stream=1) for i in (0, 1))
+    spec = NMPCExpertSpec(nmpc=NMPCParams(horizon=8))
+    used, fresh = spec.make_expert(paper_robot), spec.make_expert(paper_robot)
+    sim = spec.make_sim(paper_robot)
+    a = run_nmpc_episode(used, sim, first, steps=6).actions
+    run_nmpc_episode(used, sim, other, steps=3)
+    b = run_nmpc_episode(used, sim, first, steps=6).actions
+    c = run_nmpc_episode(fresh, spec.make_sim(paper_robot), first, steps=6).actions
+    assert np.array_equal(a, b) and np.array_equal(a, c)
