@@ -49,9 +49,12 @@ sqp / exact        15 %       54.8 cm     51.3 ms    (2555 failed solves of 3000
 sqp / cost         100 %      0.146 cm    7.9 ms     2.4
 =================  =========  ==========  =========  ======
 
-On the 7-DOF arm only ``ipopt / exact`` is dependable (the cost-only Hessian leaves the redundant
-arm's constraint curvature out: IPOPT ran into its iteration limit and ``sqp / cost`` took more
-than ten times as long), so it is the default; ``sqp / cost`` is the fast choice on the 3-DOF arm.
+On 100 episodes ``ipopt / exact`` reached 100 % at 0.5 cm with no failed solve, ``sqp / cost``
+98 %: in two episodes every solve failed (the first, from the cold start, with
+``Search_Direction_Becomes_Too_Small``). On the 7-DOF arm the cost-only Hessian, which leaves the
+constraints' curvature out, does not work: IPOPT ran into its iteration limit at every step and
+``sqp / cost`` took more than ten times as long as ``ipopt / exact``. So ``ipopt / exact`` is the
+default, dependable on both arms; ``sqp / cost`` is 2.8x cheaper where it converges.
 """
 
 from __future__ import annotations
