@@ -211,11 +211,6 @@ def test_no_import_circle_inside_the_core():
     _fail_on(graph, "inside mpc_clone.core")
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="workflows/cli.py -> study/run.py -> study/tune_runner.py -> cli.py (make_console) is being removed"
-    " in parallel by the CLI rework (issue 17, helper h-cli)",
-)
 def test_no_import_circle_anywhere():
     _fail_on(_internal_graph(), "in mpc_clone")
 
