@@ -49,8 +49,9 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> dict[st
         if address:
             # a cluster's workers do not inherit this process's environment: pass it along
             ray.init(address=address, runtime_env={"env_vars": dict(WORKER_ENV)}, log_to_driver=False)
-        else:
+        else:  # "local": a new Ray of this process, never a cluster that `ray start` left running here
             ray.init(
+                address="local",
                 num_cpus=num_cpus or os.cpu_count() or 1,
                 include_dashboard=False,
                 log_to_driver=False,
