@@ -30,6 +30,7 @@ from mpc_clone.lightning_modules.components.ik_head import BranchIK, fit_branch_
 from mpc_clone.workflows import options
 from mpc_clone.workflows.export import (
     PARITY_TOLERANCE,
+    add_mlflow_arguments,
     base_manifest,
     float32,
     fold_layers,
@@ -93,8 +94,10 @@ def compose(
     parity_decisions: int = 3000,
     log_to_mlflow: bool = True,
     console=None,
+    register: str | None = None,
 ) -> dict[str, Any]:
-    """Train the learned IK for the checkpoint's arm and export the composed policy into ``out``."""
+    """Train the learned IK for the checkpoint's arm and export the composed policy into ``out``
+    (logged on the checkpoint's run as the MLflow model ``composed``; ``register``: also registered)."""
     t0 = time.perf_counter()
     out = Path(out)
     if ik_samples < 100 or ik_epochs < 1 or workers < 1 or parity_decisions < 1:
@@ -102,7 +105,7 @@ def compose(
             f"--ik-samples must be >= 100 (got {ik_samples}), --ik-epochs and --workers >= 1 (got {ik_epochs},"
             f" {workers}), parity decisions >= 1 (got {parity_decisions})"
         )
-    meta, module, robot, spec = open_checkpoint(checkpoint, out, formats)
+    meta, module, robot, spec = open_checkpoint(checkpoint, out, formats, register, log_to_mlflow)
     observation = str(module.hparams.observation)
     if observation not in JOINT_GOAL_MODES or module.recurrent or module.window != 1:
         raise ExportError(
@@ -156,8 +159,9 @@ def compose(
         expected = [reference(torch.from_numpy(o)).numpy() for o in episodes]
     against = "the PyTorch composition (BranchIK, then BCPolicy.step) on expert episodes of the validation seed"
     return write_and_check(
-        out, arrays, robot, manifest, episodes, expected, against, PARITY_TOLERANCE, meta, log_to_mlflow, t0, console
-    )
+        out, arrays, robot, manifest, episodes, expected, against, PARITY_TOLERANCE, meta, log_to_mlflow, t0, console,
+        register,
+    )  # fmt: skip
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -168,7 +172,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--formats", default="numpy,onnx,torchscript")
-    p.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
+    add_mlflow_arguments(p)
 
 
 def run(args: argparse.Namespace, console) -> None:
@@ -180,7 +184,7 @@ def run(args: argparse.Namespace, console) -> None:
     try:
         manifest = compose(
             args.checkpoint, args.out, args.ik_samples, args.ik_epochs, args.seed, args.workers, formats,
-            log_to_mlflow=not args.no_mlflow, console=console,
+            log_to_mlflow=not args.no_mlflow, console=console, register=args.register,
         )  # fmt: skip
     except KeyboardInterrupt as exc:
         raise Interrupted(f"nothing written to {args.out}") from exc

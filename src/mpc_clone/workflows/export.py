@@ -11,8 +11,9 @@ written into the manifest. The export is refused when a format differs by more t
 
 The files are written into a temporary sibling of ``--out`` and renamed to it only once the
 parity record is in the manifest: a failed, refused or interrupted export leaves nothing. Logging
-to the checkpoint's MLflow run comes after, and a failure there leaves the export in place (one
-line says why and how to log it later).
+to the checkpoint's MLflow run comes after (the files as artifacts, the policy as an MLflow model
+of the run; ``--register NAME`` also puts it in the Model Registry: :mod:`.export_mlflow`), and a
+failure there leaves the export in place (one line says why and how to log it later).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from mpc_clone.export_writers import write_formats
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta, load_module
 from mpc_clone.workflows import options
+from mpc_clone.workflows.export_mlflow import check_register, log_to_run
 
 PARITY_TOLERANCE = 1e-5
 # float32 rounding grows with the magnitude of the terms summed: an output near 0 N*m can be the sum
@@ -150,16 +152,18 @@ def runtime_outputs(policy: Any, episodes: list[np.ndarray]) -> list[np.ndarray]
 
 
 def open_checkpoint(
-    checkpoint: str | Path, out: Path, formats: tuple[str, ...]
+    checkpoint: str | Path, out: Path, formats: tuple[str, ...], register: str | None = None, log_to_mlflow: bool = True
 ) -> tuple[dict[str, Any], BCPolicy, Robot, ExpertSpec]:
     """The checkpoint's metadata, module, robot and expert, after refusing a non-empty or unwritable
-    ``out`` or formats that are none or unknown (before any minutes of work)."""
+    ``out``, formats that are none or unknown, or a ``register`` (``--register``) that cannot be
+    done (before any minutes of work)."""
     try:
         options.formats(formats, tuple(FILES))
         options.writable_dir(out, "--out", empty=True)
     except InputError as exc:
         raise ExportError(str(exc)) from exc
     meta = checkpoint_meta(checkpoint)
+    check_register(meta, tuple(formats), register, log_to_mlflow)
     module = load_module(checkpoint).eval()
     if not meta.get("robot_mjcf"):
         raise ExportError(f"{checkpoint} does not record its robot (not written by `mpc-clone fit`)")
@@ -234,12 +238,13 @@ def staging(out: Path) -> Iterator[Path]:
 def write_and_check(
     out: Path, arrays: dict[str, Any], robot: Robot, manifest: dict[str, Any], episodes: list[np.ndarray],
     expected: list[np.ndarray], against: str, tolerance: float, meta: dict[str, Any], log_to_mlflow: bool, t0: float,
-    console: Any = None,
+    console: Any = None, register: str | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Write the formats, the robot and the manifest (in a staging directory); run every format on
     ``episodes`` against the ``expected`` outputs; refuse the export above ``tolerance``; record the
     parity in the manifest and only then move the files to ``out``; log them to the checkpoint's
-    run (a failure there is reported, and keeps the export)."""
+    run, as artifacts and as an MLflow model, registered as ``register`` (a failure there is
+    reported, and keeps the export: :func:`~mpc_clone.workflows.export_mlflow.log_to_run`)."""
     formats = tuple(f for f in FILES if f in manifest["files"])
     with staging(out) as tmp:
         write_formats(arrays, tmp, formats)
@@ -270,11 +275,11 @@ def write_and_check(
         manifest["export_seconds"] = time.perf_counter() - t0
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
     if log_to_mlflow:
-        note = log_export(meta, out, "compose" if manifest["kind"] == "composed" else "export")
-        if note and console is not None:
-            console.print(note, soft_wrap=True, markup=False)
-        elif note.startswith("not logged"):
-            logging.getLogger(__name__).warning(note)
+        for line in log_to_run(meta, out, "compose" if manifest["kind"] == "composed" else "export", register):
+            if console is not None:
+                console.print(line, soft_wrap=True, markup=False, highlight=False)
+            elif line.startswith("not logged") or ", but not " in line:
+                logging.getLogger(__name__).warning(line)
     return manifest
 
 
@@ -286,13 +291,16 @@ def export(
     tolerance: float = PARITY_TOLERANCE,
     log_to_mlflow: bool = True,
     console: Any = None,
+    register: str | None = None,
 ) -> dict[str, Any]:
-    """Write the exported policy of ``checkpoint`` into ``out``; returns the manifest."""
+    """Write the exported policy of ``checkpoint`` into ``out``; returns the manifest. With
+    ``log_to_mlflow``, the export is logged on the checkpoint's run (artifacts and an MLflow model);
+    ``register`` also registers the model under that name (refused before any work when it cannot be)."""
     t0 = time.perf_counter()
     out = Path(out)
     if parity_decisions < 1:
         raise ExportError(f"--parity-decisions must be >= 1, got {parity_decisions} (the export needs its parity)")
-    meta, module, robot, spec = open_checkpoint(checkpoint, out, formats)
+    meta, module, robot, spec = open_checkpoint(checkpoint, out, formats, register, log_to_mlflow)
     arrays = module_arrays(module)
     observation = str(module.hparams.observation)
     manifest = base_manifest(
@@ -305,35 +313,9 @@ def export(
     against = "BCPolicy.step on expert episodes of the validation seed" + (", stepwise" if module.recurrent else "")
     expected = module_outputs(module, episodes)
     return write_and_check(
-        out, arrays, robot, manifest, episodes, expected, against, tolerance, meta, log_to_mlflow, t0, console
-    )
-
-
-def log_export(meta: dict[str, Any], out: Path, artifact_path: str = "export") -> str:
-    """Log the export as artifacts of the checkpoint's MLflow run (``export/``; a composed policy,
-    made from the same checkpoint, under ``compose/``, so neither replaces the other), in the store
-    the checkpoint records. Never raises for MLflow: returns what happened, in one line (with the
-    command that logs it later when it could not be logged now)."""
-    run_id, uri = meta.get("mlflow_run_id"), meta.get("mlflow_tracking_uri")
-    if not run_id or not uri:
-        return ""
-    later = (
-        f"log it later with: MLFLOW_TRACKING_URI={uri} mlflow artifacts log-artifacts --local-dir {out}"
-        f" --run-id {run_id} --artifact-path {artifact_path}"
-    )
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :]).is_file():
-        # a relative store of another working directory: never create an empty one here
-        return f"not logged to MLflow: the checkpoint's store {uri} does not exist from {Path.cwd()}; {later}"
-    try:
-        import mlflow
-
-        client = mlflow.MlflowClient(uri)
-        client.get_run(run_id)
-        client.log_artifacts(run_id, str(out), artifact_path)
-    except Exception as exc:  # MLflow raises its own, SQLAlchemy's and OS errors: the export stays
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
-        return f"not logged to MLflow run {run_id} ({first}); the export in {out} is complete; {later}"
-    return f"logged to MLflow run {run_id} under {artifact_path}/"
+        out, arrays, robot, manifest, episodes, expected, against, tolerance, meta, log_to_mlflow, t0, console,
+        register,
+    )  # fmt: skip
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -341,7 +323,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="directory to write (must not exist or be empty)")
     p.add_argument("--formats", default="numpy,onnx,torchscript", help="comma-separated subset")
     p.add_argument("--parity-decisions", type=int, default=10_000, help="in-distribution inputs of the parity check")
-    p.add_argument("--no-mlflow", action="store_true", help="do not log the export to the checkpoint's MLflow run")
+    add_mlflow_arguments(p)
+
+
+def add_mlflow_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--no-mlflow",
+        action="store_true",
+        help="do not log the export to the checkpoint's MLflow run (by default: its files as artifacts and the policy"
+        " as an MLflow model of the run)",
+    )
+    p.add_argument(
+        "--register",
+        default=None,
+        metavar="NAME",
+        help="also register the MLflow model as a new version of NAME in the Model Registry of the checkpoint's"
+        " store (then `evaluate --policy models:/NAME/VERSION`)",
+    )
 
 
 def run(args: argparse.Namespace, console) -> None:
@@ -350,7 +348,7 @@ def run(args: argparse.Namespace, console) -> None:
     try:
         manifest = export(
             args.checkpoint, args.out, formats, args.parity_decisions, log_to_mlflow=not args.no_mlflow,
-            console=console,
+            console=console, register=args.register,
         )  # fmt: skip
     except KeyboardInterrupt as exc:
         raise Interrupted(f"nothing written to {args.out}") from exc
