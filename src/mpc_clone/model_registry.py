@@ -275,6 +275,12 @@ def resolve_policy_uri(uri: str, tracking_uri: str | None = None, cache_dir: str
     if not is_model_uri(uri) or len(uri) <= len("models:/"):
         raise ModelURIError(f"{uri!r} is not an MLflow model URI (models:/NAME/VERSION)")
     tracking_uri = tracking_uri or default_tracking_uri()
+    if tracking_uri.startswith("sqlite:///") and not Path(tracking_uri[len("sqlite:///") :]).is_file():
+        # MLflow would create an empty store (and its folder) here: say where it looked instead
+        raise ModelURIError(
+            f"{uri}: the MLflow store {tracking_uri} does not exist (from {Path.cwd()}): pass --tracking-uri"
+            " (or set MLFLOW_TRACKING_URI) to the store the policy was registered in"
+        )
     from mpc_clone.core.evaluation.cache import default_cache_dir
 
     with _mlflow_store(tracking_uri) as mlflow:

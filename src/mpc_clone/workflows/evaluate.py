@@ -1,8 +1,9 @@
 """`mpc-clone evaluate`: one controller through the shared evaluator, beside the expert and the paper.
 
 Before the first episode: every count, the region, the output (never written over unless
-``--overwrite``), the policy (a checkpoint, an export with its parity record, or ``expert``) and
-its robot (a ``--robot`` other than the policy's own is refused unless ``--force-robot``).
+``--overwrite``), the policy (a checkpoint, an export with its parity record, ``expert``, or a
+registered policy ``models:/NAME/VERSION``, resolved to its export folder first) and its robot
+(a ``--robot`` other than the policy's own is refused unless ``--force-robot``).
 """
 
 from __future__ import annotations
@@ -30,7 +31,13 @@ from mpc_clone.workflows import options
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", required=True, help="'expert', a checkpoint (.ckpt) written by fit, or an export")
+    p.add_argument(
+        "--policy",
+        required=True,
+        help="'expert', a checkpoint (.ckpt) written by fit, an export, or a registered policy (models:/NAME/VERSION,"
+        " models:/NAME@ALIAS, models:/NAME/latest)",
+    )
+    options.add_tracking_argument(p)
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
@@ -73,10 +80,11 @@ def run(args: argparse.Namespace, console: Console) -> None:
             gif = Path(args.out).with_suffix(".gif")
             options.writable_file(gif, "--out (its --render GIF)", overwrite=args.overwrite,
                                   hint=": pass --overwrite to replace it")  # fmt: skip
+    policy, policy_uri = options.resolve_policy(args.policy, args.tracking_uri)
     run_evaluate(
-        console, args.policy, cfg, args.robot, args.site, args.out, args.actuation, args.latency_decisions,
+        console, policy, cfg, args.robot, args.site, args.out, args.actuation, args.latency_decisions,
         args.render, joints=options.joint_names(args.joints), non_arm=args.non_arm, force_robot=args.force_robot,
-        force_unchecked=args.force_unchecked,
+        force_unchecked=args.force_unchecked, policy_uri=policy_uri,
     )  # fmt: skip
 
 
@@ -171,7 +179,10 @@ def run_evaluate(
     non_arm: str | None = None,
     force_robot: bool = False,
     force_unchecked: bool = False,
+    policy_uri: str | None = None,
 ) -> tuple[EvalResult, dict[str, Any]]:
+    """Evaluate ``policy`` (resolved: ``expert``, a checkpoint or an export folder or file) on ``cfg``
+    beside the expert; ``policy_uri`` (the ``models:/`` URI it was resolved from) goes into the JSON."""
     robot, factory, name, spec = resolve_controller(
         policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked
     )
@@ -214,6 +225,8 @@ def run_evaluate(
         render_stops(console, expert)
     if out:
         payload = json.loads(result.to_json())
+        if policy_uri is not None:
+            payload["policy_uri"] = policy_uri
         payload["expert_reference"] = {k: v for k, v in expert.items() if k != "per_episode"}
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(payload, indent=2))

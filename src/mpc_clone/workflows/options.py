@@ -150,6 +150,28 @@ def same_file(a: str | Path, b: str | Path) -> bool:
     return a.absolute() == b.absolute()
 
 
+# ---------------------------------------------------------------------- a registered policy
+def add_tracking_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--tracking-uri",
+        default=None,
+        help="MLflow store and Model Registry of a models:/ policy (default: $MLFLOW_TRACKING_URI, else"
+        " sqlite:///mlruns/mlflow.db)",
+    )
+
+
+def resolve_policy(policy: str, tracking_uri: str | None) -> tuple[str, str | None]:
+    """``(policy, None)``, or for an MLflow model URI ``(its export folder, the URI)``: downloaded
+    once into the cache (``$MPC_CLONE_CACHE``), then read like any export (robot and parity checks)."""
+    from mpc_clone.model_registry import is_model_uri
+
+    if not is_model_uri(policy):
+        return policy, None
+    from mpc_clone.model_registry import resolve_policy_uri
+
+    return str(resolve_policy_uri(policy, tracking_uri)), policy
+
+
 # ---------------------------------------------------------------------- a policy's robot
 def refuse_other_robot(trained: Robot | None, trained_sha: str | None, given: Robot, policy: str, force: bool) -> None:
     """Refuse ``given`` (the ``--robot``) when it is not the robot ``policy`` was trained on (its

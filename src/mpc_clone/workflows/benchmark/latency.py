@@ -182,7 +182,13 @@ def _bench(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("policy", nargs="?", default=None, help="a checkpoint or an exported policy (optional)")
+    p.add_argument(
+        "policy",
+        nargs="?",
+        default=None,
+        help="a checkpoint, an exported policy or a registered one (models:/NAME/VERSION, @ALIAS, /latest); optional",
+    )
+    options.add_tracking_argument(p)
     p.add_argument("--decisions", type=int, default=5000)
     p.add_argument("--batch", type=int, default=1, help="observations per call (> 1: throughput, no MPC rows)")
     p.add_argument(
@@ -201,6 +207,9 @@ def run(args: argparse.Namespace, console) -> None:
         options.at_least(getattr(args, flag), 1, f"--{flag}")
     if args.out:
         options.writable_file(args.out, "--out", overwrite=True)
+    policy_uri = None
+    if args.policy is not None:  # a models:/ URI: its export folder, then the export's path unchanged
+        args.policy, policy_uri = options.resolve_policy(args.policy, args.tracking_uri)
     robot = None
     if args.robot is not None:
         robot = options.robot_from_args(args)
@@ -210,13 +219,15 @@ def run(args: argparse.Namespace, console) -> None:
     elif args.policy is not None:
         policy_robot(args.policy, args.site)  # a missing or unreadable policy fails before the MPC rows
     result = bench_latency(args.policy, robot=robot, decisions=args.decisions, batch=args.batch, block=args.block)
+    if policy_uri is not None:
+        result["policy_uri"] = policy_uri
     render_latency(console, result)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2))
         console.print(f"wrote {escape(args.out)}")
     if args.log_to_run:
-        console.print(log_latency(args.policy, result), markup=False)
+        console.print(log_latency(args.policy, result, args.tracking_uri if policy_uri else None), markup=False)
 
 
 def policy_robot(policy: str, site: str = "ee_site") -> tuple[Robot | None, str | None]:
@@ -253,8 +264,9 @@ def render_latency(console, result: dict[str, Any]) -> None:
     console.print(table)
 
 
-def log_latency(policy: str | None, result: dict[str, Any]) -> str:
-    """Log the result to the MLflow run of the checkpoint ``policy`` (or of the export's run)."""
+def log_latency(policy: str | None, result: dict[str, Any], tracking_uri: str | None = None) -> str:
+    """Log the result to the MLflow run of the checkpoint ``policy`` (or of the export's run, in
+    ``tracking_uri``: the store a ``models:/`` policy came from)."""
     import mlflow
 
     meta: dict[str, Any] = {}
@@ -269,7 +281,7 @@ def log_latency(policy: str | None, result: dict[str, Any]) -> str:
         return "no MLflow run recorded for this policy: nothing logged"
     from mpc_clone.tracking import default_tracking_uri
 
-    uri = meta.get("mlflow_tracking_uri") or default_tracking_uri()
+    uri = meta.get("mlflow_tracking_uri") or tracking_uri or default_tracking_uri()
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :]).is_file():
         return f"not logged: the policy's MLflow store {uri} does not exist from {Path.cwd()}"
     client = mlflow.MlflowClient(uri)
