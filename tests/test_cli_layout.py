@@ -20,7 +20,7 @@ def test_every_command_is_a_module_named_after_it():
         module = import_module(f"mpc_clone.workflows.{c.module}")
         if c.kind == "argparse":
             assert callable(module.add_arguments) and callable(module.run), c.name
-            assert c.module.split(".")[-1] == c.name
+            assert c.module.split(".")[-1] == c.name.replace("-", "_")  # export-data: export_data.py
         elif c.kind == "settings":
             assert callable(module.main), c.name
     for name in ("expert", "generate", "latency", "train"):

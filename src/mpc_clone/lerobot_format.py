@@ -201,11 +201,24 @@ def _table(cols: dict[str, np.ndarray], features: dict[str, dict]):
     return pa.Table.from_arrays(arrays, names=list(cols))
 
 
-def _prepare_out(out: Path) -> Path:
+def _prepare_out(out: Path) -> tuple[Path, list[Path]]:
+    """The temporary sibling of ``out`` to write in, and the parent directories made for it."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(f"{out} exists and is not empty: choose another --out")
+    made = [d for d in [out.parent, *out.parent.parents] if not d.exists()]
     out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent)), made
+
+
+def _take_back(tmp: Path, made: list[Path]) -> None:
+    """Remove the temporary directory and the parents made for it (deepest first; a directory
+    someone else filled meanwhile stays)."""
+    shutil.rmtree(tmp, ignore_errors=True)
+    for d in made:
+        try:
+            d.rmdir()
+        except OSError:
+            break
 
 
 def export_lerobot(
@@ -219,7 +232,8 @@ def export_lerobot(
     Args:
         data_paths: an HDF5 dataset of this project (file, list of files or shard directory).
         out_dir: the dataset root (created; refused when it exists and is not empty). Written in a
-            temporary sibling and renamed at the end: an error or interrupt leaves nothing.
+            temporary sibling and renamed at the end: an error or interrupt leaves nothing (nor the
+            parent directories made for it).
         task: the natural-language task of every episode (``meta/tasks.parquet``).
         data_file_size_mb: start a new data file once the current one would pass this many MB
             (LeRobot's ``data_files_size_in_mb``, estimated from the uncompressed Arrow size).
@@ -241,7 +255,7 @@ def export_lerobot(
     fps = _fps(float(head["control_period"]))
     features = features_for([j.name for j in robot.joints], str(head["actuation"]))
     out = Path(out_dir)
-    tmp = _prepare_out(out)
+    tmp, made = _prepare_out(out)
     try:
         writer, chunk, file, file_bytes, file_frames = None, 0, 0, 0, 0
         limit = int(data_file_size_mb) * 1024**2
@@ -295,7 +309,7 @@ def export_lerobot(
             out.rmdir()  # empty (checked above)
         os.replace(tmp, out)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        _take_back(tmp, made)
         raise
     return info
 

@@ -51,6 +51,7 @@ COMMANDS = (
     Command("relabel", "relabel", "perturbed copies of demonstration states, labelled by the expert at that state"),
     Command("evaluate", "evaluate", "closed-loop success and latency of the expert, a checkpoint or an export"),
     Command("export", "export", "TorchScript, ONNX and NumPy files of a checkpoint, parity-checked"),
+    Command("export-data", "export_data", "demonstrations in another library's dataset layout (LeRobot v3.0)"),
     Command("compose", "compose", "a Cartesian-goal policy: a learned IK and a joint-goal checkpoint, one export"),
     Command("benchmark", "benchmark", "latency and throughput ratios, measured side by side"),
     Command("dagger", "dagger", "DAgger rounds with the MPC as oracle, selected on a validation seed", "settings"),
