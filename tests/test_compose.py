@@ -111,9 +111,16 @@ def test_compose_and_export_of_one_checkpoint_both_stay_in_its_mlflow_run(two_li
 
     ckpt, _ = two_link_checkpoint
     export(ckpt, tmp_path / "e", parity_decisions=50)
-    compose(ckpt, tmp_path / "c", ik_samples=200, ik_epochs=1, workers=1, parity_decisions=50)
+    compose(ckpt, tmp_path / "c", ik_samples=200, ik_epochs=1, workers=1, parity_decisions=50,
+            register="two-link-composed")  # fmt: skip
     meta = checkpoint_meta(ckpt)
-    client = mlflow.MlflowClient(meta["mlflow_tracking_uri"])
+    client = mlflow.MlflowClient(meta["mlflow_tracking_uri"], registry_uri=meta["mlflow_tracking_uri"])
+    # both are MLflow models of the run (its Models column): "policy" and "composed"; the composed one registered
+    outputs = client.get_run(meta["mlflow_run_id"]).outputs.model_outputs
+    names = {client.get_logged_model(o.model_id).name: o.model_id for o in outputs}
+    assert {"policy", "composed"} <= set(names)
+    mv = client.get_model_version("two-link-composed", "1")
+    assert mv.run_id == meta["mlflow_run_id"] and mv.source == f"models:/{names['composed']}"
     for folder, kind in (("export", "mlp"), ("compose", "composed")):
         names = {a.path for a in client.list_artifacts(meta["mlflow_run_id"], folder)}
         assert f"{folder}/manifest.json" in names
