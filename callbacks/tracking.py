@@ -99,7 +99,9 @@ class MpcMLFlowLogger(MLFlowLogger):
             experiment_name=experiment_name,
             run_name=run_name,
             tracking_uri=tracking_uri,
-            tags=tags,
+            # MLflow tags are strings: the SQLite store converts other values, a tracking server's REST API
+            # refuses them (jsonargparse reads --trainer.logger.init_args.tags '{"seed": "0"}' as the int 0)
+            tags=None if tags is None else {str(k): str(v) for k, v in tags.items()},
             save_dir=None,
             log_model=log_model,
             artifact_location=artifact_location,

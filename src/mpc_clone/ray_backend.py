@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import re
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -66,9 +66,13 @@ def cluster_cpus() -> int:
 
 
 def _shard_task(out: str, episodes: int, seed: int, robot, shard: tuple[int, int], resume: bool, profile, expert):
+    import ray
+
     res = generate(out, episodes, seed, robot, workers=1, shard=shard, resume=resume, profile=profile, expert=expert)
     return {
         "shard": shard[0],
+        # the Ray node that wrote it: "<ip> <node id>"
+        "node": f"{ray.util.get_node_ip_address()} {ray.get_runtime_context().get_node_id()}",
         "written": res.written,
         "skipped": res.skipped,
         "already_done": res.already_done,
@@ -110,6 +114,7 @@ class RayGenerateResult(GenerateResult):
 
     shards: int = 1
     skipped_shards: int = 0  # shard files that were complete already (no task ran)
+    nodes: dict[str, list[int]] = field(default_factory=dict)  # "<ip> <node id>" -> the shards its tasks wrote
 
 
 def generate_ray(
@@ -187,4 +192,5 @@ def generate_ray(
         elapsed_s=time.perf_counter() - t0,
         reasons=dict(sum((Counter(r["reasons"]) for r in results), Counter())),
         skipped_shards=skipped_shards,
+        nodes={n: sorted(r["shard"] for r in results if r["node"] == n) for n in sorted({r["node"] for r in results})},
     )

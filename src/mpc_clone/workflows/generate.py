@@ -227,6 +227,9 @@ def run_generate_ray(console: Console, robot: Robot, **kwargs):
         f" in {res.elapsed_s:.1f} s: {res.samples_per_s:.0f} samples/s. Read it as one dataset:"
         f" mpc-clone check {res.path}"
     )
+    if res.nodes:  # "<ip> <node id>": the IP and the start of the id
+        by_node = ", ".join(f"{node[:node.index(' ') + 13]}… {len(shards)}" for node, shards in res.nodes.items())
+        console.print(f"shards written per Ray node ({len(res.nodes)} nodes): {by_node}", highlight=False)
     return res
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from typing import Any
 
@@ -14,6 +15,9 @@ from mpc_clone.workflows import options
 from mpc_clone.workflows.study.settings import StudySettings
 
 STATE = "study.json"
+# MLflow's own output the study replaces with its lines: the "View run ... at http://..." link MLflow
+# prints for every run that ends on a tracking server, and a progress bar per artifact read back
+QUIET_MLFLOW = {"MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true", "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}
 
 
 def _load_state(s: StudySettings) -> tuple[StudySettings, dict[str, Any] | None]:
@@ -131,6 +135,8 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
     from mpc_clone.ray_backend import cluster_cpus, init_ray
 
     t0 = time.time()
+    for key, value in QUIET_MLFLOW.items():  # the study prints its own lines (a server prints a link per run)
+        os.environ.setdefault(key, value)
     s, state = _load_state(s)
     work = s.work_dir
     options.writable_dir(work, "--work")
