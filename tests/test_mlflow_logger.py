@@ -82,3 +82,16 @@ def test_a_reused_run_keeps_the_status_of_its_fit_and_a_missing_one_is_one_error
     gone = MpcMLFlowLogger("reused", tracking_uri=uri, run_id="0" * 32, log_model=False)
     with pytest.raises(InputError, match=f"MLflow run {'0' * 32} .* is not in the store"):
         gone.experiment  # noqa: B018 (the property does the work)
+
+
+def test_run_tags_are_strings_as_a_tracking_servers_rest_api_needs(uri):
+    """jsonargparse reads ``--trainer.logger.init_args.tags '{"seed": "0"}'`` as the int 0: the
+    SQLite store converts it, a server's REST store refused it (every study trial failed there)."""
+    from mlflow.entities import RunTag
+
+    logger = MpcMLFlowLogger(tracking_uri=uri, tags={"seed": 0, "fraction": 0.5, "config": "mlp_deep"})
+    assert logger.tags == {"seed": "0", "fraction": "0.5", "config": "mlp_deep"}
+    for key, value in logger.tags.items():
+        RunTag(key, value).to_proto()  # what the REST store sends (raised TypeError for an int)
+    with pytest.raises(TypeError):
+        RunTag("seed", 0).to_proto()
