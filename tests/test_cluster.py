@@ -163,3 +163,17 @@ def test_a_study_on_the_cluster_logs_every_trial_to_the_server(cluster_and_serve
     # directories, the work directory with the trial folders, the checkpoints and the data
     assert _local_stores(root / "driver", root / "nodes", root / "work") == []
     assert (root / "work" / "report" / "RESULTS.md").is_file()
+    # a trial's checkpoint records the server: its export is registered there, and read back from it
+    best = runs[0].data.tags["best_checkpoint"]
+    export = root / "work" / "export"
+    res = _run(["export", best, "--out", str(export), "--parity-decisions", "50", "--register", "cluster-policy"], c)
+    assert f"registered as models:/cluster-policy/1 in {c['uri']}" in " ".join(res.stdout.split())
+    assert client.get_model_version("cluster-policy", "1").run_id == runs[0].info.run_id
+    finals = []
+    for policy in ("models:/cluster-policy/1", str(export)):
+        out = root / "work" / f"eval-{len(finals)}.json"
+        argv = ["evaluate", "--policy", policy, "--tracking-uri", c["uri"], "--episodes", "3", "--steps", "15"]
+        _run(argv + ["--workers", "1", "--latency-decisions", "0", "--out", str(out)], c)
+        finals.append([e["final_error"] for e in json.loads(out.read_text())["per_episode"]])
+    assert finals[0] == finals[1]
+    assert _local_stores(root / "driver", root / "work") == []
