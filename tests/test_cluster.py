@@ -59,6 +59,7 @@ def _local_stores(*roots: Path) -> list[Path]:
 def cluster_and_server(tmp_path_factory):
     """``mlflow server`` (SQLite database backend, proxied artifacts) and a two-node Ray cluster,
     started side by side from directories of their own; both stopped at the end."""
+    from ray._private.utils import get_ray_address_file as ray_address_file
     from ray.cluster_utils import Cluster
 
     root = tmp_path_factory.mktemp("cluster")
@@ -76,6 +77,10 @@ def cluster_and_server(tmp_path_factory):
                             start_new_session=True)  # fmt: skip
     cluster = None
     before = (Path.cwd(), dict(os.environ))
+    # Cluster writes its address into Ray's machine-wide "current cluster" file (what a bare ray.init()
+    # joins): whatever was there before is put back at the end
+    address_file = Path(ray_address_file(None))
+    had = address_file.read_text() if address_file.is_file() else None
     try:
         os.chdir(root / "nodes")  # the nodes' processes (raylets, workers) start here, with this environment
         os.environ.clear()
@@ -96,6 +101,10 @@ def cluster_and_server(tmp_path_factory):
         os.environ.update(before[1])
         if cluster is not None:
             cluster.shutdown()
+        if had is not None:
+            address_file.write_text(had)
+        else:
+            address_file.unlink(missing_ok=True)
         os.killpg(proc.pid, signal.SIGTERM)  # the server and the workers it started
         try:
             proc.wait(timeout=60)
