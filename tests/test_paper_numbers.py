@@ -14,7 +14,10 @@ TREES = ("src", "callbacks", "lightning_modules", "datamodules")
 PAPER = ROOT / "src" / "mpc_clone" / "paper.py"
 # (file relative to the checkout, literal): a paper.py number that means something else there.
 # Empty: no source file holds one today; add an entry only with the reason beside it.
-ALLOWED: dict[tuple[str, str], str] = {}
+ALLOWED: dict[tuple[str, str], str] = {
+    # the NMPC expert's measured mean final error (cm), equal by chance to the paper's MLP MSE
+    ("src/mpc_clone/core/nmpc.py", "0.146"): "a measurement of this project, not the paper's number",
+}
 
 
 def _text(x: float) -> str:
