@@ -23,13 +23,13 @@ def test_benchmark_expert_compares_like_with_like(paper_robot):
 
 
 def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)  # the demo's checkpoints go to ./checkpoints (the configs' root)
     args = ["demo", "--data", str(tmp_path / "demo.h5"), "--episodes", "12", "--max-epochs", "1"]
     args += ["--eval-episodes", "4", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db", "--workers", "1"]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "paper: MPC expert" in out and "MLP (joint_error)" in out and "expert (same episodes)" in out
-    assert (tmp_path / "demo.h5").is_file()
+    assert (tmp_path / "demo.h5").is_file() and list((tmp_path / "checkpoints").glob("*/best*.ckpt"))
 
 
 def test_bad_robot_is_one_clear_error(tmp_path, capsys):
