@@ -8,7 +8,6 @@ import sys
 import warnings
 from pathlib import Path
 
-import pytest
 from lightning.pytorch.callbacks import RichModelSummary
 
 from mpc_clone.workflows.train_cli import LIGHTNING_OWN_WARNINGS, cli_main
@@ -63,15 +62,31 @@ def test_a_fit_called_from_python_prints_no_lightning_notice(tiny_dataset, tmp_p
     assert sum(isinstance(c, RichModelSummary) for c in cli.trainer.callbacks) == 1
 
 
+def _leafspec_warnings() -> list[warnings.WarningMessage]:
+    """What Lightning's own ``_pytree`` emits when it flattens a batch (as every fit does)."""
+    from lightning.pytorch.utilities._pytree import _tree_flatten
+
+    with warnings.catch_warnings(record=True) as seen:
+        # the filters in force now come first; "always" after them only stops the once-per-place registry
+        warnings.filterwarnings("always", append=True)
+        _tree_flatten({"obs": [1.0, 2.0]})
+    return [w for w in seen if "LeafSpec" in str(w.message)]
+
+
 def test_the_filters_end_with_the_cli(tiny_dataset, tmp_path):
-    before = list(warnings.filters)
-    args = ["--config", CONFIG, "--data.path", str(tiny_dataset)]
-    cli_main(args + ["--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp_path}/mlflow.db"], run=False)
-    assert warnings.filters == before
+    from mpc_clone.workflows.train_cli import lightning_notices_filtered
+
+    with warnings.catch_warnings():
+        warnings.resetwarnings()  # a user's Python, not pytest's ignore list (pyproject.toml filters this one)
+        assert _leafspec_warnings(), "Lightning's _pytree no longer warns: this test has nothing to hold"
+        with lightning_notices_filtered():
+            assert _leafspec_warnings() == []  # the CLI's filter catches Lightning's real warning
+        before = list(warnings.filters)
+        args = ["--config", CONFIG, "--data.path", str(tiny_dataset)]
+        cli_main(args + ["--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp_path}/mlflow.db"], run=False)
+        assert warnings.filters == before
+        # and outside the CLI the same warning shows again, from Lightning's own module
+        (shown,) = _leafspec_warnings()
+    assert shown.category is LIGHTNING_OWN_WARNINGS[0][1] and shown.filename.endswith("_pytree.py")
     for pkg in ("pytorch", "fabric"):
         assert logging.getLogger(f"lightning.{pkg}.utilities.rank_zero").filters == []
-    # and outside the CLI the same warning shows
-    message, category, _ = LIGHTNING_OWN_WARNINGS[0]
-    with pytest.warns(FutureWarning, match="LeafSpec"):
-        warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated", category, stacklevel=1)
-    assert message.startswith("`isinstance")
