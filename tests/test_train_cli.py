@@ -1,6 +1,9 @@
 """LightningCLI end to end: fit on a tiny HDF5, MLflow read back, test into the same run, composed
 configs, links from the data into the injected net, checkpoints that load outside the CLI."""
 
+import contextlib
+import io
+import os
 import subprocess
 import sys
 from importlib.resources import files
@@ -134,11 +137,33 @@ def test_paper_configs_exist_and_ship_in_the_package():
     assert Path(config_path("mlp_deep")).read_text() == (CONFIG_DIR / "mlp_deep.yaml").read_text()
 
 
-def _printed(capsys, *args) -> dict:
-    with pytest.raises(SystemExit) as exit_:
-        cli_main(["fit", *args, "--print_config"])
-    assert exit_.value.code == 0
-    return yaml.safe_load(capsys.readouterr().out)
+@pytest.fixture(scope="module")
+def printed():
+    """``printed(*args) -> str``: what ``fit ARGS --print_config`` prints, computed once per module
+    for each ``args`` (a LightningCLI parser costs about a second to build)."""
+    done: dict[tuple[str, ...], str] = {}
+
+    def print_config(*args: str) -> str:
+        if args not in done:
+            out = io.StringIO()
+            with pytest.raises(SystemExit) as exit_, contextlib.redirect_stdout(out):
+                cli_main(["fit", *args, "--print_config"])
+            assert exit_.value.code == 0
+            done[args] = out.getvalue()
+        return done[args]
+
+    return print_config
+
+
+def _flat(tree, prefix: str = "") -> dict[str, object]:
+    """``{"a.b.0.c": leaf}`` of a parsed YAML document (lists by index)."""
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list) else None
+    if items is None:
+        return {prefix: tree}
+    out: dict[str, object] = {}
+    for key, value in items:
+        out |= _flat(value, f"{prefix}.{key}" if prefix else str(key))
+    return out
 
 
 TABLE_III = {  # name: (net class, sizes, data view, batch size)
@@ -155,42 +180,52 @@ TABLE_III |= {f"win5_{k}": (n, s, "window", 64) for k, (n, s, _, _) in list(TABL
 
 
 @pytest.mark.parametrize("name", sorted(TABLE_III))
-def test_a_variant_alone_is_the_base_plus_the_variant(name, tiny_dataset, capsys):
-    alone = _printed(capsys, "--config", str(CONFIG_DIR / f"{name}.yaml"), "--data.path", str(tiny_dataset))
-    both = ["--config", str(BASE), "--config", str(CONFIG_DIR / f"{name}.yaml"), "--data.path", str(tiny_dataset)]
-    assert _printed(capsys, *both) == alone
+def test_a_variant_alone_is_the_base_plus_the_variant(name, tiny_dataset, printed):
+    data = ("--data.path", str(tiny_dataset))
+    alone = yaml.safe_load(printed("--config", str(CONFIG_DIR / f"{name}.yaml"), *data))
+    both = yaml.safe_load(printed("--config", str(BASE), "--config", str(CONFIG_DIR / f"{name}.yaml"), *data))
+    assert both == alone
     net_class, sizes, view, batch_size = TABLE_III[name]
     net = alone["model"]["init_args"]["net"]
     assert net["class_path"] == f"mpc_clone.lightning_modules.{net_class}"
     assert {k: net["init_args"][k] for k in sizes} == sizes
     assert (alone["data"]["view"], alone["data"]["batch_size"]) == (view, batch_size)
     assert alone["data"]["window"] == 5 and alone["trainer"]["logger"]["init_args"]["run_name"] == name
-    # what the base holds, every variant has: one edit of configs/base.yaml changes them all
-    (callback,) = alone["trainer"]["callbacks"]
+    # what the base holds, every variant has, unless the variant file sets it: one edit of
+    # configs/base.yaml changes them all
+    variant = _flat(yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text()))
+    printed_flat = _flat(alone)
+    inherited = {k: v for k, v in _flat(yaml.safe_load(BASE.read_text())).items() if k not in variant}
+    inherited.pop("data.path")  # given on the command line
+    assert len(inherited) >= 20
+    assert {k: printed_flat.get(k, "<missing>") for k in inherited} == inherited
+    assert len(alone["trainer"]["callbacks"]) == len(yaml.safe_load(BASE.read_text())["trainer"]["callbacks"])
+
+
+def test_the_base_config_holds_the_measured_recipe():
+    """The recipe measured best in closed loop (README "Fidelity"), once: joint-error input, no
+    noise, cosine decay, closed-loop selection on the validation seed, the final evaluation."""
+    base = yaml.safe_load(BASE.read_text())
+    (callback,) = base["trainer"]["callbacks"]
     assert callback["class_path"] == "mpc_clone.callbacks.ClosedLoopEvalCallback"
     expected = {"episodes": 200, "steps": 150, "seed": 0, "protocol": "paper", "every_n_epochs": 5}
     expected |= {"periodic_episodes": 50, "workers": 2, "validation_seed": 1000}
-    assert {k: callback["init_args"][k] for k in expected} == expected
-    assert alone["trainer"]["logger"]["class_path"] == "mpc_clone.callbacks.MpcMLFlowLogger"
-    assert alone["trainer"]["logger"]["init_args"]["experiment_name"] == "paper-architectures"
-    assert alone["model"]["init_args"]["optimizer"]["class_path"] == "torch.optim.AdamW"
-    assert alone["model"]["init_args"]["optimizer"]["init_args"]["lr"] == 0.001
-    assert alone["model"]["init_args"]["optimizer"]["init_args"]["weight_decay"] == 0.01
-    assert (alone["model"]["init_args"]["loss"], alone["trainer"]["max_epochs"]) == ("mse", 15)
-    # the measured recipe (README "Fidelity"): joint-error input, no noise, cosine decay, closed-loop selection
-    assert alone["model"]["init_args"]["lr_scheduler"]["class_path"] == "mpc_clone.lightning_modules.CosineToEnd"
-    assert (alone["data"]["observation"], alone["data"]["state_noise_std"], alone["data"]["action_noise_std"]) == (
-        "joint_error",
-        0.0,
-        0.0,
-    )
-    assert (alone["checkpoint"]["monitor"], alone["checkpoint"]["mode"]) == ("val/mean_final_error_m", "min")
+    assert callback["init_args"] == expected
+    assert base["trainer"]["logger"]["class_path"] == "mpc_clone.callbacks.MpcMLFlowLogger"
+    assert base["trainer"]["logger"]["init_args"]["experiment_name"] == "paper-architectures"
+    model = base["model"]["init_args"]
+    assert model["optimizer"] == {"class_path": "torch.optim.AdamW", "init_args": {"lr": 0.001, "weight_decay": 0.01}}
+    assert (model["loss"], base["trainer"]["max_epochs"]) == ("mse", 15)
+    assert model["lr_scheduler"]["class_path"] == "mpc_clone.lightning_modules.CosineToEnd"
+    data = base["data"]
+    assert (data["observation"], data["state_noise_std"], data["action_noise_std"]) == ("joint_error", 0.0, 0.0)
+    assert base["checkpoint"] == {"monitor": "val/mean_final_error_m", "mode": "min"}
 
 
-def test_the_paper_recipe_is_one_more_config(tiny_dataset, capsys):
+def test_the_paper_recipe_is_one_more_config(tiny_dataset, printed):
     paper = CONFIG_DIR / "recipes" / "paper.yaml"
-    cfg = _printed(
-        capsys, "--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--config", str(paper), "--data.path", str(tiny_dataset)
+    cfg = yaml.safe_load(
+        printed("--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--config", str(paper), "--data.path", str(tiny_dataset))
     )
     assert (cfg["data"]["observation"], cfg["data"]["state_noise_std"], cfg["data"]["action_noise_std"]) == (
         "cartesian",
@@ -202,14 +237,15 @@ def test_the_paper_recipe_is_one_more_config(tiny_dataset, capsys):
     assert config_path("recipes/paper") and Path(config_path("recipes/paper")).read_text() == paper.read_text()
 
 
-def test_later_configs_and_flags_override_earlier_ones(tiny_dataset, capsys):
+def test_later_configs_and_flags_override_earlier_ones(tiny_dataset, printed):
     args = ["--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--config", str(CONFIG_DIR / "gru_wide.yaml")]
-    cfg = _printed(capsys, *args, "--data.path", str(tiny_dataset), "--model.optimizer.lr", "0.01")
+    cfg = yaml.safe_load(printed(*args, "--data.path", str(tiny_dataset), "--model.optimizer.lr", "0.01"))
     assert cfg["model"]["init_args"]["net"]["class_path"] == "mpc_clone.lightning_modules.GRUNet"
     assert cfg["data"]["view"] == "sequence" and cfg["trainer"]["logger"]["init_args"]["run_name"] == "gru_wide"
     assert cfg["model"]["init_args"]["optimizer"]["init_args"]["lr"] == 0.01
     sched = ["--model.lr_scheduler", "torch.optim.lr_scheduler.CosineAnnealingLR", "--model.lr_scheduler.T_max", "7"]
-    cfg = _printed(capsys, "--config", str(CONFIG_DIR / "mlp_small.yaml"), "--data.path", str(tiny_dataset), *sched)
+    small = ("--config", str(CONFIG_DIR / "mlp_small.yaml"), "--data.path", str(tiny_dataset))
+    cfg = yaml.safe_load(printed(*small, *sched))
     assert cfg["model"]["init_args"]["lr_scheduler"]["init_args"]["T_max"] == 7
 
 
@@ -238,15 +274,12 @@ def test_disabling_the_progress_bar_drops_the_rich_default(tiny_dataset, tmp_pat
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda p: p.stem)
-def test_print_config_round_trips(config, tiny_dataset, tmp_path, capsys):
-    with pytest.raises(SystemExit) as exit_:
-        cli_main(["fit", "--config", str(config), "--data.path", str(tiny_dataset), "--print_config"])
-    assert exit_.value.code == 0
-    printed = capsys.readouterr().out
-    cfg = yaml.safe_load(printed)
+def test_print_config_round_trips(config, tiny_dataset, tmp_path, printed):
+    text = printed("--config", str(config), "--data.path", str(tiny_dataset))
+    cfg = yaml.safe_load(text)
     assert cfg["data"]["path"] == str(tiny_dataset)
     dumped = tmp_path / "printed.yaml"
-    dumped.write_text(printed)
+    dumped.write_text(text)
     # the printed config is accepted by fit unchanged (one batch each way: fast_dev_run)
     cli = cli_main(
         ["fit", "--config", str(dumped), "--trainer.fast_dev_run", "true"]
@@ -265,28 +298,55 @@ def test_view_mismatch_is_refused(tiny_dataset, tmp_path):
         cli_main(args)
 
 
-def test_ddp_on_two_cpu_processes_gives_the_same_metrics(fitted, tiny_dataset):
+def _validate(fitted, tiny_dataset) -> list[str]:
+    tmp, _, run = fitted
+    ckpt = str(next((tmp / "checkpoints" / run.info.run_id).glob("last.ckpt")))
+    base = ["validate", "--config", str(CONFIG_DIR / "mlp_deep.yaml"), "--data.path", str(tiny_dataset)]
+    return base + ["--ckpt_path", ckpt, "--data.batch_size", "30"]  # 60 validation steps: 2 batches
+
+
+def test_ddp_in_this_process_gives_the_same_metrics(fitted, tiny_dataset, tmp_path, monkeypatch):
+    """The DDP strategy in-process (one gloo rank: the distributed sampler, the metric reductions
+    and the process group are real), the fast twin of the 2-process test below."""
+    import torch.distributed as dist
+
+    _, client, run = fitted
+    monkeypatch.chdir(tmp_path)
+    assert main(_validate(fitted, tiny_dataset)) == 0
+    ddp = ["--trainer.strategy", "ddp", "--trainer.devices", "1", "--trainer.accelerator", "cpu"]
+    environ = dict(os.environ)
+    try:
+        assert main(_validate(fitted, tiny_dataset) + ddp) == 0
+        assert dist.is_initialized() and dist.get_world_size() == 1 and dist.get_backend() == "gloo"
+    finally:
+        # Lightning leaves the process group up (later fits would sync through it) and its
+        # MASTER_*/WORLD_SIZE/LOCAL_RANK variables set (a DDP subprocess would wait for ranks that
+        # it takes to be launched by someone else)
+        if dist.is_initialized():
+            dist.destroy_process_group()
+        os.environ.clear()
+        os.environ.update(environ)
+    history = client.get_metric_history(run.info.run_id, "val/mse")
+    assert history[-1].value == pytest.approx(history[-2].value, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_ddp_on_two_cpu_processes_gives_the_same_metrics(fitted, tiny_dataset, monkeypatch):
     """`validate` of one checkpoint: 1 process vs DDP on 2 (gloo) processes, same val/mse."""
     tmp, client, run = fitted
-    ckpt = str(next((tmp / "checkpoints" / run.info.run_id).glob("last.ckpt")))
-    base = [sys.executable, "-m", "mpc_clone.workflows.cli", "validate", "--config"]
-    base += [str(CONFIG_DIR / "mlp_deep.yaml"), "--data.path", str(tiny_dataset), "--ckpt_path", ckpt]
-    base += ["--data.batch_size", "30"]  # 60 validation steps: 2 batches, one per rank
-    for extra in (
-        [],
-        ["--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu"],
-    ):
-        res = subprocess.run(base + extra, capture_output=True, text=True, timeout=300, cwd=tmp)
-        assert res.returncode == 0, res.stderr[-3000:]
+    monkeypatch.chdir(tmp)
+    assert main(_validate(fitted, tiny_dataset)) == 0  # the single process: this one
+    ddp = ["--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu"]
+    shell = [sys.executable, "-m", "mpc_clone.workflows.cli"]
+    res = subprocess.run(shell + _validate(fitted, tiny_dataset) + ddp, capture_output=True, text=True, timeout=300,
+                         cwd=tmp)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
     history = client.get_metric_history(run.info.run_id, "val/mse")
-    single, ddp = history[-2].value, history[-1].value
-    assert ddp == pytest.approx(single, rel=1e-5)
+    single, ddp_value = history[-2].value, history[-1].value
+    assert ddp_value == pytest.approx(single, rel=1e-5)
     # and the same config trains under DDP
-    fit = [sys.executable, "-m", "mpc_clone.workflows.cli"] + _fit_args(
-        CONFIG_DIR / "mlp_deep.yaml", tiny_dataset, tmp,
-        "--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu",
-        "--trainer.logger.init_args.experiment_name", "ddp-check",
-    )  # fmt: skip
+    experiment = ["--trainer.logger.init_args.experiment_name", "ddp-check"]
+    fit = shell + _fit_args(CONFIG_DIR / "mlp_deep.yaml", tiny_dataset, tmp, *ddp, *experiment)
     res = subprocess.run(fit, capture_output=True, text=True, timeout=300, cwd=tmp)
     assert res.returncode == 0, res.stderr[-3000:]
     exp = client.get_experiment_by_name("ddp-check")
