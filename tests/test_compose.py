@@ -79,23 +79,10 @@ def test_compose_exports_one_cartesian_policy_on_a_second_arm(two_link_checkpoin
     np.testing.assert_allclose(finals[0], finals[2], atol=1e-5)
 
 
-def test_compose_refuses_a_cartesian_policy(tmp_path, tiny_dataset):
+def test_compose_refuses_a_cartesian_policy(tmp_path, fitted_checkpoint):
     from mpc_clone.core.exported import ExportError
 
-    args = ["fit", "--config", config_path("mlp_small"), "--data.path", str(tiny_dataset), "--trainer.max_epochs", "1"]
-    args += [
-        "--data.observation",
-        "cartesian",
-        "--trainer.limit_train_batches",
-        "1",
-        "--trainer.limit_val_batches",
-        "1",
-    ]
-    args += ["--trainer.callbacks.every_n_epochs", "null", "--trainer.callbacks.episodes", "1"]
-    args += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
-    args += ["--checkpoint.monitor", "val/loss", "--checkpoint.root", str(tmp_path / "ck")]
-    args += ["--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp_path}/m.db"]
-    ckpt = cli_main(args).trainer.checkpoint_callback.best_model_path
+    ckpt = fitted_checkpoint("mlp_small", "cartesian").best
     with pytest.raises(ExportError, match="joint-goal policy"):
         compose(ckpt, tmp_path / "c", ik_samples=100, ik_epochs=1, workers=1)
 

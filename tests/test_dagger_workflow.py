@@ -8,7 +8,7 @@ from rich.console import Console
 from mpc_clone.core.dataset import iter_episodes, validate
 from mpc_clone.workflows.cli import main
 from mpc_clone.workflows.dagger import DaggerSettings, run_dagger
-from mpc_clone.workflows.train_cli import cli_main, config_path
+from mpc_clone.workflows.train_cli import config_path
 
 CONFIG = config_path("mlp_small")
 
@@ -17,24 +17,9 @@ TINY_FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_de
 TINY_FIT += ["--trainer.callbacks.every_n_epochs", "null", "--checkpoint.monitor", "val/loss"]
 
 
-def _checkpoint(tiny_dataset, tmp_path, uri):
-    args = ["fit", "--config", CONFIG, "--data.path", str(tiny_dataset)]
-    args += [
-        "--data.observation",
-        "joint_error",
-        "--trainer.max_epochs",
-        "1",
-        "--checkpoint.root",
-        str(tmp_path / "ck"),
-    ]
-    args += ["--trainer.logger.init_args.tracking_uri", uri, "--trainer.callbacks.episodes", "2"]
-    return cli_main(args + TINY_FIT).trainer.checkpoint_callback.best_model_path
-
-
-def test_a_dagger_round_end_to_end(tiny_dataset, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
+def test_a_dagger_round_end_to_end(tiny_dataset, fitted_checkpoint, tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    ckpt = _checkpoint(tiny_dataset, tmp_path, uri)
+    ckpt = fitted_checkpoint("mlp_small", "joint_error").best
     s = DaggerSettings(
         checkpoint=ckpt,
         data=[str(tiny_dataset)],

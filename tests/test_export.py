@@ -13,26 +13,15 @@ from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
 from mpc_clone.workflows.benchmark.latency import bench_latency
 from mpc_clone.workflows.cli import main
 from mpc_clone.workflows.export import export
-from mpc_clone.workflows.train_cli import cli_main, config_path
-
-FIT = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "3", "--trainer.limit_val_batches", "1"]
-FIT += ["--trainer.callbacks.every_n_epochs", "null", "--trainer.callbacks.episodes", "2"]
-FIT += ["--checkpoint.monitor", "val/loss"]
-FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tiny_dataset, tmp_path_factory):
-    root = tmp_path_factory.mktemp("export")
-    uri = f"sqlite:///{root}/mlflow.db"
-    out = {}
-    for name, observation in (("mlp_small", "joint_error"), ("gru_shallow", "cartesian")):
-        args = ["fit", "--config", config_path(name), "--data.path", str(tiny_dataset)]
-        args += ["--data.observation", observation, "--checkpoint.root", str(root / "ck")]
-        args += ["--trainer.logger.init_args.tracking_uri", uri]
-        cli = cli_main(args + FIT)
-        out[name] = cli.trainer.checkpoint_callback.best_model_path
-    return out
+def checkpoints(fitted_checkpoint):
+    """The best checkpoints of a tiny MLP_Small (joint_error input) and GRU_Shallow (cartesian)."""
+    return {
+        "mlp_small": fitted_checkpoint("mlp_small", "joint_error").best,
+        "gru_shallow": fitted_checkpoint("gru_shallow", "cartesian").best,
+    }
 
 
 @pytest.mark.parametrize("name", ["mlp_small", "gru_shallow"])
@@ -81,8 +70,7 @@ def test_an_exported_policy_evaluates_like_its_checkpoint(checkpoints, tmp_path,
     assert "action_bound_steps" in ckpt.summary
 
 
-def test_export_and_evaluate_commands(checkpoints, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
+def test_export_and_evaluate_commands(checkpoints, tmp_path, capsys):
     out = tmp_path / "cli"
     assert main(["export", checkpoints["gru_shallow"], "--out", str(out), "--parity-decisions", "150"]) == 0
     assert "max |diff|" in capsys.readouterr().out

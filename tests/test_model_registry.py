@@ -27,31 +27,20 @@ from mpc_clone.model_registry import (
     resolve_policy_uri,
 )
 
-FIT = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "3", "--trainer.limit_val_batches", "1"]
-FIT += ["--trainer.callbacks.every_n_epochs", "null", "--trainer.callbacks.episodes", "2"]
-FIT += ["--checkpoint.monitor", "val/loss"]
-FIT += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
-
 
 @pytest.fixture(scope="module")
-def exported(tiny_dataset, tmp_path_factory):
-    """A tiny MLP_Small checkpoint (joint_error input) fitted into a temporary SQLite store, exported."""
+def exported(fitted_checkpoint, tmp_path_factory):
+    """The session's tiny MLP_Small checkpoint (joint_error input, a temporary SQLite store), exported."""
     from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
     from mpc_clone.workflows.export import export
-    from mpc_clone.workflows.train_cli import cli_main, config_path
 
+    fitted = fitted_checkpoint("mlp_small", "joint_error")
     root = tmp_path_factory.mktemp("registry")
-    uri = f"sqlite:///{root}/mlflow.db"
-    args = ["fit", "--config", config_path("mlp_small"), "--data.path", str(tiny_dataset)]
-    args += ["--data.observation", "joint_error", "--checkpoint.root", str(root / "ck")]
-    args += ["--trainer.logger.init_args.tracking_uri", uri]
-    cli = cli_main(args + FIT)
-    ckpt = cli.trainer.checkpoint_callback.best_model_path
     out = root / "tiny_export"  # any folder name (MLflow would name the model's artifact after it)
-    export(ckpt, out, parity_decisions=150, log_to_mlflow=False)
-    meta = checkpoint_meta(ckpt)
-    assert meta["mlflow_tracking_uri"] == uri
-    return {"dir": out, "run_id": meta["mlflow_run_id"], "uri": uri, "root": root}
+    export(fitted.best, out, parity_decisions=150, log_to_mlflow=False)
+    meta = checkpoint_meta(fitted.best)
+    assert meta["mlflow_tracking_uri"] == fitted.uri and meta["mlflow_run_id"] == fitted.run_id
+    return {"dir": out, "run_id": meta["mlflow_run_id"], "uri": fitted.uri, "root": root}
 
 
 @pytest.fixture(scope="module")
