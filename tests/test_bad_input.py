@@ -35,7 +35,6 @@ import numpy as np
 import pytest
 
 from mpc_clone.workflows.cli import main
-from mpc_clone.workflows.train_cli import cli_main
 
 CONFIG = str(Path(__file__).parent.parent / "configs" / "mlp_small.yaml")
 TINY = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1"]
@@ -76,6 +75,7 @@ def test_fit_on_empty_data_exits_2_with_one_message(kind, message, tiny_dataset,
     assert client.search_runs([e.experiment_id for e in client.search_experiments()]) == []
 
 
+@pytest.mark.slow  # a shell start-up for one refusal: test_fit_on_empty_data_exits_2_with_one_message is its twin
 def test_fit_on_a_0_episode_file_from_the_shell(tiny_dataset, tmp_path):
     data = _emptied(tiny_dataset, tmp_path / "empty.h5", "no_episodes")
     cmd = [sys.executable, "-m", "mpc_clone.workflows.cli", "fit", "--config", CONFIG, "--data.path", str(data)]
@@ -106,19 +106,14 @@ def test_bad_evaluate_counts_exit_2_and_write_nothing(flags, message, tmp_path, 
 
 # ---------------------------------------------------------------------- held-out stages on other data
 @pytest.fixture(scope="module")
-def checkpoint(tiny_dataset, tmp_path_factory):
-    """A fit of the tiny dataset (split seed 0), its run, and a second dataset of another seed."""
+def checkpoint(fitted_checkpoint, tmp_path_factory, paper_robot):
+    """The session's tiny fit of the tiny dataset (split seed 0), its run, and a second dataset of another seed."""
     from mpc_clone.core.generation import PROFILES, generate
-    from mpc_clone.core.robot import Robot
 
-    tmp = tmp_path_factory.mktemp("held_out")
-    uri = f"sqlite:///{tmp}/mlflow.db"
-    args = ["fit", "--config", CONFIG, "--data.path", str(tiny_dataset), *TINY]
-    args += ["--trainer.logger.init_args.tracking_uri", uri, "--checkpoint.root", str(tmp / "checkpoints")]
-    cli = cli_main(args)
-    other = tmp / "other.h5"
-    generate(other, 20, seed=1, robot=Robot(), profile=replace(PROFILES["coverage"], steps=30))
-    return cli.trainer.checkpoint_callback.last_model_path, cli.trainer.logger.run_id, mlflow.MlflowClient(uri), other
+    fitted = fitted_checkpoint("mlp_small", "joint_error")
+    other = tmp_path_factory.mktemp("held_out") / "other.h5"
+    generate(other, 20, seed=1, robot=paper_robot, profile=replace(PROFILES["coverage"], steps=30))
+    return fitted.last, fitted.run_id, mlflow.MlflowClient(fitted.uri), other
 
 
 def _held_out(stage, data, ckpt, *extra):
@@ -228,6 +223,50 @@ def test_an_output_in_a_place_that_cannot_be_written(where, command, tmp_path, c
     assert _files(tmp_path) == before
 
 
+def test_ctrl_c_in_this_process_ends_generate_with_one_line_and_resume_completes_it(tmp_path, paper_robot,
+                                                                                   monkeypatch, capsys):  # fmt: skip
+    """The fast twin of the process-group test below: a real SIGINT to this process while two
+    workers solve, after the 3rd episode arrives. Exit 130, one line, only whole episodes, and
+    --resume completes the file to the arrays of an uninterrupted run."""
+    import os
+    import signal
+
+    from mpc_clone.core.dataset import iter_episodes, validate
+    from mpc_clone.core.generation import PROFILES, generate
+    from mpc_clone.workflows import generate as command
+
+    def interrupted_after_3(**kwargs):
+        shown = kwargs.pop("on_progress")
+
+        def on_progress(p):
+            shown(p)
+            if p.done == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        return generate(on_progress=on_progress, **kwargs)
+
+    path = tmp_path / "ctrl_c.h5"
+    run = ["generate", "--out", str(path), "--episodes", "12", "--seed", "7", "--steps", "30", "--workers", "2"]
+    monkeypatch.setattr(command, "generate", interrupted_after_3)
+    assert main(run) == 130
+    out = capsys.readouterr().out
+    assert "Traceback" not in out and len(_lines(out)) <= 3, out
+    info = validate(path)
+    assert 3 <= info.episodes < 12 and not info.complete
+    assert f"interrupted: {info.episodes} of 12 episodes written; rerun with --resume" in " ".join(out.split())
+    assert all(len(r) == 30 for r in iter_episodes(path))  # whole episodes only
+    monkeypatch.setattr(command, "generate", generate)
+    assert main([*run, "--resume"]) == 0
+    done = {r.index: r for r in iter_episodes(path)}
+    assert validate(path).complete and sorted(done) == list(range(12))
+    ref = tmp_path / "ref.h5"  # episode i depends only on (seed, i): a shard of the same run is the reference
+    generate(ref, 12, seed=7, robot=paper_robot, shard=(0, 3), profile=replace(PROFILES["coverage"], steps=30))
+    for r in iter_episodes(ref):
+        for key in ("states", "actions", "valid", "q_target"):
+            np.testing.assert_array_equal(getattr(done[r.index], key), getattr(r, key), err_msg=f"{r.index} {key}")
+
+
+@pytest.mark.slow
 def test_ctrl_c_to_the_process_group_ends_generate_with_one_line_and_resume_completes_it(tmp_path, paper_robot):
     """What a terminal sends: SIGINT to every process of the group, the two workers included, while
     they solve QPs. Exit 130 at once, one line, only whole episodes, and --resume completes the
