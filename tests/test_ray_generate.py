@@ -1,4 +1,5 @@
-"""`generate --backend ray`: Ray tasks write shards whose per-step arrays equal a local run's; resume."""
+"""`generate --backend ray`: Ray tasks write shards whose per-step arrays equal a local run's; resume.
+On a local Ray (slow: its start-up and workers) and with the tasks run in this process."""
 
 from __future__ import annotations
 
@@ -31,19 +32,53 @@ def _same(a, b) -> None:
             np.testing.assert_array_equal(getattr(x[i], key), getattr(y[i], key), err_msg=f"episode {i} {key}")
 
 
-@pytest.fixture(scope="module")
-def ray_local():
-    """A local Ray of 2 CPUs for this module (the commands reuse a Ray that is already up)."""
-    import ray
+class InProcessRay:
+    """The part of Ray that generate_ray uses, run in this process: a task runs when submitted."""
 
-    from mpc_clone.ray_backend import init_ray
+    @staticmethod
+    def is_initialized() -> bool:
+        return True
 
-    init_ray(num_cpus=2)
-    yield
-    ray.shutdown()
+    @staticmethod
+    def cluster_resources() -> dict:
+        return {"CPU": 2.0}
+
+    @staticmethod
+    def remote(num_cpus: int = 1):
+        return lambda fn: type("Remote", (), {"remote": staticmethod(lambda *args: fn(*args))})
+
+    @staticmethod
+    def wait(pending: list, num_returns: int = 1):
+        return pending[:num_returns], pending[num_returns:]
+
+    @staticmethod
+    def get(done: list) -> list:
+        return list(done)
 
 
-def test_ray_generation_equals_local_and_resumes(ray_local, local_file, tmp_path, paper_robot):
+@pytest.fixture(params=["in_process", pytest.param("ray", marks=[pytest.mark.slow, pytest.mark.xdist_group("ray")])])
+def backend(request, monkeypatch):
+    """Ray's tasks in this process (the fast twin), or a local Ray of 2 CPUs (the session's)."""
+    if request.param == "in_process":
+        import os
+        import sys
+
+        from mpc_clone.ray_backend import WORKER_ENV
+
+        monkeypatch.setitem(sys.modules, "ray", InProcessRay)
+        saved = {k: os.environ.get(k) for k in WORKER_ENV}  # init_ray sets them for Ray's workers
+        yield request.param
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    else:
+        request.getfixturevalue("ray_local")
+        yield request.param
+
+
+def test_ray_generation_equals_local_and_resumes(backend, local_file, tmp_path, paper_robot):
     out = tmp_path / "shards"
     assert main(["generate", "--backend", "ray", "--out", str(out), "--tasks", "3", *GEN]) == 0
     assert sorted(p.name for p in out.glob("*.h5")) == [f"shard-{i:04d}-of-0003.h5" for i in range(3)]

@@ -1,4 +1,6 @@
-"""`mpc-clone study` on a local Ray: MLflow parent/child runs, 2 trials at once, kill and resume."""
+"""`mpc-clone study`: MLflow parent/child runs, the report, interrupt or kill and resume; on a local
+Ray (2 trials at once, a SIGKILLed driver: slow) and with Ray's two jobs done in this process
+(the datasets by the local backend, the trials one after another by what each Tune trial runs)."""
 
 from __future__ import annotations
 
@@ -25,15 +27,91 @@ def _args(tmp, configs: str, name: str) -> list[str]:
     ]  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def ray_local():
-    import ray
+@pytest.fixture
+def study_in_process(monkeypatch):
+    """The study's driver as it is, with Ray's two jobs done in this process: the datasets by the
+    local backend of `generate` (the same profiles, seeds and experts), the trials one after
+    another by :func:`run_trial` (what each Tune trial runs). ``state["interrupt_after"] = n``
+    makes a Ctrl-C arrive once n trials have finished."""
+    from dataclasses import replace
 
-    from mpc_clone.ray_backend import init_ray
+    import torch
 
-    init_ray(num_cpus=2)
-    yield
-    ray.shutdown()
+    from mpc_clone.core.generation import PROFILE_EXPERTS, PROFILES
+    from mpc_clone.workflows.generate import run_generate
+    from mpc_clone.workflows.study import data, tune_runner
+    from mpc_clone.workflows.study.trials import run_trial
+
+    state = {"interrupt_after": None, "ran": []}
+
+    def local_datasets(work, names, budget, robot, address, console):
+        paths = {}
+        for name in names:
+            profile, dart, field, seed = data.DATASETS[name]
+            out = work / "data" / f"{name}.h5"
+            run_generate(console, robot, out=out, episodes=int(getattr(budget, field)), seed=seed, workers=1,
+                         resume=out.exists(), profile=replace(PROFILES[profile], dart_noise=dart),
+                         expert=PROFILE_EXPERTS[profile])  # fmt: skip
+            paths[name] = str(out)
+        return paths
+
+    def trials_in_turn(specs, name, storage, max_concurrent, resume, console):
+        out = {"_failed": []}
+        for spec in specs:
+            if state["interrupt_after"] is not None and len(state["ran"]) >= state["interrupt_after"]:
+                raise KeyboardInterrupt
+            out[spec["key"]] = run_trial(spec)
+            state["ran"].append(out[spec["key"]])
+        return out
+
+    monkeypatch.setattr("mpc_clone.ray_backend.init_ray", lambda address=None: {"CPU": 1.0})
+    monkeypatch.setattr("mpc_clone.ray_backend.cluster_cpus", lambda: 1)
+    monkeypatch.setattr(data, "make_datasets", local_datasets)
+    monkeypatch.setattr(tune_runner, "run_trials", trials_in_turn)
+    threads = torch.get_num_threads()
+    yield state
+    torch.set_num_threads(threads)  # a trial sets its CPUs' worth
+
+
+def test_a_study_interrupted_after_a_trial_resumes_without_duplicated_or_lost_runs(study_in_process, tmp_path,
+                                                                                   capsys):  # fmt: skip
+    """The in-process twin of both Ray tests below: the parent and child runs, the report, and an
+    interrupt once the first trial finished: the parent ends KILLED, no report; --resume keeps the
+    finished trial (not run again), runs the other, writes the report and ends FINISHED."""
+    import mlflow
+
+    configs = "mlp_small,mlp_medium"
+    study_in_process["interrupt_after"] = 1
+    assert main(_args(tmp_path, configs, "inproc")) == 130
+    assert "continue it with --resume" in " ".join(capsys.readouterr().out.split())
+    parent, runs = _children(tmp_path, "inproc")
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    assert client.get_run(parent).info.status == "KILLED"
+    (first,) = runs
+    assert first.data.tags["study_done"] == "1" and first.info.status == "FINISHED"
+    assert not (tmp_path / "docs" / "RESULTS.md").exists()
+
+    study_in_process["interrupt_after"] = None
+    assert main(_args(tmp_path, configs, "inproc") + ["--resume"]) == 0
+    _, runs = _children(tmp_path, "inproc")
+    keys = sorted(r.data.tags["study_key"] for r in runs)
+    assert keys == ["arch/mlp_medium/cartesian/s0", "arch/mlp_small/cartesian/s0"]  # none lost, none twice
+    assert all(r.data.tags["study_done"] == "1" and r.info.status == "FINISHED" for r in runs)
+    assert first.info.run_id in {r.info.run_id for r in runs}
+    resumed = [r for r in study_in_process["ran"] if r["resumed"]]
+    assert [r["run_id"] for r in resumed] == [first.info.run_id]  # found done, not fitted again
+    for r in runs:
+        assert r.data.tags["mlflow.parentRunId"] == parent
+        assert {"test/mse", "eval/success0.02", "eval/paper_success0.02", "data/train_samples"} <= set(r.data.metrics)
+    assert client.get_run(parent).info.status == "FINISHED"
+    exp = client.get_experiment_by_name("inproc")
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    every = client.search_runs([exp.experiment_id])
+    experts = [r for r in every if r.data.tags.get("study_key", "").startswith("expert/")]
+    assert experts and all(r.data.tags["mlflow.parentRunId"] == parent for r in experts)
+    text = (tmp_path / "docs" / "RESULTS.md").read_text()
+    assert "| MLP_Small |" in text and "| MLP_Medium |" in text and "Wall time" in text
+    assert (tmp_path / "docs" / "figures" / "fig7_architectures.png").is_file()
 
 
 def _children(tmp, name: str):
@@ -45,6 +123,8 @@ def _children(tmp, name: str):
     return parent, runs
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
 def test_tiny_study_two_trials_at_once_with_mlflow_children(ray_local, tmp_path):
     import mlflow
 
@@ -74,6 +154,8 @@ def test_tiny_study_two_trials_at_once_with_mlflow_children(ray_local, tmp_path)
     assert (tmp_path / "docs" / "figures" / "fig7_architectures.png").is_file()
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
 def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_path):
     configs = "mlp_small,mlp_medium,win5_mlp_small,gru_shallow"
     cmd = [sys.executable, "-m", "mpc_clone.workflows.cli", *_args(tmp_path, configs, "killed")]
