@@ -1,4 +1,5 @@
-# One command sets everything up and runs the job: `make demo`, `make test`.
+# One command sets everything up and runs the job: `make demo`, `make test` (the suite CI runs),
+# `make test-fast` (the development loop: the suite without the tests marked slow).
 # The venv is built once; pyproject.toml changes re-install the project.
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -7,8 +8,12 @@ PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 TORCH_INDEX ?=
 PYTEST_ARGS ?=
+# pytest-xdist workers (auto: one per CPU) and their scheduling: tests marked xdist_group("ray")
+# share one worker (one local Ray), the others are spread test by test
+PYTEST_WORKERS ?= auto
+XDIST = -n $(PYTEST_WORKERS) --dist loadgroup
 
-.PHONY: setup demo test lint clean-venv
+.PHONY: setup demo test test-fast lint clean-venv
 
 setup: $(VENV)/.installed
 
@@ -25,7 +30,10 @@ demo: setup
 	$(VENV)/bin/mpc-clone demo
 
 test: setup
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(XDIST) $(PYTEST_ARGS)
+
+test-fast: setup
+	$(PY) -m pytest -q $(XDIST) -m "not slow" $(PYTEST_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check src datamodules lightning_modules callbacks tests
