@@ -75,7 +75,12 @@ def test_the_model_is_on_the_run_and_in_the_registry(exported, registered, tmp_p
     mv = client.get_model_version("tiny-policy", "1")
     assert mv.run_id == exported["run_id"] and "joint_error" in mv.description
     manifest = json.loads((exported["dir"] / "manifest.json").read_text())
-    info = mlflow.models.get_model_info(registered["model_uri"])
+    before = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(exported["uri"])  # get_model_info reads the process's store, not the client's
+    try:
+        info = mlflow.models.get_model_info(registered["model_uri"])
+    finally:
+        mlflow.set_tracking_uri(before)
     sig = info.signature.to_dict()
     assert json.loads(sig["inputs"]) == [{"type": "tensor", "tensor-spec": {"dtype": "float32", "shape": [-1, 9]}}]
     assert json.loads(sig["outputs"]) == [{"type": "tensor", "tensor-spec": {"dtype": "float32", "shape": [-1, 3]}}]
