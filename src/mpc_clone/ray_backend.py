@@ -50,7 +50,10 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> dict[st
             # a cluster's workers do not inherit this process's environment: pass it along
             ray.init(address=address, runtime_env={"env_vars": dict(WORKER_ENV)}, log_to_driver=False)
         else:
+            # "local": a new local Ray even when another one runs on this machine (without it,
+            # ray.init joins that one and refuses num_cpus: a ValueError, not a local Ray)
             ray.init(
+                address="local",
                 num_cpus=num_cpus or os.cpu_count() or 1,
                 include_dashboard=False,
                 log_to_driver=False,
