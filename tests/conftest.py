@@ -148,6 +148,26 @@ def fast_mlflow_stores(tmp_path_factory):
     event.remove(Engine, "connect", no_fsync)
 
 
+# what a worker of core.parallel.make_pool imports (torch for its one-thread setting, the solvers,
+# the core's generation, evaluation and labelling): imported once by the forkserver
+WORKER_PRELOAD = ["torch", "mujoco", "casadi", "osqp", "mpc_clone.core.generation", "mpc_clone.core.evaluation",
+                  "mpc_clone.core.relabel", "mpc_clone.core.dagger", "mpc_clone.core.ik_data"]  # fmt: skip
+
+
+@pytest.fixture(scope="session", autouse=True)
+def preloaded_worker_pools():
+    """Worker pools fork from a forkserver that imported :data:`WORKER_PRELOAD` once, instead of
+    every worker importing torch and the solvers itself (a 2-worker pool: ~10 s under load, 0.1 s
+    so). The workers are still fresh processes of their own (initializer, SIGINT blocked, one
+    thread): only their imports are inherited. Spawn-only platforms are left as they are."""
+    from mpc_clone.core.parallel import worker_context
+
+    ctx = worker_context()
+    if ctx.get_start_method() == "forkserver":
+        ctx.set_forkserver_preload(["__main__", *WORKER_PRELOAD])
+    yield
+
+
 # ---------------------------------------------------------------------- robots and data
 @pytest.fixture(scope="session")
 def paper_robot() -> Robot:
