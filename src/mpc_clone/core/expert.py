@@ -1,8 +1,10 @@
-"""The IK + MPC expert: IK once per target, MPC every control step, run in closed loop.
+"""The IK + MPC expert (kind ``linear``): IK once per target, a linear MPC every control step.
 
 The expert's action is the MPC output ``u`` (what a policy learns); the simulation turns it into
 a joint torque according to its actuation mode. The MPC's torque constraint is set from the
-current state every step, so the labels are feasible for the actuators.
+current state every step, so the labels are feasible for the actuators. It speaks the expert
+protocol of :mod:`mpc_clone.core.experts` (``reset(target)`` uses the target's IK answer); the
+episode runner and the labeller every kind shares are re-exported here, where they were first.
 """
 
 from __future__ import annotations
@@ -10,21 +12,33 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from mpc_clone.core.errors import InputError
+from mpc_clone.core.experts.episode import DEFAULT_STALL, Trajectory, label_states, run_expert_episode
+from mpc_clone.core.experts.protocol import Decision, Target
 from mpc_clone.core.ik import IKParams, IKResult, IKSolver
-from mpc_clone.core.mpc import LinearMPC, MPCParams
+from mpc_clone.core.mpc import LinearMPC, MPCParams, cost_weights
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION, ArmSim
-from mpc_clone.core.stall import EpisodeMonitor, StallParams
+
+__all__ = [
+    "DEFAULT_STALL",
+    "MPC_KINDS",
+    "Decision",
+    "Expert",
+    "ExpertSpec",
+    "JointSpaceCost",
+    "Trajectory",
+    "label_states",
+    "run_expert_episode",
+]
 
 # fast: the condensed QP; reference: the paper's Opti formulation with our constraints, strict
 # OSQP settings; paper: the paper's Opti formulation, constraint set and OSQP settings
 MPC_KINDS = ("fast", "reference", "paper")
-DEFAULT_STALL = StallParams()
 
 
 @dataclass(frozen=True)
@@ -33,7 +47,9 @@ class ExpertSpec:
 
     One object names the expert for the dataset header, the expert cache, the evaluator and every
     runner: :meth:`make_expert` and :meth:`make_sim` are the only places an expert or a simulation
-    for a control period is built, and :meth:`fingerprint` is the one key for caches.
+    for a control period is built, and :meth:`fingerprint` is the one key for caches. Its
+    :meth:`to_dict` carries no ``kind`` key: records without one are this kind (every file written
+    before there were other kinds), and the fingerprint stays what it was.
 
     Args:
         actuation: simulation actuation mode (``bias`` is the paper's, ``computed_torque`` ours).
@@ -58,6 +74,8 @@ class ExpertSpec:
     torque_constraint: bool = True
     mpc_impl: str = "fast"
 
+    kind: ClassVar[str] = "linear"
+
     def __post_init__(self) -> None:
         if self.actuation not in ACTUATION_MODES:
             raise InputError(f"actuation must be one of {ACTUATION_MODES}, got {self.actuation!r}")
@@ -77,6 +95,16 @@ class ExpertSpec:
             torque_margin=self.torque_margin,
         )
 
+    @property
+    def label(self) -> str:
+        return f"linear MPC ({self.mpc_impl})"
+
+    def with_actuation(self, actuation: str) -> ExpertSpec:
+        return replace(self, actuation=actuation)
+
+    def closed_loop_cost(self, robot: Robot) -> JointSpaceCost:
+        return JointSpaceCost(robot.n, self.mpc)
+
     def make_expert(self, robot: Robot) -> Expert:
         mpc = None
         if self.mpc_impl != "fast":
@@ -92,6 +120,9 @@ class ExpertSpec:
     def from_dict(cls, d: dict[str, Any]) -> ExpertSpec:
         """Inverse of :meth:`to_dict`; keys a file written by an older version lacks take defaults."""
         d = dict(d)
+        kind = d.pop("kind", cls.kind)
+        if kind != cls.kind:
+            raise InputError(f"not a linear expert (kind {kind!r})")
         if "mpc_implementation" in d:  # schema-1 headers before the spec existed
             d["mpc_impl"] = d.pop("mpc_implementation")
         ik = IKParams(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.pop("ik", {}).items()})
@@ -114,11 +145,25 @@ class ExpertSpec:
         return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
 
-@dataclass
-class Decision:
-    u: np.ndarray
-    solved: bool
-    solve_time_s: float
+class JointSpaceCost:
+    """The linear MPC's objective on a closed-loop episode: ``|x - x_ref|_Q^2 + |u|_R^2`` per step
+    and ``|x_T - x_ref|_QN^2`` at the end, ``x_ref = [q_des, 0]`` with ``q_des`` the target's IK
+    answer (Q, R, Q_N of the MPC's parameters)."""
+
+    name = "linear MPC: joint-space |x - [q_des, 0]|_Q^2 + |u|_R^2, terminal Q_N"
+
+    def __init__(self, n: int, params: MPCParams):
+        self.n = n
+        self.w_q, self.w_r, self.w_qn = (np.diag(m) for m in cost_weights(n, params))
+
+    def _dx(self, x: np.ndarray, target: Target) -> np.ndarray:
+        return x - np.concatenate([target.ik.q, np.zeros(self.n)])
+
+    def stage(self, x: np.ndarray, ee: np.ndarray, u: np.ndarray, target: Target) -> float:
+        return float(self._dx(x, target) ** 2 @ self.w_q + u**2 @ self.w_r)
+
+    def terminal(self, x: np.ndarray, ee: np.ndarray, target: Target) -> float:
+        return float(self._dx(x, target) ** 2 @ self.w_qn)
 
 
 class Expert:
@@ -151,6 +196,10 @@ class Expert:
         self.mpc = mpc if mpc is not None else LinearMPC(robot.n, self.mpc_params)
         self.q_des: np.ndarray | None = None
 
+    def reset(self, target: Target) -> None:
+        """A new episode: aim at the target's IK answer (the MPC starts cold)."""
+        self.set_joint_target(target.ik.q)
+
     def set_joint_target(self, q_des: np.ndarray) -> None:
         self.q_des = np.asarray(q_des, dtype=float)
         self.mpc.reset()
@@ -164,7 +213,7 @@ class Expert:
     def act(self, sim: ArmSim) -> Decision:
         """One MPC decision at the simulation's current state."""
         if self.q_des is None:
-            raise RuntimeError("Expert.act called before set_target")
+            raise RuntimeError("Expert.act called before reset")
         x0 = sim.state()
         x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
         if self.torque_constraint:
@@ -175,150 +224,3 @@ class Expert:
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
         sim.last_solved = bool(sol.solved)  # what a stall diagnosis reads (mpc_infeasible)
         return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s)
-
-
-@dataclass
-class Trajectory:
-    """One expert episode; arrays are per control step (T = steps run)."""
-
-    states: np.ndarray  # (T, 2n) [q, qd] before the decision
-    targets: np.ndarray  # (T, 3)
-    actions: np.ndarray  # (T, n) MPC output u (zero where unsolved)
-    torques: np.ndarray  # (T, n) mean applied joint torque over the period
-    ee_pos: np.ndarray  # (T, 3) end-effector position before the decision
-    solved: np.ndarray  # (T,) bool
-    solve_time_s: np.ndarray  # (T,)
-    saturated: np.ndarray  # (T,) clamped (joint, substep) pairs
-    final_ee_pos: np.ndarray  # (3,) after the last step
-    final_error: float  # |p_des - final_ee_pos|
-    reached: bool  # ever inside the stop tolerance (2 cm by default)
-    unstable: bool
-    ik: IKResult
-    # why the episode ended outside the stall tolerance (1 cm): '' when it did not (see core/stall.py)
-    stop_reason: str = ""
-    stop_detail: str = ""
-    stop_step: int | None = None  # control step of the stall that ended the episode
-
-    def __len__(self) -> int:
-        return len(self.states)
-
-
-def run_expert_episode(
-    expert: Expert,
-    sim: ArmSim,
-    target: np.ndarray,
-    q0: np.ndarray,
-    qd0: np.ndarray | None = None,
-    steps: int = 150,
-    stop_tol: float | None = None,
-    reach_tol: float = 0.02,
-    ik: IKResult | None = None,
-    executed_noise: np.ndarray | None = None,
-    stall: StallParams | None = DEFAULT_STALL,
-) -> Trajectory:
-    """Run the expert from ``(q0, qd0)`` towards ``target``.
-
-    Args:
-        expert: the controller.
-        sim: the simulation (reset here).
-        target: Cartesian target (3,).
-        q0: initial joint angles.
-        qd0: initial joint velocities (zero when ``None``).
-        steps: control steps at most.
-        stop_tol: stop at the first step whose end-effector error is below this (the paper's
-            profile uses 0.02); run the full horizon when ``None``.
-        reach_tol: tolerance of the ``reached`` flag.
-        ik: an IK answer already computed for ``target`` (the samplers compute one).
-        executed_noise: ``(steps, n)`` added to the action the simulation executes (DART); the
-            recorded action stays the expert's clean action at the visited state.
-        stall: a stall (no progress for ``stall.window`` steps outside ``stall.tol``) with a
-            diagnosed cause (contact, joint limit, torque saturation, IK, MPC) ends the episode
-            with that reason; one without a cause (``no_progress``: e.g. DART noise holding the
-            arm near its target) runs on to the horizon; ``None`` runs on whatever happens.
-    """
-    n = expert.robot.n
-    target = np.asarray(target, dtype=float)
-    if ik is None:
-        ik = expert.set_target(target)
-    else:
-        expert.set_joint_target(ik.q)
-    sim.reset(q0, qd0)
-    states = np.zeros((steps, 2 * n))
-    actions = np.zeros((steps, n))
-    torques = np.zeros((steps, n))
-    ee = np.zeros((steps, 3))
-    solved = np.zeros(steps, dtype=bool)
-    solve_time = np.zeros(steps)
-    saturated = np.zeros(steps, dtype=np.int32)
-    reached, unstable, stopped, t = False, False, False, 0
-    monitor = EpisodeMonitor(expert.robot, ik.q, ik.converged, ik.residual, stall or StallParams(), sim.substeps)
-    for t in range(steps):
-        states[t] = sim.state()
-        ee[t] = sim.ee_pos()
-        err = float(np.linalg.norm(target - ee[t]))
-        reached |= err < reach_tol
-        if stop_tol is not None and err < stop_tol:
-            stopped = True
-            break
-        dec = expert.act(sim)
-        actions[t], solved[t], solve_time[t] = dec.u, dec.solved, dec.solve_time_s
-        info = sim.step(dec.u if executed_noise is None else dec.u + executed_noise[t])
-        torques[t], saturated[t] = info.torque, info.saturated
-        if info.unstable:
-            unstable = True
-            t += 1
-            break
-        if monitor.update(t, err, sim.data, info, dec.solved) and stall is not None:
-            if monitor.stall is not None and monitor.stall.reason != "no_progress":
-                t += 1  # blocked for a reason (contact, a joint limit, saturation, IK, MPC): stop here
-                break
-            # no progress and no cause (e.g. DART noise keeping the arm near the target): the
-            # episode goes on to the horizon, holding data is what it is for
-    else:
-        t = steps
-    final = sim.ee_pos()
-    final_error = float(np.linalg.norm(target - final))
-    reached |= final_error < reach_tol
-    why = monitor.result(0.0 if stopped else final_error, sim.data, "unstable simulation" if unstable else None)
-    return Trajectory(
-        states=states[:t],
-        targets=np.tile(target, (t, 1)),
-        actions=actions[:t],
-        torques=torques[:t],
-        ee_pos=ee[:t],
-        solved=solved[:t],
-        solve_time_s=solve_time[:t],
-        saturated=saturated[:t],
-        final_ee_pos=final,
-        final_error=final_error,
-        reached=reached,
-        unstable=unstable,
-        ik=ik,
-        stop_reason=why.reason,
-        stop_detail=why.detail,
-        stop_step=why.step,
-    )
-
-
-def label_states(
-    expert: Expert, sim: ArmSim, q_target: np.ndarray, states: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The expert's action at each of ``states (T, 2n)`` of one episode aiming at ``q_target``.
-
-    Used wherever a state the expert did not visit needs a label: DAgger (states the policy
-    visited), DART and relabelled noise (perturbed states). The MPC is reset once, then the
-    states are labelled in order (warm starts from the previous state's plan change iterations,
-    not the optimum), so the labels are a function of the episode alone.
-
-    Returns:
-        ``(actions (T, n), solved (T,) bool)``; an unsolved step has action 0 and ``solved=False``.
-    """
-    n = expert.robot.n
-    expert.set_joint_target(q_target)
-    actions = np.zeros((len(states), n))
-    solved = np.zeros(len(states), dtype=bool)
-    for t, x in enumerate(np.asarray(states, dtype=float)):
-        sim.reset(x[:n], x[n:])
-        dec = expert.act(sim)
-        actions[t], solved[t] = dec.u, dec.solved
-    return actions, solved

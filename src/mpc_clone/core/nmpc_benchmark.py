@@ -70,11 +70,8 @@ class _CpuTimed:
     def __init__(self, expert):
         self.expert, self.robot, self.cpu, self.iterations = expert, expert.robot, [], []
 
-    def set_target(self, p):
-        return self.expert.set_target(p)
-
-    def set_joint_target(self, q):
-        return self.expert.set_joint_target(q)
+    def reset(self, target):
+        return self.expert.reset(target)
 
     def act(self, sim):
         t0 = time.process_time()

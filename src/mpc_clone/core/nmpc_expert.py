@@ -1,11 +1,11 @@
-"""The nonlinear-MPC expert: a Cartesian target per episode, one NMPC solve per control step.
+"""The nonlinear-MPC expert (kind ``nmpc``): a Cartesian target per episode, one NMPC solve per step.
 
-Same shape as :class:`mpc_clone.core.expert.Expert` (``set_target`` / ``set_joint_target`` per
-episode, ``act(sim) -> Decision``, ``robot``), so :func:`mpc_clone.core.expert.run_expert_episode`
-runs it unchanged (:func:`run_nmpc_episode`), and :class:`NMPCExpertSpec` mirrors
-:class:`~mpc_clone.core.expert.ExpertSpec` (``make_sim``, ``make_expert``, ``to_dict`` /
-``from_dict``, ``fingerprint``). No IK runs at decision time: the NMPC's cost is the
-end-effector's Cartesian error through the forward kinematics in CasADi.
+It speaks the expert protocol of :mod:`mpc_clone.core.experts` (``reset(target)`` per episode
+aims at the target's Cartesian position, ``act(sim) -> Decision``), so every runner of the
+pipeline runs it unchanged, and :class:`NMPCExpertSpec` is a spec of that protocol
+(``make_sim``, ``make_expert``, ``to_dict`` / ``from_dict``, ``fingerprint``,
+``closed_loop_cost``: the NMPC's own stage and terminal costs). No IK runs at decision time: the
+NMPC's cost is the end-effector's Cartesian error through the forward kinematics in CasADi.
 
 The plant is :class:`~mpc_clone.core.sim.ArmSim` in the NMPC's actuation mode; the action ``u``
 (what a dataset stores and a policy clones) is, in the default ``bias`` mode, the joint torque
@@ -17,15 +17,17 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
 
 from mpc_clone.core.episodes import EpisodeSpec
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.expert import Decision, Trajectory, run_expert_episode
-from mpc_clone.core.nmpc import NMPC, NMPCParams, NMPCSolution
+from mpc_clone.core.experts.episode import Trajectory, run_expert_episode
+from mpc_clone.core.experts.protocol import Decision, Target
+from mpc_clone.core.ik import IKParams
+from mpc_clone.core.nmpc import NMPC, NMPC_ACTUATIONS, NMPCParams, NMPCSolution
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ArmSim
 from mpc_clone.core.stall import StallParams
@@ -48,6 +50,8 @@ class NMPCExpertSpec:
     control_period: float = 0.05
     friction_compensation: bool = True
 
+    kind: ClassVar[str] = EXPERT_KIND
+
     def __post_init__(self) -> None:
         if not self.control_period > 0:
             raise InputError(f"control period must be > 0 s, got {self.control_period}")
@@ -57,6 +61,23 @@ class NMPCExpertSpec:
     @property
     def actuation(self) -> str:
         return self.nmpc.actuation
+
+    @property
+    def ik(self) -> IKParams:
+        """The target sampler's IK (the NMPC itself runs none: its cost is Cartesian)."""
+        return IKParams()
+
+    @property
+    def label(self) -> str:
+        return f"NMPC ({self.nmpc.solver}, {self.nmpc.hessian} Hessian, {self.actuation})"
+
+    def with_actuation(self, actuation: str) -> NMPCExpertSpec:
+        if actuation not in NMPC_ACTUATIONS:
+            raise InputError(f"the NMPC models the actuation modes {NMPC_ACTUATIONS}, not {actuation!r}")
+        return replace(self, nmpc=replace(self.nmpc, actuation=actuation))
+
+    def closed_loop_cost(self, robot: Robot) -> NMPCCost:
+        return NMPCCost(robot, self.nmpc)
 
     def make_sim(self, robot: Robot) -> ArmSim:
         """The plant the NMPC's model describes."""
@@ -95,6 +116,30 @@ class NMPCExpertSpec:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+class NMPCCost:
+    """The NMPC's own objective on a closed-loop episode (:func:`mpc_clone.core.nmpc_ocp.transcribe`'s
+    ``stage_cost`` and ``terminal_cost``, in NumPy with the measured end-effector position):
+    ``w_p |p - p_des|^2 + w_v |qd|^2 + w_post |q - q_home|^2 + w_u |u|^2`` per step and
+    ``w_pN |p - p_des|^2 + w_vN |qd|^2`` at the end, ``p_des`` the target's position."""
+
+    name = "NMPC: Cartesian w_p |p - p_des|^2 + w_v |qd|^2 + w_post |q - q_home|^2 + w_u |u|^2, terminal w_pN, w_vN"
+
+    def __init__(self, robot: Robot, params: NMPCParams):
+        self.n, self.home, self.p = robot.n, robot.home.copy(), params
+
+    def stage(self, x: np.ndarray, ee: np.ndarray, u: np.ndarray, target: Target) -> float:
+        p, n = self.p, self.n
+        e = ee - target.position
+        value = p.position_weight * float(e @ e) + p.velocity_weight * float(x[n:] @ x[n:])
+        if p.posture_weight:
+            value += p.posture_weight * float(np.sum((x[:n] - self.home) ** 2))
+        return value + p.effort_weight * float(u @ u)
+
+    def terminal(self, x: np.ndarray, ee: np.ndarray, target: Target) -> float:
+        e, qd = ee - target.position, x[self.n :]
+        return self.p.terminal_position_weight * float(e @ e) + self.p.terminal_velocity_weight * float(qd @ qd)
+
+
 class NMPCExpert:
     """The NMPC controller of one arm; build it through :meth:`NMPCExpertSpec.make_expert`.
 
@@ -110,6 +155,10 @@ class NMPCExpert:
         self.p_des: np.ndarray | None = None
         self.last: NMPCSolution | None = None  # the last solve (plan, predicted states, status)
 
+    def reset(self, target: Target) -> None:
+        """A new episode aiming at the target's Cartesian position (the next solve starts cold)."""
+        self.set_target(target.position)
+
     def set_target(self, p_des: np.ndarray) -> None:
         """Aim at the Cartesian point ``p_des`` (3,); a new episode (the next solve starts cold)."""
         p_des = np.asarray(p_des, dtype=float)
@@ -123,10 +172,6 @@ class NMPCExpert:
         position ``fk(q_des)`` (the NMPC chooses its own joint path and final posture)."""
         self.set_target(self.robot.fk(np.asarray(q_des, dtype=float)))
 
-    def reset(self) -> None:
-        """Forget the warm start (the target stays)."""
-        self.mpc.reset()
-
     def torque_bounds(self, sim: ArmSim) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) of the applied joint torque the NMPC may plan with, from the actuators' interval
         at the simulation's current state (margin and frictionloss taken off)."""
@@ -136,7 +181,7 @@ class NMPCExpert:
     def act(self, sim: ArmSim) -> Decision:
         """One NMPC decision at the simulation's current state (zero when the solve failed)."""
         if self.p_des is None:
-            raise RuntimeError("NMPCExpert.act called before set_target")
+            raise RuntimeError("NMPCExpert.act called before reset")
         if sim.actuation != self.spec.actuation:
             raise InputError(
                 f"the NMPC models the {self.spec.actuation!r} plant but the simulation runs {sim.actuation!r}"
@@ -160,7 +205,7 @@ def run_nmpc_episode(
 ) -> Trajectory:
     """One closed-loop episode of the NMPC expert on ``spec`` (the same runner as the linear
     expert's; the sampler's IK answer is what the stall diagnosis compares joint errors with, and
-    the NMPC aims at its end-effector position, within the sampler's 0.1 mm of the target).
+    the NMPC aims at the target's Cartesian position).
 
     Args:
         expert: the NMPC expert.
