@@ -28,6 +28,8 @@ def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
     key = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker", "record_qpos", "expert")}
     key.pop("record_trajectories", None)
     key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__, format=CACHE_FORMAT)
+    if cfg.expert.kind != "linear":  # the NMPC's also names the CasADi build; the linear key stays as it was
+        key["expert_fingerprint"] = cfg.expert.fingerprint()
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from mpc_clone.core.episodes import PROTOCOLS, EpisodeSpec, episode_specs
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
@@ -39,7 +40,8 @@ class EvalConfig:
         steps: control steps per episode.
         seed: target/start seed.
         protocol: ``paper`` (start at q = 0) or ``random-start`` (random in-limit start).
-        expert: the plant (actuation, control period) and the expert that runs on it.
+        expert: the plant (actuation, control period) and the expert that runs on it (any kind:
+            its spec also gives the target sampler's IK settings and the cost's objective).
         tolerances: success tolerances in m.
         sampler: target sampler (``auto``: the paper's region on the paper's arm).
         workers: worker processes (1: in this process).
@@ -52,7 +54,7 @@ class EvalConfig:
     steps: int = 150
     seed: int = 0
     protocol: str = "paper"
-    expert: ExpertSpec = field(default_factory=ExpertSpec)
+    expert: ExpertSpecProtocol = field(default_factory=ExpertSpec)
     tolerances: tuple[float, ...] = TOLERANCES
     sampler: str = "auto"
     workers: int = 1

@@ -20,7 +20,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from mpc_clone.core.episodes import MIXTURE_STREAM, EpisodeSpec, episode_rng
-from mpc_clone.core.expert import Expert, ExpertSpec
+from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertProtocol, ExpertSpecProtocol
 from mpc_clone.core.observation import ObservationBuilder, obs_dim
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ArmSim
@@ -47,7 +48,8 @@ class Controller(Protocol):
 
 
 class ExpertController:
-    """The IK + MPC expert: one expert (MPC with its warm start) per episode of a batch.
+    """Any expert (its spec's kind: linear, NMPC, a user's): one expert, with whatever it keeps
+    between decisions (an MPC's warm start), per episode of a batch, reset with the episode's target.
 
     Args:
         robot: the arm.
@@ -57,17 +59,17 @@ class ExpertController:
 
     observation = None
 
-    def __init__(self, robot: Robot, spec: ExpertSpec | None = None):
+    def __init__(self, robot: Robot, spec: ExpertSpecProtocol | None = None):
         self.robot = robot
         self.spec = spec or ExpertSpec()
         self.name = "expert"
-        self._experts: list[Expert] = []
+        self._experts: list[ExpertProtocol] = []
 
     def reset(self, episodes: Sequence[EpisodeSpec]) -> None:
         while len(self._experts) < len(episodes):
             self._experts.append(self.spec.make_expert(self.robot))
         for expert, spec in zip(self._experts, episodes, strict=False):
-            expert.set_joint_target(spec.target.ik.q)
+            expert.reset(spec.target)
 
     def act(self, step: StepBatch) -> np.ndarray:
         out = np.zeros((len(step.sims), self.robot.n))
@@ -77,7 +79,7 @@ class ExpertController:
         return out
 
 
-def expert_factory(spec: ExpertSpec):
+def expert_factory(spec: ExpertSpecProtocol):
     """Picklable factory ``robot -> ExpertController`` for ``spec``."""
     from functools import partial
 

@@ -39,7 +39,7 @@ def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[o
     expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)
     out = []
     for spec in specs:
-        expert.set_joint_target(spec.target.ik.q)
+        expert.reset(spec.target)
         sim.reset(spec.q0, spec.qd0)
         states, ee = [], []
         for _ in range(cfg.steps):

@@ -32,8 +32,9 @@ class EpisodeResult:
     saturated: int
     ik_time_s: float
     action_bound_steps: int = 0  # steps at which the policy's output clamp bound (any joint)
-    # closed-loop cost on the MPC's own objective: sum of |x - x_ref|_Q^2 + |u|_R^2 over the
-    # steps plus |x_T - x_ref|_QN^2, x_ref = [q_des, 0], u the applied action; inf when failed
+    # closed-loop cost on the expert's own objective (its spec's closed_loop_cost; the linear
+    # MPC's: sum of |x - x_ref|_Q^2 + |u|_R^2 over the steps plus |x_T - x_ref|_QN^2, x_ref =
+    # [q_des, 0]; the NMPC's: its Cartesian stage and terminal costs), u the applied action; inf when failed
     cost: float = math.nan
     qpos: list[list[float]] | None = None  # (steps + 1, nq) when recorded
     # why the episode ended 1 cm or more from its target ('' otherwise; see core/stall.py), the
@@ -116,6 +117,7 @@ def summarize(
     warnings: int,
     latency: dict[str, float] | None,
     wall_time_s: float,
+    cost_objective: str = "",
 ) -> dict[str, Any]:
     finals = np.array([r.final_error for r in results])
     errors = [np.array(r.errors) for r in results]
@@ -148,6 +150,10 @@ def summarize(
         "seed": cfg.seed,
         "robot_sha256": robot.sha256,
         "expert_fingerprint": cfg.expert.fingerprint(),
+        # the expert the plant and the cost are its own of (kind, label, record)
+        "expert_kind": cfg.expert.kind,
+        "expert": {"label": cfg.expert.label, **cfg.expert.to_dict()},
+        "cost_objective": cost_objective,
         # success at eps: the end-effector error after the last step is below eps
         "success_rate": {k: successes[k] / n for k in tol_keys},
         "success_lower95": {k: wilson_lower(successes[k], n) for k in tol_keys},

@@ -19,7 +19,7 @@ from mpc_clone.core.evaluation.config import EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch, as_controller
 from mpc_clone.core.evaluation.latency import measure_latency
 from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, summarize
-from mpc_clone.core.mpc import cost_weights
+from mpc_clone.core.experts import ClosedLoopCost
 from mpc_clone.core.parallel import check_picklable, make_pool
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import EpisodeMonitor
@@ -28,16 +28,23 @@ ControllerFactory = Callable[[Robot], Any]
 
 
 def run_batch(
-    robot: Robot, controller: Controller, specs: list[EpisodeSpec], cfg: EvalConfig, ik_time: float
+    robot: Robot,
+    controller: Controller,
+    specs: list[EpisodeSpec],
+    cfg: EvalConfig,
+    ik_time: float,
+    cost_model: ClosedLoopCost | None = None,
 ) -> tuple[list[EpisodeResult], int]:
-    """Run the episodes of ``specs`` in lockstep; returns their results and MuJoCo's warning count."""
+    """Run the episodes of ``specs`` in lockstep; returns their results and MuJoCo's warning count.
+
+    Each episode's cost is on the expert's own objective (``cfg.expert.closed_loop_cost``, built
+    here unless given)."""
     n, steps, batch = robot.n, cfg.steps, len(specs)
     sims = [cfg.expert.make_sim(robot) for _ in specs]
     for sim, spec in zip(sims, specs, strict=True):
         sim.reset(spec.q0, spec.qd0)
     targets = np.array([s.target.position for s in specs])
-    x_ref = np.array([np.concatenate([s.target.ik.q, np.zeros(n)]) for s in specs])
-    w_q, w_r, w_qn = (np.diag(m) for m in cost_weights(n, cfg.expert.mpc))
+    cost_model = cost_model if cost_model is not None else cfg.expert.closed_loop_cost(robot)
     controller.reset(specs)
     # why an episode stops short (stall diagnosis); rollouts run on, reasons go to the results
     monitors = [EpisodeMonitor(robot, s.target.ik.q, s.target.ik.converged, s.target.ik.residual,
@@ -64,7 +71,6 @@ def run_batch(
         states = np.array([sim.state() for sim in sims])
         ee = np.array([sim.ee_pos() for sim in sims])
         errors[active, t] = np.linalg.norm(targets - ee, axis=1)[active]
-        dx = states - x_ref
         if traj is not None:
             traj["states"][active, t] = states[active]
             traj["ee_pos"][active, t] = ee[active]
@@ -72,7 +78,8 @@ def run_batch(
             if active[b]:
                 qpos[b].append(sims[b].data.qpos.tolist())
         if t == steps or not active.any():
-            cost[active] += (dx[active] ** 2) @ w_qn
+            for b in np.flatnonzero(active):
+                cost[b] += cost_model.terminal(states[b], ee[b], specs[b].target)
             break
         actions = controller.act(StepBatch(states, ee, sims, active.copy()))
         if bounds is not None:
@@ -84,7 +91,7 @@ def run_batch(
             if not np.all(np.isfinite(actions[b])):
                 failed[b], active[b] = f"non-finite action at step {t}", False
                 continue
-            cost[b] += float(dx[b] ** 2 @ w_q + actions[b] ** 2 @ w_r)
+            cost[b] += cost_model.stage(states[b], ee[b], actions[b], specs[b].target)
             info = sim.step(actions[b])
             saturated[b] += info.saturated
             if traj is not None:
@@ -134,8 +141,9 @@ def rollout(robot: Robot, controller: Controller, cfg: EvalConfig, indices: Sequ
     """Results of episodes ``indices`` (run in batches of ``cfg.batch_per_worker``)."""
     specs, ik_time = specs_for(robot, cfg, indices)
     results, warnings = [], 0
+    cost_model = cfg.expert.closed_loop_cost(robot)
     for start in range(0, len(specs), cfg.batch_per_worker):
-        res, w = run_batch(robot, controller, specs[start : start + cfg.batch_per_worker], cfg, ik_time)
+        res, w = run_batch(robot, controller, specs[start : start + cfg.batch_per_worker], cfg, ik_time, cost_model)
         results += res
         warnings += w
     return results, warnings
@@ -202,5 +210,6 @@ def evaluate(
     results.sort(key=lambda r: r.index)
     wall = time.perf_counter() - t0
     latency = measure_latency(robot, controller, cfg, latency_decisions) if latency_decisions > 0 else None
-    summary = summarize(name, controller.observation, robot, cfg, results, warnings, latency, wall)
+    objective = cfg.expert.closed_loop_cost(robot).name
+    summary = summarize(name, controller.observation, robot, cfg, results, warnings, latency, wall, objective)
     return EvalResult(summary, results)
