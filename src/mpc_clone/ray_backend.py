@@ -7,7 +7,9 @@ use it. Ray is imported inside the functions only: importing this module never s
 :func:`generate_ray` splits the episodes of a run into tasks; task ``i`` writes shard ``i`` of
 ``N`` with :func:`mpc_clone.core.generation.generate` (``shard=(i, N)``), in the existing file
 format, so a shard directory is read like any dataset (``mpc-clone check DIR``). Every task builds
-its own expert (CasADi functions and OSQP solvers do not pickle). Episode ``i`` depends only on
+its own expert (CasADi functions and OSQP solvers do not pickle); the driver builds it once first
+and lets it decide at the first episode's start, so a bad expert (a user's controller that cannot
+be imported, or decides nothing usable) is one error before Ray starts. Episode ``i`` depends only on
 ``(seed, i)``, so the per-step arrays equal a local run's of the same seed, whatever ``N`` and
 however many nodes.
 """
@@ -23,7 +25,15 @@ from typing import Any
 
 from mpc_clone.core.dataset import resume_mismatch
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.generation import DEFAULT_PROFILE, PROFILES, GenerateResult, generate, run_expert, run_header
+from mpc_clone.core.generation import (
+    DEFAULT_PROFILE,
+    PROFILES,
+    EpisodeMaker,
+    GenerateResult,
+    generate,
+    run_expert,
+    run_header,
+)
 
 # what every Ray worker process must see: one BLAS/torch thread per CPU Ray hands out, and Tune
 # trials left in the driver's working directory (relative paths stay what they were)
@@ -136,7 +146,7 @@ def generate_ray(
             resume the existing split is kept.
         resume: complete an interrupted run.
         profile: episode profile (name or :class:`~mpc_clone.core.generation.Profile`).
-        expert: the expert (:class:`~mpc_clone.core.expert.ExpertSpec`), the profile's by default.
+        expert: the expert (a spec of any kind, :mod:`mpc_clone.core.experts`), the profile's by default.
         address: Ray cluster address (local Ray when ``None``).
         on_progress: ``(shards done, shards)`` after each finished task.
     """
@@ -153,6 +163,8 @@ def generate_ray(
     have = existing_shards(out)
     if have is not None and not resume:
         raise InputError(f"{out} already holds shard files: use --resume to complete them, or a fresh --out")
+    spec = run_expert(prof, expert)
+    EpisodeMaker(robot, seed, prof, spec).preflight(0)  # the expert and the region, before Ray starts
     init_ray(address)
     import ray
 
@@ -161,7 +173,6 @@ def generate_ray(
         raise InputError(f"{out} holds a split into {have} shards; --tasks {tasks} differs")
     t0 = time.perf_counter()
     remote = ray.remote(num_cpus=1)(_shard_task)
-    spec = run_expert(prof, expert)
     refs, skipped_shards = [], 0
     for i in range(n):
         path = out / SHARD_NAME.format(i=i, n=n)

@@ -15,7 +15,10 @@ from pathlib import Path
 from mpc_clone.core.dataset import DatasetWriter, EpisodeRecord, dataset_header, header_json
 from mpc_clone.core.episodes import DART_STREAM, episode_rng, make_episode
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.expert import ExpertSpec, run_expert_episode
+from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol, preflight
+from mpc_clone.core.experts.episode import run_expert_episode
+from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
@@ -85,20 +88,30 @@ def shard_range(episodes: int, shard: tuple[int, int]) -> range:
 
 # ---------------------------------------------------------------------- one episode
 class EpisodeMaker:
-    """Builds the expert and simulation once; makes episode ``i`` on demand."""
+    """Builds the expert (any kind) and simulation once; makes episode ``i`` on demand."""
 
-    def __init__(self, robot: Robot, seed: int, profile: Profile, expert: ExpertSpec):
-        self.robot = robot
+    def __init__(self, robot: Robot, seed: int, profile: Profile, expert: ExpertSpecProtocol):
+        self.robot, self.spec = robot, expert
         self.expert = expert.make_expert(robot)
         self.sim = expert.make_sim(robot)
-        self.sampler = make_sampler(profile.sampler, self.expert.ik)
+        self.sampler = make_sampler(profile.sampler, IKSolver(robot, expert.ik))
         self.seed, self.profile = seed, profile
+
+    def episode(self, index: int):
+        p = self.profile
+        return make_episode(self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity)
+
+    def preflight(self, index: int) -> None:
+        """Episode ``index``'s target (a region this arm cannot reach fails here) and the expert's
+        first decision at its start (a user's controller that decides nothing usable fails here),
+        before any file exists."""
+        preflight(self.spec, self.robot, self.episode(index), self.expert, self.sim)
 
     def make(self, index: int) -> tuple[int, EpisodeRecord | None, dict]:
         """Episode ``index``: its record (``None`` when the profile drops it) and a summary
         (final error, stop reason and detail, target draws and rejections by reason)."""
         p = self.profile
-        spec = make_episode(self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity)
+        spec = self.episode(index)
         noise = None
         if p.dart_noise > 0:
             noise = episode_rng(self.seed, index, DART_STREAM).normal(0.0, p.dart_noise, (p.steps, self.robot.n))
@@ -192,12 +205,14 @@ class GenerateResult:
         return self.samples / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
 
-def run_expert(prof: Profile, expert: ExpertSpec | None) -> ExpertSpec:
+def run_expert(prof: Profile, expert: ExpertSpecProtocol | None) -> ExpertSpecProtocol:
     """The expert of a run: the one given, else the profile's (:data:`PROFILE_EXPERTS`)."""
     return expert or PROFILE_EXPERTS.get(prof.name, ExpertSpec())
 
 
-def run_header(robot: Robot, prof: Profile, spec: ExpertSpec, seed: int, episodes: int, shard: tuple[int, int]) -> dict:
+def run_header(
+    robot: Robot, prof: Profile, spec: ExpertSpecProtocol, seed: int, episodes: int, shard: tuple[int, int]
+) -> dict:
     """The header of the file a run writes (and that a resumed file must share, ``resume_mismatch``)."""
     return dataset_header(
         robot,
@@ -220,7 +235,7 @@ def generate(
     shard: tuple[int, int] = (0, 1),
     resume: bool = False,
     profile: Profile | str = DEFAULT_PROFILE,
-    expert: ExpertSpec | None = None,
+    expert: ExpertSpecProtocol | None = None,
     on_progress: Callable[[Progress], None] | None = None,
 ) -> GenerateResult:
     """Generate (or complete, with ``resume``) a dataset file.
@@ -234,8 +249,8 @@ def generate(
         shard: ``(I, N)``: this file holds the I-th of N contiguous blocks of episode indices.
         resume: complete an existing file (its header must match this run).
         profile: episode profile or its name (``"paper"``, ``"coverage"``).
-        expert: the plant and the expert (actuation, control period, MPC implementation, ...);
-            the profile's (:data:`PROFILE_EXPERTS`) when ``None``.
+        expert: the plant and the expert (any kind: linear, NMPC, a user's controller); the
+            profile's linear expert (:data:`PROFILE_EXPERTS`) when ``None``.
         on_progress: called after every episode.
     """
     prof = PROFILES[profile] if isinstance(profile, str) else profile
@@ -250,8 +265,8 @@ def generate(
         raise InputError(f"--dart-noise must be >= 0, got {prof.dart_noise}")
     indices = shard_range(episodes, shard)
     probe = EpisodeMaker(robot, seed, prof, spec)
-    if len(indices):  # pre-flight: a target region this arm cannot reach fails before any file exists
-        probe.sampler.sample(episode_rng(seed, indices[0]))
+    if len(indices):  # pre-flight: the region and the expert's first decision, before any file exists
+        probe.preflight(indices[0])
     header = run_header(robot, prof, spec, seed, episodes, shard)
     t0 = time.perf_counter()
     with DatasetWriter(out, header, resume=resume) as writer:

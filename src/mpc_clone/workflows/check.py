@@ -9,6 +9,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from mpc_clone.core.dataset import DatasetInfo, validate
+from mpc_clone.core.experts.registry import record_label
 from mpc_clone.workflows.generate import counts, rejection
 
 
@@ -36,6 +37,7 @@ def render_check(info: DatasetInfo, console: Console) -> None:
         ),
         ("profile", escape(f"{h['profile']}  {h['profile_params']}")),
         ("robot", f"{h['n_joints']} joints, sha256 {str(h['robot_sha256'])[:12]}…, site {h['site']}"),
+        ("expert", escape(record_label(h))),
         ("actuation", f"{h['actuation']}, control period {h['control_period']} s"),
         ("seed / planned", f"{h['seed']} / {h['episodes_planned']} episodes, shard {h['shard']}"),
         (

@@ -22,7 +22,8 @@ from rich.progress import (
 )
 
 from mpc_clone.core.errors import InputError, Interrupted, MpcCloneError
-from mpc_clone.core.expert import MPC_KINDS, ExpertSpec
+from mpc_clone.core.expert import MPC_KINDS
+from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.generation import (
     DEFAULT_PROFILE,
     PROFILE_EXPERTS,
@@ -57,13 +58,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " |u|<=50 constraints (complete: reproduces the paper's data); 'coverage' = random starts, full 150 steps,"
         " every episode, computed_torque, labels inside the actuator limits",
     )
-    p.add_argument("--actuation", choices=ACTUATION_MODES, default=None, help="override the profile's actuation mode")
+    options.add_expert_arguments(p)
+    p.add_argument(
+        "--actuation",
+        choices=ACTUATION_MODES,
+        default=None,
+        help="the plant's actuation mode (the labels' units); default: the profile's, for --expert nmpc 'bias' (its"
+        " nonlinear model)",
+    )
     p.add_argument(
         "--constraints",
         choices=CONSTRAINTS,
         default=None,
-        help="MPC constraint set: 'actuator' (applied torque within the limits) or 'paper' (|u|<=50 only);"
-        " default: the profile's",
+        help="the linear MPC's constraint set: 'actuator' (applied torque within the limits) or 'paper' (|u|<=50"
+        " only); default: the profile's",
     )
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (profile default 150)")
     p.add_argument("--init-margin", type=float, default=None, help="random starts: fraction of range kept free")
@@ -79,9 +87,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--mpc",
         choices=MPC_KINDS,
-        default="fast",
-        help="MPC implementation: 'fast' (condensed QP, ours), 'reference' (Opti('conic'), strict OSQP settings)"
-        " or 'paper' (the paper's Opti('conic') as it ran)",
+        default=None,
+        help="the linear MPC's implementation: 'fast' (condensed QP, ours, default), 'reference' (Opti('conic'),"
+        " strict OSQP settings) or 'paper' (the paper's Opti('conic') as it ran)",
     )
     p.add_argument(
         "--backend",
@@ -118,14 +126,24 @@ def profile_from_args(args: argparse.Namespace) -> Profile:
     return prof
 
 
-def expert_from_args(args: argparse.Namespace) -> ExpertSpec:
-    """The profile's plant and expert with the command line's overrides."""
-    changes: dict = {"mpc_impl": args.mpc}
-    if args.actuation is not None:
-        changes["actuation"] = args.actuation
+def expert_from_args(args: argparse.Namespace) -> ExpertSpecProtocol:
+    """The expert of the data (``--expert``, the profile's linear expert by default) with the
+    command line's overrides; a user's controller is imported here (a wrong path fails first)."""
+    linear = PROFILE_EXPERTS[args.profile]
+    kind = args.expert or "linear"
+    if kind != "linear":
+        given = [flag for flag, v in (("--mpc", args.mpc), ("--constraints", args.constraints)) if v is not None]
+        if given:
+            raise InputError(f"{given[0]} sets the linear expert's MPC, not --expert {kind}")
+    changes: dict = {}
+    if args.mpc is not None:
+        changes["mpc_impl"] = args.mpc
     if args.constraints is not None:
         changes["torque_constraint"] = args.constraints == "actuator"
-    return replace(PROFILE_EXPERTS[args.profile], **changes)
+    actuation = args.actuation
+    if actuation is None and kind not in ("linear", "nmpc"):  # a user's controller: the profile's plant
+        actuation = linear.actuation
+    return options.expert_from_args(args, replace(linear, **changes), actuation)
 
 
 def run(args: argparse.Namespace, console: Console) -> None:

@@ -11,6 +11,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from mpc_clone.core.errors import InputError
+from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol
+from mpc_clone.core.experts.registry import EXPERT_HELP, expert_spec, parse_options
 from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot
 
 REGION_HELP = (
@@ -35,6 +38,35 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
         help="actuated joints that are not the arm's (a gripper): 'hold' them where they start with their own"
         " actuator (default) or leave them 'free' (zero actuator force)",
     )
+
+
+def add_expert_arguments(p: argparse.ArgumentParser) -> None:
+    """``--expert``, ``--expert-options`` and ``--expert-option`` (see core/experts/registry.py)."""
+    p.add_argument("--expert", default=None, help=EXPERT_HELP)
+    p.add_argument(
+        "--expert-options",
+        default=None,
+        metavar="JSON",
+        help="the expert's settings as a JSON object: a user's factory's keyword arguments, NMPCParams fields for"
+        " nmpc (e.g. '{\"horizon\": 10}'), ExpertSpec/MPCParams/IKParams fields for linear",
+    )
+    p.add_argument(
+        "--expert-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="one setting of the expert (repeatable, after --expert-options; VALUE is JSON or a string)",
+    )
+
+
+def expert_from_args(
+    args: argparse.Namespace, linear: ExpertSpec | None = None, actuation: str | None = None
+) -> ExpertSpecProtocol:
+    """The ``--expert`` flags' spec (built, and for a user's controller imported, here: a wrong
+    path fails before any work). ``linear`` is the linear expert the other flags describe;
+    ``actuation`` the ``--actuation`` (each kind's default when None)."""
+    options = parse_options(args.expert_options, args.expert_option)
+    return expert_spec(args.expert or "linear", options, actuation, linear)
 
 
 def add_region_argument(p: argparse.ArgumentParser) -> None:

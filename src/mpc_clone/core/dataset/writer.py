@@ -33,7 +33,7 @@ from mpc_clone.core.dataset.schema import (
 from mpc_clone.core.robot import Robot
 
 if TYPE_CHECKING:  # an annotation only: the header reads the expert's plant and parameters
-    from mpc_clone.core.expert import ExpertSpec
+    from mpc_clone.core.experts import ExpertSpecProtocol
 
 # what a file must share with the run that resumes it
 RESUME_KEYS = ("schema_version", "robot_sha256", "seed", "origin", "round", "profile", "profile_params")
@@ -52,7 +52,7 @@ def resume_mismatch(attrs, header: dict) -> str | None:
 
 def dataset_header(
     robot: Robot,
-    expert: ExpertSpec,
+    expert: ExpertSpecProtocol,
     *,
     seed: int,
     origin: str,
@@ -67,7 +67,9 @@ def dataset_header(
 
     Args:
         robot: the arm (its :meth:`~mpc_clone.core.robot.Robot.header_attrs`).
-        expert: the plant and the expert that labelled the data.
+        expert: the plant and the expert that labelled the data (any kind; its record is
+            ``expert_params``, which :func:`mpc_clone.core.experts.registry.expert_spec_from_header`
+            reads back).
         seed: the run's seed.
         origin: one of :data:`ORIGINS`.
         profile: the generation profile's name (``relabel``, ``dagger`` for those writers).

@@ -69,6 +69,23 @@ def expert_spec_from_header(header: dict[str, Any]) -> ExpertSpecProtocol:
     return spec
 
 
+def record_label(header: dict[str, Any]) -> str:
+    """A line naming a record's expert without building it (a user's module is not imported)."""
+    try:
+        params = json.loads(str(header.get("expert_params") or "{}"))
+    except json.JSONDecodeError:
+        return "unreadable expert_params"
+    kind = params.get("kind", "linear")
+    if kind == "linear":
+        return f"linear MPC ({params.get('mpc_impl', 'fast')})"
+    if kind == "nmpc":
+        p = params.get("nmpc", {})
+        return f"NMPC ({p.get('solver', 'ipopt')}, {p.get('hessian', 'exact')} Hessian, horizon {p.get('horizon')})"
+    if kind == USER_KIND:
+        return f"{params.get('path')} {json.dumps(params.get('options', {}), sort_keys=True)}"
+    return f"unknown kind {kind!r}"
+
+
 def describe(spec: ExpertSpecProtocol) -> dict[str, Any]:
     """What an evaluation JSON records of its expert."""
     return {"kind": spec.kind, "label": spec.label, "fingerprint": spec.fingerprint(), "params": spec.to_dict()}
