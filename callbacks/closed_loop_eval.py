@@ -37,7 +37,7 @@ from mpc_clone.core.evaluation import (
     evaluate_with_expert,
 )
 from mpc_clone.core.evaluation.cache import evaluate_expert_cached
-from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.module_policy import ModulePolicy, load_checkpoint_policy
@@ -132,7 +132,7 @@ class ClosedLoopEvalCallback(Callback):
             steps=self.steps,
             seed=seed,
             protocol=self.protocol,
-            expert=ExpertSpec.from_header(header),
+            expert=expert_spec_from_header(header),
             tolerances=tuple(self.tolerances),
             workers=self.workers,
             record_qpos=self.render,

@@ -1,5 +1,5 @@
 """DAgger data collection: roll out a beta-mixture of expert and policy, label every visited state
-with the expert (the MPC is the oracle: the episode's IK target is known), write the labelled
+with the expert (the oracle, any kind: the episode's target and its IK answer are known), write the labelled
 episodes as a dataset file of origin ``dagger`` and round ``r``.
 
 Episode ``i`` of a round depends only on ``(seed, round, i)`` and the policy: its target and
@@ -24,7 +24,9 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation.config import EvalConfig
 from mpc_clone.core.evaluation.controllers import ExpertController, MixtureController, as_controller
 from mpc_clone.core.evaluation.rollout import chunks, run_batch
-from mpc_clone.core.expert import ExpertSpec, label_states
+from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol
+from mpc_clone.core.experts.episode import label_states
 from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.parallel import check_picklable, make_pool
 from mpc_clone.core.robot import Robot
@@ -43,7 +45,7 @@ class CollectConfig:
         protocol: how rollouts start: ``random-start`` (random in-limit states), ``paper`` (q = 0),
             or ``mixed`` (even episodes from q = 0, odd ones random).
         steps: control steps per rollout.
-        expert: the plant and the labelling expert (must be the dataset's).
+        expert: the plant and the labelling expert, any kind (must be the dataset's).
         sampler: target sampler.
         init_margin: random starts: fraction of each joint range kept free at both ends.
         init_velocity: random starts: bound of the initial joint velocities, rad/s.
@@ -57,7 +59,7 @@ class CollectConfig:
     beta: float
     protocol: str = "mixed"
     steps: int = 150
-    expert: ExpertSpec = field(default_factory=ExpertSpec)
+    expert: ExpertSpecProtocol = field(default_factory=ExpertSpec)
     sampler: str = "auto"
     init_margin: float = 0.1
     init_velocity: float = 0.5
@@ -119,7 +121,7 @@ def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[i
             continue
         states = res.states[:steps]
         t0 = time.perf_counter()
-        labels, solved = label_states(expert, sim, spec.target.ik.q, states)
+        labels, solved = label_states(expert, sim, spec.target, states)
         per_step = (time.perf_counter() - t0) / steps
         final = res.final_error
         records.append(

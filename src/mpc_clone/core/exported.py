@@ -50,13 +50,15 @@ def export_robot(folder: str | Path, site: str = "ee_site"):
     return Robot.from_header(json.loads(path.read_text()), site=site) if path.is_file() else None
 
 
-def manifest_expert(manifest: dict[str, Any], **override: Any):
-    """The expert (:class:`~mpc_clone.core.expert.ExpertSpec`) the exported policy was trained
-    against; manifests written before it was recorded state only the plant."""
-    from mpc_clone.core.expert import ExpertSpec
+def manifest_expert(manifest: dict[str, Any], actuation: str | None = None):
+    """The expert (a spec of any kind, :mod:`mpc_clone.core.experts`) the exported policy was
+    trained against, on the ``actuation`` mode when given; manifests written before the expert was
+    recorded state only the plant (the linear expert's)."""
+    from mpc_clone.core.experts.registry import expert_spec_from_dict
 
     plant = {k: manifest[k] for k in ("actuation", "control_period") if k in manifest}
-    return ExpertSpec.from_dict(manifest.get("expert", plant) | override)
+    spec = expert_spec_from_dict(manifest.get("expert", plant))
+    return spec.with_actuation(actuation) if actuation else spec
 
 
 def read_manifest(path: str | Path) -> tuple[dict[str, Any], Path]:

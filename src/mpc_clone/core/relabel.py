@@ -33,7 +33,9 @@ from mpc_clone.core.dataset import (
     validate,
 )
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.expert import ExpertSpec, label_states
+from mpc_clone.core.experts import ExpertSpecProtocol, check_action, target_of
+from mpc_clone.core.experts.episode import label_states
+from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
 
@@ -77,13 +79,21 @@ def perturb(robot: Robot, states: np.ndarray, cfg: RelabelConfig, src_seed: int,
     return out
 
 
-def relabel_episode(robot: Robot, expert_spec: ExpertSpec, rec: EpisodeRecord, cfg: RelabelConfig, copy: int, tools):
+def record_target(rec: EpisodeRecord):
+    """The target of a dataset episode: its Cartesian position and the IK answer it recorded."""
+    a = rec.attrs
+    return target_of(rec.targets[0], rec.q_target, bool(a.get("ik_converged", True)), float(a.get("ik_residual", 0.0)))
+
+
+def relabel_episode(
+    robot: Robot, expert_spec: ExpertSpecProtocol, rec: EpisodeRecord, cfg: RelabelConfig, copy: int, tools
+):
     """One perturbed, expert-labelled copy of ``rec``."""
     expert, sim = tools
     _, _, seed, index = rec.key
     states = perturb(robot, rec.states, cfg, seed, index, copy)
     t0 = time.perf_counter()
-    labels, solved = label_states(expert, sim, rec.q_target, states)
+    labels, solved = label_states(expert, sim, record_target(rec), states)
     per_step = (time.perf_counter() - t0) / len(states)
     ee = np.array([robot.fk(x[: robot.n]) for x in states])
     steps = len(states)
@@ -114,7 +124,7 @@ def relabel_episode(robot: Robot, expert_spec: ExpertSpec, rec: EpisodeRecord, c
 _W: dict[str, Any] = {}
 
 
-def _init(robot: Robot, spec: ExpertSpec, cfg: RelabelConfig) -> None:
+def _init(robot: Robot, spec: ExpertSpecProtocol, cfg: RelabelConfig) -> None:
     _W.update(robot=robot, spec=spec, cfg=cfg, tools=(spec.make_expert(robot), spec.make_sim(robot)))
 
 
@@ -143,17 +153,20 @@ def relabel(
 ) -> RelabelResult:
     """Write ``cfg.copies`` perturbed, relabelled copies of every demonstration of ``source``.
 
-    The robot and the expert are the source's (its header), so the copies aggregate with it.
+    The robot and the expert (any kind) are the source's (its header), so the copies aggregate
+    with it. The expert is built here first and labels the first perturbed state (a user's
+    controller that cannot be rebuilt, or decides nothing usable, fails before any file exists).
     """
-    from mpc_clone.core.expert import ExpertSpec
-
     info = validate(source)
     head = info.header
     robot = Robot.from_header(head)
-    spec = ExpertSpec.from_header(head)
+    spec = expert_spec_from_header(head)
     recs = [r for r in iter_episodes(source, check=False) if r.key[0] in cfg.sources]
     if not recs:
         raise DatasetError(f"{source}: no episodes of origin {cfg.sources} to perturb")
+    tools = (spec.make_expert(robot), spec.make_sim(robot))
+    first = perturb(robot, recs[0].states[:1], cfg, recs[0].key[2], recs[0].key[3], 1)
+    check_action(label_states(*tools, record_target(recs[0]), first)[0][0], robot.n, spec.label)
     params = {k: v for k, v in asdict(cfg).items() if k != "workers"}
     header = dataset_header(
         robot,
@@ -178,7 +191,6 @@ def relabel(
                 on_progress(written, len(jobs))
 
         if cfg.workers <= 1:
-            tools = (spec.make_expert(robot), spec.make_sim(robot))
             for rec, k in jobs:
                 consume(relabel_episode(robot, spec, rec, cfg, k, tools))
         else:

@@ -50,7 +50,9 @@ from gymnasium import spaces
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation.config import TOLERANCES, EvalConfig
 from mpc_clone.core.evaluation.rollout import specs_for
-from mpc_clone.core.expert import Expert, ExpertSpec
+from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertProtocol, ExpertSpecProtocol
+from mpc_clone.core.experts.registry import expert_spec_from_dict
 from mpc_clone.core.observation import ObservationBuilder, obs_dim
 from mpc_clone.core.robot import DEFAULT_SITE, Robot
 from mpc_clone.core.sim import ArmSim
@@ -68,14 +70,14 @@ def _as_robot(robot: Robot | str | Path | None, site: str) -> Robot:
     raise InputError(f"robot must be None (the paper's arm), an MJCF path or a Robot, got {type(robot).__name__}")
 
 
-def _as_expert(expert: ExpertSpec | dict | None) -> ExpertSpec:
+def _as_expert(expert: ExpertSpecProtocol | dict | None) -> ExpertSpecProtocol:
     if expert is None:
         return ExpertSpec()
-    if isinstance(expert, ExpertSpec):
-        return expert
     if isinstance(expert, dict):
-        return ExpertSpec.from_dict(expert)
-    raise InputError(f"expert must be None, an ExpertSpec or its dict, got {type(expert).__name__}")
+        return expert_spec_from_dict(expert)
+    if isinstance(expert, ExpertSpecProtocol):
+        return expert
+    raise InputError(f"expert must be None, an expert spec or its dict, got {type(expert).__name__}")
 
 
 def observation_names(robot: Robot) -> list[str]:
@@ -107,7 +109,7 @@ class ReachEnv(gym.Env):
         robot: the arm: ``None`` (the paper's), an MJCF path, or a :class:`~mpc_clone.core.robot.Robot`.
         protocol: ``paper`` (start at home, at rest) or ``random-start``, as ``mpc-clone evaluate``.
         steps: control steps per episode (truncation).
-        expert: the plant and expert (:class:`~mpc_clone.core.expert.ExpertSpec` or its dict; an
+        expert: the plant and expert (a spec of any kind, :mod:`mpc_clone.core.experts`, or its dict; an
             exported policy's is ``core.exported.manifest_expert(manifest)``); the default expert
             when ``None``.
         sampler: target region (``auto``: the paper's cylinder on the paper's arm, joint-space
@@ -125,7 +127,7 @@ class ReachEnv(gym.Env):
         robot: Robot | str | Path | None = None,
         protocol: str = "paper",
         steps: int = 150,
-        expert: ExpertSpec | dict | None = None,
+        expert: ExpertSpecProtocol | dict | None = None,
         sampler: str = "auto",
         tolerances: tuple[float, ...] = TOLERANCES,
         success_tolerance: float = 0.02,
@@ -152,7 +154,7 @@ class ReachEnv(gym.Env):
         self.episode = None  # the EpisodeSpec being run
         self._eval_seed: int | None = None
         self._next = 0
-        self._expert: Expert | None = None
+        self._expert: ExpertProtocol | None = None
         self._t = 0
         self._done = True
         self._errors: list[float] = []
@@ -207,7 +209,7 @@ class ReachEnv(gym.Env):
         self.sim = cfg.expert.make_sim(self.robot)  # a fresh simulation per episode, as the evaluator's
         self.sim.reset(spec.q0, spec.qd0)
         if self._expert is not None:
-            self._expert.set_joint_target(spec.target.ik.q)
+            self._expert.reset(spec.target)
         self._t, self._done = 0, False
         self._obs, error = self._observe()
         self._errors = [error]
@@ -246,13 +248,14 @@ class ReachEnv(gym.Env):
 
     # ------------------------------------------------------------------ the expert
     def expert_action(self) -> np.ndarray:
-        """The expert's action (IK once per target, MPC now) at the current state, in action units;
-        the same decision :class:`~mpc_clone.core.evaluation.ExpertController` takes in ``evaluate``."""
+        """The expert's action (any kind; the linear one: IK once per target, MPC now) at the current
+        state, in action units; the same decision :class:`~mpc_clone.core.evaluation.ExpertController`
+        takes in ``evaluate``."""
         if self.sim is None or self._done:
             raise RuntimeError("no episode is running: call reset() first")
         if self._expert is None:
             self._expert = self.config.expert.make_expert(self.robot)
-            self._expert.set_joint_target(self.episode.target.ik.q)
+            self._expert.reset(self.episode.target)
         return self._expert.act(self.sim).u.copy()
 
 

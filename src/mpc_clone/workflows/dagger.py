@@ -34,7 +34,8 @@ from mpc_clone.core.dataset import validate
 from mpc_clone.core.episodes import PROTOCOLS
 from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, evaluate
-from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol
+from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
 from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
@@ -123,7 +124,7 @@ class DaggerSettings:
         options.writable_dir(self.out, "--out")
 
 
-def validation_score(robot: Robot, ckpt: str, spec: ExpertSpec, s: DaggerSettings) -> dict[str, Any]:
+def validation_score(robot: Robot, ckpt: str, spec: ExpertSpecProtocol, s: DaggerSettings) -> dict[str, Any]:
     """Closed loop on the validation seed, each protocol: success per tolerance and the score."""
     per = {}
     for protocol in s.protocols:
@@ -216,7 +217,7 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
         what = summary(describe_difference(trained, robot)) if trained is not None else "their robot hashes differ"
         raise InputError(f"{s.checkpoint} was trained on another robot than --data {s.data} (checkpoint vs data:"
                          f" {what})")  # fmt: skip
-    spec = ExpertSpec.from_header(head)
+    spec = expert_spec_from_header(head)  # the oracle: the data's expert, any kind
     observation = str(meta.get("observation", "cartesian"))
     parent = ParentRun(s)
     try:
@@ -238,7 +239,7 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
 
 
 def _rounds(
-    console: Console, s: DaggerSettings, robot: Robot, spec: ExpertSpec, observation: str, labels: int, parent
+    console: Console, s: DaggerSettings, robot: Robot, spec: ExpertSpecProtocol, observation: str, labels: int, parent
 ) -> dict[str, Any]:
     out = Path(s.out)
     selected = {"round": 0, "checkpoint": s.checkpoint, "labels": labels}

@@ -46,7 +46,7 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
     from mpc_clone.callbacks.closed_loop_eval import eval_metrics
     from mpc_clone.core.dataset import validate
     from mpc_clone.core.evaluation import EvalConfig, evaluate_expert_cached
-    from mpc_clone.core.expert import ExpertSpec
+    from mpc_clone.core.experts.registry import expert_spec_from_header
     from mpc_clone.core.robot import Robot
     from mpc_clone.ray_backend import cluster_cpus
 
@@ -57,7 +57,7 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
         if name not in data:
             continue
         header = validate(data[name]).header
-        robot, spec = Robot.from_header(header), ExpertSpec.from_header(header)
+        robot, spec = Robot.from_header(header), expert_spec_from_header(header)
         out[name] = {}
         for n in sizes:
             cfg = EvalConfig(episodes=n, seed=0, protocol="paper", expert=spec, workers=min(2, cluster_cpus()))

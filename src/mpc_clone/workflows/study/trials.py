@@ -124,11 +124,11 @@ def lightning_trial(spec: dict[str, Any]) -> str:
 def _eval_policy(factory, header: dict, episodes: int, name: str):
     from mpc_clone.callbacks.closed_loop_eval import eval_metrics
     from mpc_clone.core.evaluation import EvalConfig, evaluate_with_expert
-    from mpc_clone.core.expert import ExpertSpec
+    from mpc_clone.core.experts.registry import expert_spec_from_header
     from mpc_clone.core.robot import Robot
 
     robot = Robot.from_header(header)
-    cfg = EvalConfig(episodes=episodes, seed=0, protocol="paper", expert=ExpertSpec.from_header(header), workers=1)
+    cfg = EvalConfig(episodes=episodes, seed=0, protocol="paper", expert=expert_spec_from_header(header), workers=1)
     res, _ = evaluate_with_expert(robot, factory, cfg, name=name, latency_decisions=0)
     return res, eval_metrics(res.summary)
 
