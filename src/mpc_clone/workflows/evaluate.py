@@ -21,8 +21,10 @@ from rich.table import Table
 
 from mpc_clone import paper
 from mpc_clone.core.errors import InputError, Interrupted
-from mpc_clone.core.evaluation import EvalConfig, EvalResult, evaluate, evaluate_with_expert, expert_factory
+from mpc_clone.core.evaluation import EvalConfig, EvalResult, evaluate, evaluate_with_expert, expert_factory, specs_for
 from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import preflight
+from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
 from mpc_clone.core.targets import parse_region
@@ -31,6 +33,7 @@ from mpc_clone.workflows import options
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, help="'expert', a checkpoint (.ckpt) written by fit, or an export")
+    options.add_expert_arguments(p)  # --policy expert: which expert (a policy's comes from its data)
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
@@ -67,6 +70,13 @@ def run(args: argparse.Namespace, console: Console) -> None:
         workers=args.workers,
         sampler=args.region or "auto",
     )  # checks the counts; the plant (actuation, control period) comes from the policy in run_evaluate
+    if args.policy == "expert":
+        cfg = replace(cfg, expert=options.expert_from_args(args, actuation=args.actuation))
+    elif args.expert or args.expert_options or args.expert_option:
+        raise InputError(
+            "--expert chooses the expert of --policy expert; a checkpoint's or an export's expert is the one its"
+            " data was labelled by (recorded in it)"
+        )
     if args.out:
         options.writable_file(args.out, "--out", overwrite=args.overwrite, hint=": pass --overwrite to replace it")
         if args.render:
@@ -147,9 +157,10 @@ def resolve_controller(
             options.refuse_other_robot(trained, meta.get("robot_sha256"), given, str(path), force_robot)
         robot = given or trained or Robot(None, site=site, **arm)
         if "actuation" in meta and "control_period" in meta:
-            spec = replace(ExpertSpec.from_header(meta), **override)
+            spec = expert_spec_from_header(meta)
+            spec = spec.with_actuation(actuation) if actuation else spec
         else:  # a checkpoint without its dataset header: the defaults
-            spec = ExpertSpec.from_dict({"actuation": actuation or DEFAULT_ACTUATION})
+            spec = ExpertSpec(actuation=actuation or DEFAULT_ACTUATION)
         return robot, partial(load_checkpoint_policy, str(path)), path.stem, spec
     raise InputError(
         f"--policy must be 'expert', a checkpoint (.ckpt) or an exported policy (a directory written by"
@@ -176,10 +187,13 @@ def run_evaluate(
         policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked
     )
     if spec is None:
-        spec = replace(cfg.expert, actuation=actuation) if actuation else cfg.expert
+        spec = cfg.expert.with_actuation(actuation) if actuation else cfg.expert
     cfg = replace(cfg, expert=spec, record_qpos=render)
     if factory is None:  # the expert, on the plant being evaluated
         factory = expert_factory(cfg.expert)
+    # the expert (evaluated, or the reference) decides once here first: a user's controller that
+    # cannot be built or decides nothing usable is one error before any episode
+    preflight(cfg.expert, robot, specs_for(robot, cfg, [0])[0][0])
     done = 0
     try:
         columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
@@ -257,7 +271,8 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
         caption="success at ε: error after the last step < ε (with its one-sided 95 % Wilson bound); first passage:"
         " error < ε at some step. The paper's rows are its own definition (2 cm: first passage with early stop;"
         " 3/5 cm: the error when the episode stopped), so they sit under first passage. Cost ratio: the episode's"
-        " cost on the MPC's objective over the expert's, median. Mean final error over the episodes that did not fail.",
+        " cost on the expert's own objective over the expert's, median. Mean final error over the episodes that"
+        " did not fail.",
     )
     table.add_column("controller", no_wrap=True)
     for t in tols:

@@ -1,7 +1,8 @@
 """A user's own controller as the expert (kind ``user``), named by import path.
 
-``--expert package.module:factory`` (imported) or ``--expert path/to/file.py:factory`` (loaded
-from the file), the way Lightning's ``class_path`` names a class. The factory is called as
+``--expert package.module:factory`` (imported: installed, or from the current directory) or
+``--expert path/to/file.py:factory`` (loaded from the file, which works from any directory and in
+every worker), the way Lightning's ``class_path`` names a class. The factory is called as
 ``factory(robot, **options)`` (``--expert-options``/``--expert-option``, recorded) and returns the
 controller: an object with
 
@@ -30,6 +31,7 @@ import hashlib
 import importlib
 import importlib.util
 import json
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -96,13 +98,27 @@ def _module(path: str) -> tuple[Any, Path]:
             _LOADED[key] = module
         return _LOADED[key], file
     try:
-        module = importlib.import_module(where)
+        module = _import(where)
     except Exception as exc:  # ModuleNotFoundError, or whatever the module raises on import
         raise ExpertError(f"expert {path}: cannot import {where!r} ({type(exc).__name__}: {exc})") from exc
     source = getattr(module, "__file__", None)
     if not source:
         raise ExpertError(f"expert {path}: module {where!r} has no source file to fingerprint")
     return module, Path(source)
+
+
+def _import(name: str) -> Any:
+    """``import name``; a package in the current directory too (as ``python -m`` and ``uvicorn
+    app:app`` find it), the directory appended to ``sys.path`` (so worker processes inherit it and
+    nothing installed is shadowed)."""
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        here = os.getcwd()
+        if exc.name != name.split(".")[0] or here in sys.path or "" in sys.path:
+            raise
+        sys.path.append(here)
+        return importlib.import_module(name)
 
 
 def resolve(path: str) -> tuple[Any, str]:
