@@ -35,7 +35,8 @@ from mpc_clone import __version__
 from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
-from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol
+from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported
 from mpc_clone.core.observation import JOINT_GOAL_MODES, goal_dim
 from mpc_clone.core.robot import Robot
@@ -126,7 +127,7 @@ def input_layout(observation: str, joints: list[str], window: int) -> list[str]:
     return names + goal
 
 
-def parity_episodes(robot: Robot, spec: ExpertSpec, module: BCPolicy, decisions: int) -> list[np.ndarray]:
+def parity_episodes(robot: Robot, spec: ExpertSpecProtocol, module: BCPolicy, decisions: int) -> list[np.ndarray]:
     """Observation sequences of real expert episodes (validation seed) in the policy's mode."""
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
     return expert_observations(expert_states(robot, cfg, decisions), str(module.hparams.observation), module.window)
@@ -151,7 +152,7 @@ def runtime_outputs(policy: Any, episodes: list[np.ndarray]) -> list[np.ndarray]
 
 def open_checkpoint(
     checkpoint: str | Path, out: Path, formats: tuple[str, ...]
-) -> tuple[dict[str, Any], BCPolicy, Robot, ExpertSpec]:
+) -> tuple[dict[str, Any], BCPolicy, Robot, ExpertSpecProtocol]:
     """The checkpoint's metadata, module, robot and expert, after refusing a non-empty or unwritable
     ``out`` or formats that are none or unknown (before any minutes of work)."""
     try:
@@ -163,11 +164,11 @@ def open_checkpoint(
     module = load_module(checkpoint).eval()
     if not meta.get("robot_mjcf"):
         raise ExportError(f"{checkpoint} does not record its robot (not written by `mpc-clone fit`)")
-    return meta, module, Robot.from_header(meta), ExpertSpec.from_header(meta)
+    return meta, module, Robot.from_header(meta), expert_spec_from_header(meta)
 
 
 def base_manifest(
-    name: str, arrays: dict[str, Any], observation: str, window: int, robot: Robot, spec: ExpertSpec,
+    name: str, arrays: dict[str, Any], observation: str, window: int, robot: Robot, spec: ExpertSpecProtocol,
     meta: dict[str, Any], checkpoint: str | Path, formats: tuple[str, ...],
 ) -> dict[str, Any]:  # fmt: skip
     """What every manifest states: input layout, units, clamp, files, robot, plant, provenance."""
@@ -200,7 +201,8 @@ def base_manifest(
         "joints": joints,
         "actuation": spec.actuation,
         "control_period": spec.control_period,
-        "expert": spec.to_dict(),
+        "expert": spec.to_dict(),  # any kind (no "kind" key: the linear expert)
+        "expert_fingerprint": spec.fingerprint(),
         "mlflow_run_id": meta.get("mlflow_run_id"),
         "dataset": meta.get("fingerprint"),
         "checkpoint": str(checkpoint),

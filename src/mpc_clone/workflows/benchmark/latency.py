@@ -9,7 +9,11 @@ interleaves every decision (each call after the others have evicted its caches: 
 A decision is, for the MPCs, one solve of the QP the
 expert meets at that state (ours with the torque rows; the paper's ``Opti("conic")`` formulation
 with box bounds and OSQP's default settings, as it ran); for a policy, one call of the runtime
-on a prebuilt observation (``[1, d]`` float32). ``--batch B`` instead times ``B`` observations
+on a prebuilt observation (``[1, d]`` float32). When the policy was trained against another expert
+than the linear one (the NMPC, a user's controller), the states are that expert's episodes and its
+row ``expert`` times its whole decision (``act``) at each of them, warm-started from the previous
+state of the same episode as in closed loop (the simulation set to the state before the clock
+starts); the MPC rows then solve the linear MPC's QPs at those states. ``--batch B`` instead times ``B`` observations
 per call and reports decisions per second (evaluation at scale).
 """
 
@@ -29,8 +33,9 @@ from rich.markup import escape
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import LATENCY_KEYS, expert_observations, expert_states, percentiles
 from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.exported import export_robot, is_exported, load_exported, manifest_expert, read_manifest
-from mpc_clone.core.mpc import LinearMPC
+from mpc_clone.core.mpc import LinearMPC, MPCParams
 from mpc_clone.core.mpc_reference import ReferenceMPC
 from mpc_clone.core.robot import Robot
 from mpc_clone.workflows import options
@@ -38,6 +43,7 @@ from mpc_clone.workflows import options
 ROWS = {
     "paper_mpc": "paper's MPC: Opti('conic'), box bounds, OSQP defaults",
     "fast_mpc": "fast MPC: condensed QP, torque rows (ours)",
+    "expert": "the expert trained against",
     "eager": "policy: eager PyTorch (LightningModule.step)",
     "torchscript": "policy: TorchScript (traced, frozen)",
     "onnx": "policy: ONNX Runtime (1 thread, sequential, all optimisations)",
@@ -45,7 +51,27 @@ ROWS = {
 }
 
 
-def _problems(robot: Robot, spec: ExpertSpec, states: list[tuple[Any, np.ndarray, np.ndarray]]):
+class _ExpertDecisions:
+    """The expert's decision at state ``i``: :meth:`prepare` (untimed) sets the simulation to it and
+    resets the expert at an episode's first state; the call is ``act``."""
+
+    def __init__(self, robot: Robot, spec: ExpertSpecProtocol, states: list[tuple[Any, np.ndarray, np.ndarray]]):
+        self.n, self.expert, self.sim = robot.n, spec.make_expert(robot), spec.make_sim(robot)
+        self.rows = [(k, ep.target, x) for k, (ep, xs, _) in enumerate(states) for x in xs]
+        self._episode = -1
+
+    def prepare(self, i: int) -> None:
+        k, target, x = self.rows[i]
+        if k != self._episode:
+            self.expert.reset(target)
+            self._episode = k
+        self.sim.reset(x[: self.n], x[self.n :])
+
+    def __call__(self, i: int):
+        return self.expert.act(self.sim)
+
+
+def _problems(robot: Robot, spec: ExpertSpecProtocol, states: list[tuple[Any, np.ndarray, np.ndarray]]):
     """The QP (x0, x_ref, torque map, lo, hi) the expert meets at each state."""
     sim = spec.make_sim(robot)
     out = []
@@ -107,11 +133,16 @@ def _bench(
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
     states = expert_states(robot, cfg, decisions + warmup)
     impls: dict[str, Any] = {}
+    labels = dict(ROWS)
     if batch == 1:  # the MPCs decide one state at a time: no rows (and no QPs to build) when batched
         problems = _problems(robot, spec, states)[: decisions + warmup]
-        fast, paper = LinearMPC(robot.n, spec.mpc), ReferenceMPC(robot.n, spec.mpc, settings="paper")
+        params = spec.mpc if spec.kind == "linear" else MPCParams(dt=spec.control_period)
+        fast, paper = LinearMPC(robot.n, params), ReferenceMPC(robot.n, params, settings="paper")
         impls["paper_mpc"] = lambda i: paper.solve(problems[i][0], problems[i][1])
         impls["fast_mpc"] = lambda i: fast.solve(*problems[i])
+        if spec.kind != "linear":  # the expert the policy clones, beside the policy
+            impls["expert"] = _ExpertDecisions(robot, spec, states)
+            labels["expert"] = f"the expert trained against: {spec.label}, one decision (act)"
     obs = None
     if manifest is not None:
         rows = expert_observations(states, manifest["observation"], int(manifest["window"]))
@@ -125,7 +156,7 @@ def _bench(
         for fmt in ("torchscript", "onnx", "numpy"):
             if (export_dir / manifest["files"].get(fmt, "-")).is_file():
                 impls[fmt] = load_exported(export_dir, fmt)
-        for name in [k for k in impls if k not in ("paper_mpc", "fast_mpc")]:
+        for name in [k for k in impls if k not in ("paper_mpc", "fast_mpc", "expert")]:
             runtime = impls[name]
             runtime.reset(batch)
             impls[name] = (lambda r: lambda i: r(obs[i]))(runtime)
@@ -142,7 +173,10 @@ def _bench(
     try:
         for start in range(0, total, block):
             for name, fn in impls.items():
+                prepare = getattr(fn, "prepare", None)
                 for i in range(start, min(start + block, total)):
+                    if prepare is not None:
+                        prepare(i)
                     t0 = time.perf_counter()
                     fn(i)
                     times[name][i] = time.perf_counter() - t0
@@ -156,10 +190,11 @@ def _bench(
         "rows": {},
         "states": f"expert episodes, seed {VALIDATION_SEED}",
         "policy": policy,
+        "expert": {"kind": spec.kind, "label": spec.label, "fingerprint": spec.fingerprint()},
     }
     for name, t in times.items():
         t = t[warmup:]
-        row = percentiles(t) | {"label": ROWS[name]}
+        row = percentiles(t) | {"label": labels[name]}
         if composed and name in ("numpy", "onnx", "torchscript"):  # not the same work per step
             row["label"] += " [IK cached per goal]" if name == "numpy" else " [IK every step]"
         if samples:
@@ -167,12 +202,14 @@ def _bench(
         if batch > 1:
             row["decisions_per_s"] = float(batch / t.mean())
         result["rows"][name] = row
-    base = result["rows"].get("paper_mpc"), result["rows"].get("fast_mpc")
+    base = result["rows"].get("paper_mpc"), result["rows"].get("fast_mpc"), result["rows"].get("expert")
     for row in result["rows"].values():
         if base[0]:
             row["paper_mpc_over_this_p50"] = base[0]["p50"] / row["p50"]
         if base[1]:
             row["fast_mpc_over_this_p50"] = base[1]["p50"] / row["p50"]
+        if base[2]:
+            row["expert_over_this_p50"] = base[2]["p50"] / row["p50"]
     policy_rows = {k: v for k, v in result["rows"].items() if k in ("torchscript", "onnx", "numpy")}
     if policy_rows:
         result["fastest_export"] = min(policy_rows, key=lambda k: policy_rows[k]["p50"])
@@ -240,6 +277,8 @@ def render_latency(console, result: dict[str, Any]) -> None:
     )
     cols = ["implementation", "p50 µs", "p95 µs", "p99 µs", "mean µs"]
     cols += ["decisions/s"] if batch > 1 else ["paper MPC / this (p50)", "fast MPC / this (p50)"]
+    versus_expert = any("expert_over_this_p50" in row for row in result["rows"].values())
+    cols += ["expert / this (p50)"] if versus_expert else []
     for c in cols:
         table.add_column(c, justify="left" if c == "implementation" else "right")
     for row in result["rows"].values():
@@ -249,6 +288,7 @@ def render_latency(console, result: dict[str, Any]) -> None:
         else:
             cells += [f"{row.get('paper_mpc_over_this_p50', float('nan')):.1f}x"]
             cells += [f"{row.get('fast_mpc_over_this_p50', float('nan')):.1f}x"]
+            cells += [f"{row['expert_over_this_p50']:.1f}x"] if versus_expert else []
         table.add_row(*cells)
     console.print(table)
 
