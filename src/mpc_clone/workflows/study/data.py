@@ -21,18 +21,23 @@ DATASETS = {
 }
 
 
-def make_datasets(work: Path, names: list[str], budget, robot: Robot, address: str | None, console: Console):
-    """Generate (or complete: always resumable) the datasets ``names`` under ``work/data``."""
+def make_datasets(
+    work: Path, names: list[str], budget, robot: Robot, address: str | None, console: Console, fidelity_expert=None
+):
+    """Generate (or complete: always resumable) the datasets ``names`` under ``work/data``; the
+    fidelity datasets (``coverage``, ``dart``) with ``fidelity_expert`` (the coverage profile's
+    linear expert when ``None``)."""
     paths = {}
     for name in names:
         profile_name, dart, field, seed = DATASETS[name]
         out = work / "data" / name
         profile = replace(PROFILES[profile_name], dart_noise=dart)
         episodes = int(getattr(budget, field))
+        expert = fidelity_expert if fidelity_expert is not None and name != "paper" else PROFILE_EXPERTS[profile_name]
         console.print(f"[bold]data[/] {name}: {episodes} {profile_name} episodes{' (DART 1.0)' if dart else ''}")
         run_generate_ray(
             console, robot, out=out, episodes=episodes, seed=seed, resume=out.exists(), profile=profile,
-            expert=PROFILE_EXPERTS[profile_name], address=address,
+            expert=expert, address=address,
         )  # fmt: skip
         paths[name] = str(out)
     return paths

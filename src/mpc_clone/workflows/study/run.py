@@ -176,7 +176,7 @@ def _run(s: StudySettings, state: dict[str, Any], parent: str, limit: int, t0: f
 
     work = s.work_dir
     try:  # the wall time of every segment of a killed, crashed or resumed study adds up in study.json
-        data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console)
+        data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console, s.fidelity_spec())
         experts = _expert_runs(s, data, parent, console)
         sizes = _train_sizes(data) if "fidelity" in s.parts else {}
         failed: list[str] = []

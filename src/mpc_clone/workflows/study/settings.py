@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 from mpc_clone.core.errors import InputError
 
@@ -133,6 +134,10 @@ class StudySettings:
         configs: subset of the Table III configs (default: all 12).
         budget: an explicit budget (``--budget.FIELD VALUE`` or a ``budget:`` mapping in ``--config``;
             fields not given keep the full study's values); overrides ``quick``.
+        fidelity_expert: the expert of the fidelity part's data (plain and DART), as ``generate
+            --expert``: ``linear`` (the default), ``nmpc`` or ``package.module:factory``; its trials,
+            their expert runs and DAgger's oracle take it from the data.
+        fidelity_expert_options: its settings, as ``--expert-options``.
         command: the command line, for the report.
     """
 
@@ -148,6 +153,8 @@ class StudySettings:
     max_concurrent: int | None = None
     configs: tuple[str, ...] = ARCHITECTURES
     budget: Budget | None = None
+    fidelity_expert: str = "linear"
+    fidelity_expert_options: dict[str, Any] = field(default_factory=dict)
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -161,6 +168,14 @@ class StudySettings:
             raise InputError(f"--runs must be >= 1, got {self.runs}")
         if self.max_concurrent is not None and self.max_concurrent < 1:
             raise InputError(f"--max-concurrent must be >= 1, got {self.max_concurrent}")
+        self.fidelity_spec()  # a wrong kind, path or option fails with the settings
+
+    def fidelity_spec(self):
+        """The fidelity data's expert (on the coverage profile's plant for the linear one)."""
+        from mpc_clone.core.experts.registry import expert_spec
+        from mpc_clone.core.generation import PROFILE_EXPERTS
+
+        return expert_spec(self.fidelity_expert, self.fidelity_expert_options, linear=PROFILE_EXPERTS["coverage"])
 
     @property
     def n_runs(self) -> int:
