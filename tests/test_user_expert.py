@@ -154,3 +154,14 @@ def test_expert_flags_with_a_checkpoint_are_refused(pipeline, capsys):
     _, ckpt, _ = pipeline
     assert main(["evaluate", "--policy", ckpt, "--expert", "nmpc", "--episodes", "1"]) == 2
     assert "--expert chooses the expert of --policy expert" in " ".join(capsys.readouterr().out.split())
+
+
+def test_benchmark_expert_times_the_controller_beside_the_linear_expert(capsys):
+    from mpc_clone.workflows.cli import main
+
+    argv = ["benchmark", "expert", "--episodes", "1", "--latency-episodes", "1"]
+    assert main([*argv, "--expert", f"{HERE}:factory", "--expert-episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert f"{HERE}:factory beside the linear expert: 2 paper-protocol episodes" in " ".join(out.split())
+    rows = [line for line in out.splitlines() if line.startswith(("…", "linear MPC"))]
+    assert len(rows) == 2 and rows[0].startswith("…ts.test_user_expert:factory")  # its plant is the linear default

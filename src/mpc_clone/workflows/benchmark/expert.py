@@ -7,6 +7,11 @@ default tolerances 1e-3) and a strict reference (torque rows, 1e-9, polishing). 
 ratio is the paper's MPC as it ran over ours. The success part runs the paper protocol (q = 0
 start, 150 control steps, final error after the last step) for each actuation mode on the same
 seeded targets.
+
+``--expert nmpc`` (or a user's controller, ``--expert package.module:factory``) adds that expert
+beside the linear one, on the first ``--expert-episodes`` of the same episodes: success, mean
+final error and its time per decision (wall and CPU of this process, p50 / p99), with the linear
+expert on the same plant and on its default one (:func:`mpc_clone.core.nmpc_benchmark.measure`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from mpc_clone.core.evaluation.latency import percentiles
 from mpc_clone.core.expert import Expert, ExpertSpec, run_expert_episode
 from mpc_clone.core.mpc import LinearMPC
 from mpc_clone.core.mpc_reference import ReferenceMPC
+from mpc_clone.core.nmpc_benchmark import HEADER, Measured, measure
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
 from mpc_clone.workflows import options
@@ -34,15 +40,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency-episodes", type=int, default=10, help="episodes whose QPs are replayed")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--actuation", choices=ACTUATION_MODES, default=DEFAULT_ACTUATION)
+    options.add_expert_arguments(p)
+    p.add_argument("--expert-episodes", type=int, default=20, help="episodes of --expert beside the linear expert")
 
 
 def run(args: argparse.Namespace, console) -> None:
     options.at_least(args.episodes, 1, "--episodes")
     options.at_least(args.latency_episodes, 1, "--latency-episodes")
+    options.at_least(args.expert_episodes, 1, "--expert-episodes")
     options.seed(args.seed)
     robot = options.robot_from_args(args)
+    other = options.expert_from_args(args) if args.expert not in (None, "linear") else None
     bench = bench_expert(robot, args.episodes, args.latency_episodes, args.seed, args.actuation)
     render_expert_benchmark(bench, console)
+    if other is not None:
+        rows = bench_beside(robot, other, args.expert_episodes, args.seed)
+        console.print(f"{other.label} beside the linear expert: {args.expert_episodes} paper-protocol episodes of"
+                      f" seed {args.seed}, 150 steps, one process", markup=False)  # fmt: skip
+        console.print("\n".join([HEADER, *(r.row() for r in rows)]), markup=False, highlight=False)
+
+
+def bench_beside(robot: Robot, spec, episodes: int, seed: int = 0) -> list[Measured]:
+    """``spec``'s closed-loop success and time per decision beside the linear expert's on its plant
+    and on the linear expert's default plant, on the same paper-protocol episodes."""
+    cfg = EvalConfig(episodes=episodes, seed=seed, expert=spec)
+    specs, _ = specs_for(robot, cfg, range(episodes))
+    name = spec.label if len(spec.label) <= 28 else "…" + spec.label[-27:]  # the table's column
+    runs = [(name, spec)]
+    for mode in dict.fromkeys((spec.actuation, DEFAULT_ACTUATION)):
+        runs.append((f"linear MPC, {mode}", ExpertSpec(actuation=mode)))
+    out = []
+    for name, s in runs:
+        sim = s.make_sim(robot)
+        out.append(measure(name, lambda s=s: s.make_expert(robot), lambda s=s: s.make_sim(robot), specs, cfg.steps,
+                           sim.substeps, robot.n))  # fmt: skip
+    return out
 
 
 class _RecordingMPC:
