@@ -74,6 +74,18 @@ def make_actless(robot):
     return object()
 
 
+class Counted(Hold):
+    acts = 0
+
+    def act(self, sim):
+        Counted.acts += 1
+        return super().act(sim)
+
+
+def make_counted(robot):
+    return Counted(robot, 4.0)
+
+
 class Costed(Hold):
     def stage_cost(self, x, ee, u, target):
         return float(np.sum((ee - target.position) ** 2))
@@ -251,3 +263,22 @@ def test_a_joint_goal_and_a_recorded_target(paper_robot, episode):
     np.testing.assert_allclose(goal.position, paper_robot.fk(q))
     rec = target_of(episode.target.position, q, converged=True, residual=1e-5)
     assert rec.ik.residual == 1e-5 and np.array_equal(rec.ik.q, q)
+
+
+def test_the_rollouts_of_a_slow_expert_are_computed_once(paper_robot, tmp_path, monkeypatch):
+    """The states the latency and parity checks replay: only the missing episodes are run."""
+    from mpc_clone.core.evaluation.config import EvalConfig
+    from mpc_clone.core.evaluation.latency import expert_states
+
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path))
+    cfg = EvalConfig(episodes=1, steps=5, seed=1000, expert=expert_spec(f"{HERE}:make_counted"))
+    Counted.acts = 0
+    first = expert_states(paper_robot, cfg, 10)
+    assert Counted.acts == 10 and len(first) == 2
+    more = expert_states(paper_robot, cfg, 15)
+    assert Counted.acts == 15 and len(more) == 3  # one more episode run, two read back
+    for (a, xa, pa), (b, xb, pb) in zip(first, more, strict=False):
+        assert a.index == b.index and np.array_equal(xa, xb) and np.array_equal(pa, pb)
+    assert len(list(tmp_path.glob("states-*.npz"))) == 1
+    expert_states(paper_robot, replace(cfg, expert=ExpertSpec()), 5)  # the linear expert: not kept
+    assert len(list(tmp_path.glob("states-*.npz"))) == 1

@@ -30,6 +30,12 @@ def cloned(tmp_path_factory):
     from mpc_clone.workflows.train_cli import cli_main
 
     tmp = tmp_path_factory.mktemp("nmpc")
+    with pytest.MonkeyPatch.context() as mp:  # the NMPC's rollouts for the parity check are cached
+        mp.setenv("MPC_CLONE_CACHE", str(tmp / "cache"))
+        return _clone(tmp, cli_main)
+
+
+def _clone(tmp, cli_main):
     data = tmp / "nmpc.h5"
     argv = ["generate", *NMPC, "--dart-noise", "0.5", "--out", str(data), "--episodes", "2", "--steps", "8"]
     assert main([*argv, "--seed", "0"]) == 0
@@ -73,9 +79,10 @@ def test_evaluate_the_clone_on_the_nmpcs_own_objective(cloned, tmp_path, monkeyp
     assert manifest["expert"]["kind"] == "nmpc" and manifest["action_units"].startswith("N*m")
 
 
-def test_latency_times_the_nmpc_beside_the_export(cloned):
+def test_latency_times_the_nmpc_beside_the_export(cloned, tmp_path, monkeypatch):
     from mpc_clone.workflows.benchmark.latency import bench_latency
 
+    monkeypatch.setenv("MPC_CLONE_CACHE", str(tmp_path / "cache"))
     _, _, export, _ = cloned
     result = bench_latency(str(export), decisions=20, warmup=5, block=10)
     rows = result["rows"]

@@ -66,6 +66,12 @@ def pipeline(tmp_path_factory):
     from mpc_clone.workflows.train_cli import cli_main
 
     tmp = tmp_path_factory.mktemp("user_expert")
+    with pytest.MonkeyPatch.context() as mp:  # the fit's closed-loop evaluation caches the controller's result
+        mp.setenv("MPC_CLONE_CACHE", str(tmp / "cache"))
+        return _pipeline(tmp, main, cli_main)
+
+
+def _pipeline(tmp, main, cli_main):
     data = tmp / "pd.h5"
     argv = ["generate", "--expert", f"{HERE}:factory", "--expert-option", "kp=40", "--out", str(data)]
     argv += ["--episodes", "6", "--steps", "20", "--seed", "0", "--workers", "2"]

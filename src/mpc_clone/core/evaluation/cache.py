@@ -11,7 +11,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from mpc_clone.core.evaluation.config import EvalConfig
+from mpc_clone.core.evaluation.config import EvalConfig, default_cache_dir
 from mpc_clone.core.evaluation.controllers import ExpertController, expert_factory
 from mpc_clone.core.evaluation.latency import LATENCY_KEYS, measure_latency
 from mpc_clone.core.evaluation.rollout import evaluate
@@ -31,10 +31,6 @@ def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
     if cfg.expert.kind != "linear":  # the NMPC's also names the CasADi build; the linear key stays as it was
         key["expert_fingerprint"] = cfg.expert.fingerprint()
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
-
-
-def default_cache_dir() -> Path:
-    return Path(os.environ.get("MPC_CLONE_CACHE", Path.home() / ".cache" / "mpc-clone"))
 
 
 def evaluate_expert_cached(

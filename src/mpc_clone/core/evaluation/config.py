@@ -7,8 +7,10 @@ start for every controller).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from mpc_clone.core.episodes import PROTOCOLS, EpisodeSpec, episode_specs
 from mpc_clone.core.errors import InputError
@@ -87,6 +89,11 @@ class EvalConfig:
     @property
     def initial(self) -> str:
         return PROTOCOLS[self.protocol]
+
+
+def default_cache_dir() -> Path:
+    """Where the expert's results and rollouts are kept (``MPC_CLONE_CACHE``, else ~/.cache/mpc-clone)."""
+    return Path(os.environ.get("MPC_CLONE_CACHE", Path.home() / ".cache" / "mpc-clone"))
 
 
 def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:

@@ -1,20 +1,25 @@
 """Per-decision latency at batch 1 on one thread, the same way for every controller.
 
 The states come from expert rollouts of the evaluation episodes (the same states for every
-controller). Each decision is ``controller.act`` on one replayed state, timed with
-``perf_counter``: for a policy that is building its observation and the forward pass, for the
-expert the torque bounds and the MPC solve. Episodes are replayed in order, so stateful policies
+controller; the rollouts of an expert other than the linear one, the NMPC or a user's controller,
+are computed once and kept in the cache directory, :func:`expert_states`). Each decision is
+``controller.act`` on one replayed state, timed with ``perf_counter``: for a policy that is
+building its observation and the forward pass, for the expert its whole decision (the linear
+expert's: the torque bounds and the MPC solve). Episodes are replayed in order, so stateful policies
 (a GRU's hidden state, a window's history) see the sequence they would see in closed loop.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
 import time
 
 import numpy as np
 
-from mpc_clone.core.evaluation.config import EvalConfig, specs_for
+from mpc_clone.core.evaluation.config import EvalConfig, default_cache_dir, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch
 from mpc_clone.core.robot import Robot
 
@@ -33,21 +38,54 @@ def percentiles(times_s: np.ndarray | list[float]) -> dict[str, float]:
 
 
 def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[object, np.ndarray, np.ndarray]]:
-    """``(spec, states (T, 2n), ee (T, 3))`` of enough expert episodes for ``decisions`` states."""
+    """``(spec, states (T, 2n), ee (T, 3))`` of enough expert episodes for ``decisions`` states.
+
+    Episode ``i`` depends on the episode alone (the expert is reset per episode), so the rollouts
+    of an expert other than the linear one (seconds per episode for the NMPC) are kept in the
+    cache directory, keyed by everything they depend on, and only missing episodes are run."""
     episodes = math.ceil(decisions / cfg.steps)
     specs, _ = specs_for(robot, cfg, range(episodes))
-    expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)
-    out = []
-    for spec in specs:
-        expert.reset(spec.target)
-        sim.reset(spec.q0, spec.qd0)
-        states, ee = [], []
-        for _ in range(cfg.steps):
-            states.append(sim.state())
-            ee.append(sim.ee_pos())
-            sim.step(expert.act(sim).u)
-        out.append((spec, np.array(states), np.array(ee)))
-    return out
+    path = None if cfg.expert.kind == "linear" else default_cache_dir() / f"states-{_states_key(robot, cfg)}.npz"
+    have_x, have_p = _read_states(path)
+    done = min(len(have_x), episodes)
+    xs, ps = list(have_x[:done]), list(have_p[:done])
+    if done < episodes:
+        expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)
+        for spec in specs[done:]:
+            expert.reset(spec.target)
+            sim.reset(spec.q0, spec.qd0)
+            states, ee = [], []
+            for _ in range(cfg.steps):
+                states.append(sim.state())
+                ee.append(sim.ee_pos())
+                sim.step(expert.act(sim).u)
+            xs.append(np.array(states))
+            ps.append(np.array(ee))
+        if path is not None and len(xs) > len(have_x):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, states=np.array(xs), ee=np.array(ps))
+            tmp.replace(path)
+    return [(spec, x, p) for spec, x, p in zip(specs, xs, ps, strict=True)]
+
+
+def _states_key(robot: Robot, cfg: EvalConfig) -> str:
+    from mpc_clone import __version__
+
+    key = {"robot": robot.sha256, "expert": cfg.expert.to_dict(), "fingerprint": cfg.expert.fingerprint()}
+    key.update(seed=cfg.seed, protocol=cfg.protocol, steps=cfg.steps, sampler=cfg.sampler, version=__version__)
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def _read_states(path) -> tuple[np.ndarray, np.ndarray]:
+    empty = np.zeros((0, 0, 0))
+    if path is None or not path.is_file():
+        return empty, empty
+    try:
+        with np.load(path) as f:
+            return f["states"], f["ee"]
+    except (OSError, ValueError, KeyError):  # a torn or foreign file: recompute
+        return empty, empty
 
 
 def expert_observations(
