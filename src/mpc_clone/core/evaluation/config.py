@@ -7,12 +7,15 @@ start for every controller).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from mpc_clone.core.episodes import PROTOCOLS, EpisodeSpec, episode_specs
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
+from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
@@ -39,7 +42,8 @@ class EvalConfig:
         steps: control steps per episode.
         seed: target/start seed.
         protocol: ``paper`` (start at q = 0) or ``random-start`` (random in-limit start).
-        expert: the plant (actuation, control period) and the expert that runs on it.
+        expert: the plant (actuation, control period) and the expert that runs on it (any kind:
+            its spec also gives the target sampler's IK settings and the cost's objective).
         tolerances: success tolerances in m.
         sampler: target sampler (``auto``: the paper's region on the paper's arm).
         workers: worker processes (1: in this process).
@@ -52,7 +56,7 @@ class EvalConfig:
     steps: int = 150
     seed: int = 0
     protocol: str = "paper"
-    expert: ExpertSpec = field(default_factory=ExpertSpec)
+    expert: ExpertSpecProtocol = field(default_factory=ExpertSpec)
     tolerances: tuple[float, ...] = TOLERANCES
     sampler: str = "auto"
     workers: int = 1
@@ -85,6 +89,11 @@ class EvalConfig:
     @property
     def initial(self) -> str:
         return PROTOCOLS[self.protocol]
+
+
+def default_cache_dir() -> Path:
+    """Where the expert's results and rollouts are kept (``MPC_CLONE_CACHE``, else ~/.cache/mpc-clone)."""
+    return Path(os.environ.get("MPC_CLONE_CACHE", Path.home() / ".cache" / "mpc-clone"))
 
 
 def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:

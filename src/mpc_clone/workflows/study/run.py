@@ -50,7 +50,7 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
     from mpc_clone.callbacks.closed_loop_eval import eval_metrics
     from mpc_clone.core.dataset import validate
     from mpc_clone.core.evaluation import EvalConfig, evaluate_expert_cached
-    from mpc_clone.core.expert import ExpertSpec
+    from mpc_clone.core.experts.registry import expert_spec_from_header
     from mpc_clone.core.robot import Robot
     from mpc_clone.ray_backend import cluster_cpus
 
@@ -61,7 +61,7 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
         if name not in data:
             continue
         header = validate(data[name]).header
-        robot, spec = Robot.from_header(header), ExpertSpec.from_header(header)
+        robot, spec = Robot.from_header(header), expert_spec_from_header(header)
         out[name] = {}
         for n in sizes:
             cfg = EvalConfig(episodes=n, seed=0, protocol="paper", expert=spec, workers=min(2, cluster_cpus()))
@@ -182,7 +182,7 @@ def _run(s: StudySettings, state: dict[str, Any], parent: str, limit: int, t0: f
 
     work = s.work_dir
     try:  # the wall time of every segment of a killed, crashed or resumed study adds up in study.json
-        data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console)
+        data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console, s.fidelity_spec())
         experts = _expert_runs(s, data, parent, console)
         sizes = _train_sizes(data) if "fidelity" in s.parts else {}
         failed: list[str] = []
