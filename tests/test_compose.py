@@ -104,10 +104,12 @@ def test_compose_and_export_of_one_checkpoint_both_stay_in_its_mlflow_run(two_li
     client = mlflow.MlflowClient(meta["mlflow_tracking_uri"], registry_uri=meta["mlflow_tracking_uri"])
     # both are MLflow models of the run (its Models column): "policy" and "composed"; the composed one registered
     outputs = client.get_run(meta["mlflow_run_id"]).outputs.model_outputs
-    names = {client.get_logged_model(o.model_id).name: o.model_id for o in outputs}
+    names: dict[str, set[str]] = {}  # the session's other compose tests log theirs on this run too
+    for o in outputs:
+        names.setdefault(client.get_logged_model(o.model_id).name, set()).add(o.model_id)
     assert {"policy", "composed"} <= set(names)
     mv = client.get_model_version("two-link-composed", "1")
-    assert mv.run_id == meta["mlflow_run_id"] and mv.source == f"models:/{names['composed']}"
+    assert mv.run_id == meta["mlflow_run_id"] and mv.source in {f"models:/{m}" for m in names["composed"]}
     for folder, kind in (("export", "mlp"), ("compose", "composed")):
         names = {a.path for a in client.list_artifacts(meta["mlflow_run_id"], folder)}
         assert f"{folder}/manifest.json" in names

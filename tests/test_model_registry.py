@@ -87,9 +87,16 @@ def test_the_model_is_on_the_run_and_in_the_registry(exported, registered, tmp_p
     assert json.loads(sig["params"])[0]["name"] == "reset"
     assert info.saved_input_example_info is not None
     assert info.metadata["mpc_clone"]["input_names"] == manifest["input_names"]
-    local = mlflow.artifacts.download_artifacts(
-        registered["model_uri"], dst_path=str(tmp_path), tracking_uri=exported["uri"]
-    )
+    before = mlflow.get_tracking_uri(), mlflow.get_registry_uri()
+    mlflow.set_tracking_uri(exported["uri"])  # a models:/ URI resolves in the process's stores (an earlier
+    mlflow.set_registry_uri(exported["uri"])  # test of this worker may have left others there)
+    try:
+        local = mlflow.artifacts.download_artifacts(
+            registered["model_uri"], dst_path=str(tmp_path), tracking_uri=exported["uri"]
+        )
+    finally:
+        mlflow.set_tracking_uri(before[0])
+        mlflow.set_registry_uri(before[1])
     files = {p.relative_to(local).as_posix() for p in Path(local).rglob("*") if p.is_file()}
     want = {"MLmodel", "input_example.json", "code/numpy_policy.py", "pyfunc_policy.py"}
     want |= {f"artifacts/export/{f}" for f in ("manifest.json", "robot.json", "policy.npz", "policy.onnx", "policy.pt")}

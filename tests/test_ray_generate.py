@@ -55,6 +55,15 @@ class InProcessRay:
     def get(done: list) -> list:
         return list(done)
 
+    class util:  # noqa: N801 (the names generate_ray reads to record a shard's node)
+        @staticmethod
+        def get_node_ip_address() -> str:
+            return "127.0.0.1"
+
+    @staticmethod
+    def get_runtime_context():
+        return type("Context", (), {"get_node_id": staticmethod(lambda: "in-process")})()
+
 
 @pytest.fixture(params=["in_process", pytest.param("ray", marks=[pytest.mark.slow, pytest.mark.xdist_group("ray")])])
 def backend(request, monkeypatch):
