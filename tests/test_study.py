@@ -44,14 +44,15 @@ def study_in_process(monkeypatch):
 
     state = {"interrupt_after": None, "ran": []}
 
-    def local_datasets(work, names, budget, robot, address, console):
+    def local_datasets(work, names, budget, robot, address, console, fidelity_expert=None):
         paths = {}
         for name in names:
             profile, dart, field, seed = data.DATASETS[name]
             out = work / "data" / f"{name}.h5"
+            fidelity = fidelity_expert is not None and name != "paper"
             run_generate(console, robot, out=out, episodes=int(getattr(budget, field)), seed=seed, workers=1,
                          resume=out.exists(), profile=replace(PROFILES[profile], dart_noise=dart),
-                         expert=PROFILE_EXPERTS[profile])  # fmt: skip
+                         expert=fidelity_expert if fidelity else PROFILE_EXPERTS[profile])  # fmt: skip
             paths[name] = str(out)
         return paths
 
