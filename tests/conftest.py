@@ -226,7 +226,7 @@ def fitted_checkpoint(tiny_dataset, tmp_path_factory):
 
     Every fit logs into one session store; the checkpoints are shared: copy one before changing it.
     """
-    from mpc_clone.workflows.train_cli import cli_main, config_path
+    from mpc_clone.workflows.train import cli_main, config_path
 
     tmp = tmp_path_factory.mktemp("fitted")
     uri = f"sqlite:///{tmp}/mlflow.db"

@@ -19,7 +19,7 @@ be written, Ctrl-C (a real SIGINT to the process group of ``generate`` and ``eva
 file, a policy on another robot (another arm, a longer forearm), export from another directory and
 with MLflow down, an interrupted export, ``compose --out`` a file, ``dagger --betas 1.5`` and a
 missing ``--config``, MLflow runs of interrupted commands (KILLED), ``benchmark train --epochs 0``,
-and a genuine bug. The four fit/test/validate rows are the Lightning wing's (tests/test_train_cli.py).
+and a genuine bug. The four fit/test/validate rows are the Lightning wing's (tests/test_train.py).
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ import pytest
 import torch
 
 from mpc_clone.workflows.cli import main
-from mpc_clone.workflows.train_cli import cli_main
+from mpc_clone.workflows.train import cli_main
 
 CONFIG = str(Path(__file__).parent.parent / "configs" / "mlp_small.yaml")
 TINY = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1"]

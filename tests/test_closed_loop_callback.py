@@ -6,7 +6,7 @@ from pathlib import Path
 import mlflow
 
 from mpc_clone.callbacks import ClosedLoopEvalCallback
-from mpc_clone.workflows.train_cli import cli_main
+from mpc_clone.workflows.train import cli_main
 
 CONFIG = Path(__file__).parent.parent / "configs" / "mlp_deep.yaml"
 

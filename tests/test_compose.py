@@ -14,7 +14,7 @@ from mpc_clone.core.generation import PROFILES, generate
 from mpc_clone.core.ik_data import ik_pairs
 from mpc_clone.lightning_modules.components.ik_head import discover_branches, fit_branch_ik
 from mpc_clone.workflows.compose import compose
-from mpc_clone.workflows.train_cli import cli_main, config_path
+from mpc_clone.workflows.train import cli_main, config_path
 
 
 def test_branches_are_the_components_where_the_ik_solution_jumps():

@@ -8,7 +8,7 @@ from rich.console import Console
 from mpc_clone.core.dataset import iter_episodes, validate
 from mpc_clone.workflows.cli import main
 from mpc_clone.workflows.dagger import DaggerSettings, run_dagger
-from mpc_clone.workflows.train_cli import config_path
+from mpc_clone.workflows.train import config_path
 
 CONFIG = config_path("mlp_small")
 

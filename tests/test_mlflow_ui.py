@@ -11,7 +11,7 @@ import pytest
 
 from mpc_clone.core.dataset import validate
 from mpc_clone.tracking import EXPERIMENT_KIND_TAG, MODEL_TRAINING_KIND, ensure_experiment
-from mpc_clone.workflows.train_cli import cli_main
+from mpc_clone.workflows.train import cli_main
 
 CONFIG = str(Path(__file__).parent.parent / "configs" / "mlp_small.yaml")
 TINY = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1"]

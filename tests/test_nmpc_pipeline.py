@@ -27,7 +27,7 @@ TINY += ["--trainer.callbacks.latency_decisions", "0", "--checkpoint.monitor", "
 @pytest.fixture(scope="module")
 def cloned(tmp_path_factory):
     """NMPC data with DART noise (2 episodes x 8 steps), a 1-epoch fit on it, its export."""
-    from mpc_clone.workflows.train_cli import cli_main
+    from mpc_clone.workflows.train import cli_main
 
     tmp = tmp_path_factory.mktemp("nmpc")
     with pytest.MonkeyPatch.context() as mp:  # the NMPC's rollouts for the parity check are cached

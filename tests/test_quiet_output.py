@@ -10,7 +10,7 @@ from pathlib import Path
 
 from lightning.pytorch.callbacks import RichModelSummary
 
-from mpc_clone.workflows.train_cli import LIGHTNING_OWN_WARNINGS, cli_main
+from mpc_clone.workflows.train import LIGHTNING_OWN_WARNINGS, cli_main
 
 CONFIG = str(Path(__file__).parent.parent / "configs" / "mlp_small.yaml")
 TINY = ["--trainer.callbacks.every_n_epochs", "null", "--trainer.callbacks.episodes", "2"]
@@ -74,7 +74,7 @@ def _leafspec_warnings() -> list[warnings.WarningMessage]:
 
 
 def test_the_filters_end_with_the_cli(tiny_dataset, tmp_path):
-    from mpc_clone.workflows.train_cli import lightning_notices_filtered
+    from mpc_clone.workflows.train import lightning_notices_filtered
 
     with warnings.catch_warnings():
         warnings.resetwarnings()  # a user's Python, not pytest's ignore list (pyproject.toml filters this one)

@@ -49,7 +49,7 @@ def _client(uri: str):
 def fitted(tiny_dataset, tmp_path_factory):
     """A tiny MLP_Small checkpoint (joint_error input) whose run is in a temporary SQLite store."""
     from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
-    from mpc_clone.workflows.train_cli import cli_main, config_path
+    from mpc_clone.workflows.train import cli_main, config_path
 
     root = tmp_path_factory.mktemp("registry_cli")
     uri = f"sqlite:///{root}/mlflow.db"

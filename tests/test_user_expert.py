@@ -63,7 +63,7 @@ def _lines(text: str) -> list[str]:
 def pipeline(tmp_path_factory):
     """generate (2 workers) -> fit on it: the data, the checkpoint, the tmp directory."""
     from mpc_clone.workflows.cli import main
-    from mpc_clone.workflows.train_cli import cli_main
+    from mpc_clone.workflows.train import cli_main
 
     tmp = tmp_path_factory.mktemp("user_expert")
     with pytest.MonkeyPatch.context() as mp:  # the fit's closed-loop evaluation caches the controller's result

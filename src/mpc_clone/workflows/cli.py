@@ -36,7 +36,7 @@ class Command:
 
     ``kind`` ``argparse``: the module has ``add_arguments(parser)`` and ``run(args, console)``;
     ``settings``: ``main(argv, console)`` reads the arguments itself from a settings dataclass
-    (jsonargparse, ``--config FILE``); ``lightning``: LightningCLI (``workflows/train_cli.py``).
+    (jsonargparse, ``--config FILE``); ``lightning``: LightningCLI (``workflows/train.py``).
     """
 
     name: str
@@ -58,7 +58,7 @@ COMMANDS = (
     Command("study", "study.command", "the paper's whole study on Ray Tune, beside its numbers (docs/RESULTS.md)",
             "settings"),
     Command("demo", "demo", "the main job: data, MLP_Deep fit, closed-loop evaluation (see README)", "settings"),
-    *(Command(name, "train_cli", f"LightningCLI {name} (see `mpc-clone {name} --help`)", "lightning")
+    *(Command(name, "train", f"LightningCLI {name} (see `mpc-clone {name} --help`)", "lightning")
       for name in ("fit", "validate", "test", "predict")),
 )  # fmt: skip
 BY_NAME = {c.name: c for c in COMMANDS}

@@ -140,7 +140,7 @@ def validation_score(robot: Robot, ckpt: str, spec: ExpertSpecProtocol, s: Dagge
 
 def _fit(s: DaggerSettings, paths: list[str], r: int, parent: str | None, observation: str, init: str | None) -> str:
     from mpc_clone.workflows.fit_command import fit_command
-    from mpc_clone.workflows.train_cli import cli_main
+    from mpc_clone.workflows.train import cli_main
 
     tags = {"dagger_round": str(r)} | ({"mlflow.parentRunId": parent} if parent else {})
     args = fit_command(

@@ -97,7 +97,7 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
     from mpc_clone.tracking import default_tracking_uri
     from mpc_clone.workflows.evaluate import render_table
     from mpc_clone.workflows.fit_command import fit_command
-    from mpc_clone.workflows.train_cli import cli_main, config_path
+    from mpc_clone.workflows.train import cli_main, config_path
 
     robot = s.check()
     t0 = time.perf_counter()

@@ -39,7 +39,7 @@ def fit_command(
     callbacks: Sequence[str] = (),
     extra: Sequence[str] = (),
 ) -> list[str]:
-    """The ``fit`` arguments (for :func:`~mpc_clone.workflows.train_cli.cli_main`); ``None`` leaves
+    """The ``fit`` arguments (for :func:`~mpc_clone.workflows.train.cli_main`); ``None`` leaves
     an option at its config's value.
 
     Args:

@@ -65,7 +65,7 @@ def _checkpoint_of(spec: dict[str, Any], key: str) -> tuple[str, Any]:
 def fit_args(spec: dict[str, Any]) -> list[str]:
     """The ``fit`` command line of a Lightning trial."""
     from mpc_clone.workflows.fit_command import fit_command
-    from mpc_clone.workflows.train_cli import config_path
+    from mpc_clone.workflows.train import config_path
 
     configs = [config_path(spec["model"])]
     if spec["recipe"] in ("paper", "study"):
@@ -103,7 +103,7 @@ def fit_args(spec: dict[str, Any]) -> list[str]:
 def lightning_trial(spec: dict[str, Any]) -> str:
     import logging
 
-    from mpc_clone.workflows.train_cli import cli_main
+    from mpc_clone.workflows.train import cli_main
 
     logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     cli = cli_main(fit_args(spec))
@@ -181,7 +181,7 @@ def dagger_trial(spec: dict[str, Any]) -> str:
     from rich.console import Console
 
     from mpc_clone.workflows.dagger import DaggerSettings, run_dagger
-    from mpc_clone.workflows.train_cli import config_path
+    from mpc_clone.workflows.train import config_path
 
     ckpt, bc_run = _checkpoint_of(spec, spec["from_key"])
     out = Path(spec["work"]) / "dagger" / spec["key"].replace("/", "_")

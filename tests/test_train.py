@@ -17,7 +17,7 @@ from lightning.pytorch.callbacks import RichProgressBar
 
 from mpc_clone.lightning_modules.checkpoint_io import load_module
 from mpc_clone.workflows.cli import main
-from mpc_clone.workflows.train_cli import cli_main, config_path
+from mpc_clone.workflows.train import cli_main, config_path
 
 CONFIG_DIR = Path(__file__).parent.parent / "configs"
 BASE = CONFIG_DIR / "base.yaml"
