@@ -26,7 +26,11 @@ def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the demo's checkpoints go to ./checkpoints (the configs' root)
     args = ["demo", "--data", str(tmp_path / "demo.h5"), "--episodes", "12", "--max-epochs", "1"]
     args += ["--eval-episodes", "4", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db", "--workers", "1"]
+    import torch
+
+    threads = torch.get_num_threads()
     assert main(args) == 0
+    assert torch.get_num_threads() == threads  # the fit's one thread (--fit-threads) is not left behind
     out = capsys.readouterr().out
     assert "paper: MPC expert" in out and "MLP (joint_error)" in out and "expert (same episodes)" in out
     assert (tmp_path / "demo.h5").is_file() and list((tmp_path / "checkpoints").glob("*/best*.ckpt"))
@@ -38,6 +42,8 @@ def test_bad_robot_is_one_clear_error(tmp_path, capsys):
     assert main(["demo", "--robot", str(bad), "--episodes", "1"]) == 2
     out = capsys.readouterr().out
     assert "no site named 'ee_site'" in out and "Traceback" not in out
+    assert main(["demo", "--fit-threads", "0", "--data", str(tmp_path / "d.h5")]) == 2
+    assert "--fit-threads must be" in capsys.readouterr().out and not (tmp_path / "d.h5").exists()
 
 
 def test_console_script_is_installed():

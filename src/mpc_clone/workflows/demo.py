@@ -39,6 +39,9 @@ class DemoSettings:
         batch_size: training batch (512 with lr 0.003: 4x fewer steps than the base config's 64,
             the same closed loop, README "The demo").
         lr: AdamW's learning rate.
+        fit_threads: PyTorch threads of the fit (1: the expert's reference episodes run on the other
+            core meanwhile; with that core busy, 3 epochs took 18-23 s on 1 thread and 57-63 s on
+            2 on the 2-core machine the recipe was measured on).
         eval_episodes: closed-loop episodes of the final evaluation (report seed 0).
         observation: the policy's input; joint_error ([q, qd, q_des - q], IK once per target) is
             the recipe measured best in closed loop (README "Fidelity"), cartesian the paper's.
@@ -58,6 +61,7 @@ class DemoSettings:
     max_epochs: int = 15
     batch_size: int = 512
     lr: float = 0.003
+    fit_threads: int = 1
     eval_episodes: int = 200
     observation: str = "joint_error"
     experiment: str = "demo"
@@ -69,7 +73,7 @@ class DemoSettings:
 
     def check(self) -> Robot:
         """Every value and the dataset's place, before any work; returns the robot."""
-        for flag in ("episodes", "workers", "max_epochs", "eval_episodes", "batch_size"):
+        for flag in ("episodes", "workers", "max_epochs", "eval_episodes", "batch_size", "fit_threads"):
             options.at_least(getattr(self, flag), 1, f"--{flag.replace('_', '-')}")
         options.seed(self.seed)
         options.non_negative(self.dart_noise, "--dart-noise")
@@ -92,6 +96,8 @@ def main(argv: list[str], console: Console) -> None:
 
 
 def run_demo(console: Console, s: DemoSettings) -> dict:
+    import torch
+
     from mpc_clone.callbacks import ClosedLoopEvalCallback
     from mpc_clone.core import interrupts
     from mpc_clone.tracking import default_tracking_uri
@@ -123,12 +129,16 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
         extra=["--model.init_args.optimizer.init_args.lr", str(s.lr), "--checkpoint.monitor", "null",
                "--trainer.callbacks.expert_ahead", "true"],
     )  # fmt: skip
+    threads = torch.get_num_threads()
+    torch.set_num_threads(s.fit_threads)
     try:
         cli = cli_main(args)
     except (KeyboardInterrupt, SystemExit) as exc:
         if not interrupts.was_interrupt(exc):
             raise
         raise Interrupted(f"the data {path} is kept; run the demo again to fit (its data is reused)") from exc
+    finally:
+        torch.set_num_threads(threads)
     t_fit = time.perf_counter() - t0 - t_data
 
     console.rule("[bold]3/3 closed loop (best checkpoint, same episodes as the expert)")
