@@ -22,6 +22,11 @@ INITIAL_MODES = ("zero", "random")
 # generation, evaluation, the random choices of mixture controllers (DAgger's beta), and the
 # noise DART adds to the executed action
 DATA_STREAM, EVAL_STREAM, MIXTURE_STREAM, DART_STREAM = 0, 1, 2, 3
+# `mpc-clone certify`: its episodes (targets, starts) and the on-policy state it labels per episode.
+# A stream of their own, which no other command draws from (4: relabel noise, 5: IK-training
+# targets), so a certificate's episodes are fresh for any seed: never those of generation, DART,
+# DAgger, the validation seed of model selection or any `evaluate` run
+CERTIFY_STREAM, CERTIFY_STATE_STREAM = 21, 22
 # random starts are redrawn (at most this often) while the arm would start in contact
 MAX_START_DRAWS = 100
 

@@ -11,6 +11,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+from mpc_clone.core.episodes import EVAL_STREAM
 from mpc_clone.core.evaluation.config import EvalConfig, default_cache_dir
 from mpc_clone.core.evaluation.controllers import ExpertController, expert_factory
 from mpc_clone.core.evaluation.latency import LATENCY_KEYS, measure_latency
@@ -27,6 +28,8 @@ def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
 
     key = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker", "record_qpos", "expert")}
     key.pop("record_trajectories", None)
+    if cfg.stream == EVAL_STREAM:  # the evaluation stream's keys stay what they were before streams were chosen
+        key.pop("stream")
     key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__, format=CACHE_FORMAT)
     if cfg.expert.kind != "linear":  # the NMPC's also names the CasADi build; the linear key stays as it was
         key["expert_fingerprint"] = cfg.expert.fingerprint()

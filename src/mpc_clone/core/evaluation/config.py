@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mpc_clone.core.episodes import PROTOCOLS, EpisodeSpec, episode_specs
+from mpc_clone.core.episodes import EVAL_STREAM, PROTOCOLS, EpisodeSpec, episode_specs
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts import ExpertSpecProtocol
@@ -50,6 +50,8 @@ class EvalConfig:
         batch_per_worker: episodes run in lockstep per batch (results do not depend on it).
         record_qpos: keep the full ``qpos`` per step of the first this-many episodes (videos).
         record_trajectories: keep every episode's states and applied actions (DAgger).
+        stream: the random stream of the episodes (:mod:`mpc_clone.core.episodes`): the
+            evaluation stream, or ``CERTIFY_STREAM`` for `mpc-clone certify`'s fresh episodes.
     """
 
     episodes: int = 1000
@@ -63,6 +65,7 @@ class EvalConfig:
     batch_per_worker: int = 100
     record_qpos: int = 0
     record_trajectories: bool = False
+    stream: int = EVAL_STREAM
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -99,4 +102,4 @@ def default_cache_dir() -> Path:
 def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:
     """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s)."""
     sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
-    return episode_specs(robot, sampler, cfg.seed, indices, cfg.initial)
+    return episode_specs(robot, sampler, cfg.seed, indices, cfg.initial, stream=cfg.stream)
