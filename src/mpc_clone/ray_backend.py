@@ -206,3 +206,29 @@ def generate_ray(
         skipped_shards=skipped_shards,
         nodes={n: sorted(r["shard"] for r in results if r["node"] == n) for n in sorted({r["node"] for r in results})},
     )
+
+
+def ray_mapper(address: str | None = None, actors: int | None = None):
+    """A ``mapper(init, initargs, fn, jobs)`` that runs ``fn(job)`` on Ray actors, each of which
+    ran ``init(*initargs)`` once (its own policy and expert: solvers do not pickle), and yields the
+    outputs in the order of ``jobs``; ``actors`` at most (default: the cluster's CPUs). The local
+    worker pool's contract (:func:`mpc_clone.core.certify.run_certify`), on a local Ray or a cluster."""
+
+    def mapper(init, initargs, fn, jobs):
+        init_ray(address)
+        import ray
+        from ray.util import ActorPool
+
+        @ray.remote(num_cpus=1)
+        class Worker:
+            def __init__(self):
+                init(*initargs)
+
+            def run(self, job):
+                return fn(job)
+
+        n = max(1, min(len(jobs), actors or cluster_cpus(), cluster_cpus()))
+        pool = ActorPool([Worker.remote() for _ in range(n)])
+        yield from pool.map(lambda actor, job: actor.run.remote(job), jobs)
+
+    return mapper
