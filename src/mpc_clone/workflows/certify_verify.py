@@ -38,7 +38,7 @@ def read_certificate(path: str) -> dict[str, Any]:
 
 def run_verify(args: argparse.Namespace, console: Console) -> None:
     from mpc_clone.core.certify import statement_problems
-    from mpc_clone.workflows.certify import fingerprints, resolve
+    from mpc_clone.workflows.certify_setup import fingerprints, resolve
 
     options.at_least(args.rerun, 0, "--rerun")
     if args.policy is None:
@@ -65,7 +65,7 @@ def run_verify(args: argparse.Namespace, console: Console) -> None:
         + (f"; {cert['action_error']['statement']}" if cert.get("action_error") else "")
     )
     if args.rerun:
-        from mpc_clone.workflows.certify import run_episodes
+        from mpc_clone.workflows.certify_setup import run_episodes
 
         if cert.get("action_error") is not None:  # the labels' warm start is the certificate's
             args.warm_start = str(cert["action_error"]["samples"]["warm_start"])
