@@ -290,3 +290,49 @@ def test_missing_policy_and_bad_certificates(tmp_path, capsys):
     assert "not an mpc-clone certificate" in capsys.readouterr().out
     assert main(["certify", "--verify", str(tmp_path / "none.json"), "expert"]) == 2
     assert "not found" in capsys.readouterr().out
+
+
+def test_ctrl_c_ends_certify_with_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import mpc_clone.core.certify.run as run
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run, "certify_chunk", interrupted)
+    out = tmp_path / "c.json"
+    assert main(["certify", "expert", *TINY, "--out", str(out)]) == 130
+    text = capsys.readouterr().out
+    assert "interrupted: certify stopped after 0 of 2 episodes; nothing written" in " ".join(text.split())
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------- an export; Ray
+def test_an_export_folder_is_certified_and_verified_like_a_checkpoint(fitted_checkpoint, tmp_path, capsys):
+    """The export's folder is hashed file by file; its manifest's run gets no artifact from a store
+    that is not there (one line says so, nothing is created)."""
+    from mpc_clone.workflows.export import export
+
+    fitted = fitted_checkpoint("mlp_small", "joint_error")
+    folder = tmp_path / "policy"
+    export(fitted.last, folder, parity_decisions=60, log_to_mlflow=False)
+    out = tmp_path / "cert.json"
+    assert main(["certify", str(folder), *TINY, "--out", str(out), "--tracking-uri", f"sqlite:///{tmp_path}/no.db"]) == 0
+    assert "not logged to MLflow" in capsys.readouterr().out and not (tmp_path / "no.db").exists()
+    cert = json.loads(out.read_text())
+    assert cert["policy"]["kind"] == "export" and cert["fingerprints"]["dataset_fingerprint"]
+    assert main(["certify", "--verify", str(out), str(folder), "--workers", "1", "--rerun", "1"]) == 0
+    (folder / "notes.txt").write_text("a file more")
+    assert main(["certify", "--verify", str(out), str(folder), "--workers", "1"]) == 2
+    assert "is not the policy of" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
+def test_ray_actors_give_the_local_episodes_and_samples(ray_local, paper_robot):
+    from mpc_clone.ray_backend import ray_mapper
+
+    cfg = EvalConfig(episodes=4, steps=8, batch_per_worker=2)
+    local = run_certify(paper_robot, _offset_expert, cfg, warm_start=2)
+    remote = run_certify(paper_robot, _offset_expert, cfg, warm_start=2, mapper=ray_mapper(actors=2))
+    assert [r.final_error for r in remote.results] == [r.final_error for r in local.results]
+    assert [s.abs_error for s in remote.samples] == [s.abs_error for s in local.samples]
