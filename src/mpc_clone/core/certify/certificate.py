@@ -102,11 +102,16 @@ def action_claim(samples: dict[str, Any], eps: float, delta: float, units: str) 
 
     # a joint without a static torque limit is null (no figure); a missing decision is unbounded
     du, dt = array("abs_error", math.inf), array("torque_error", math.nan)
+    n, needed = len(samples["abs_error"]), episodes_needed(eps, delta)
+    asked = eps
+    if 0 < n < needed:  # too few states for eps: the smallest level n states support (the largest value)
+        eps = clopper_pearson_upper(0, n, delta) * (1 + 1e-9)
     inf_u = _bound_dict(du.max(axis=1) if du.size else du, eps, delta)
     inf_t = _bound_dict(np.where(np.isnan(dt), -np.inf, dt).max(axis=1) if dt.size else dt, eps, delta)
     claim = {
         "method": ACTION_METHOD,
-        "states": len(samples["abs_error"]),
+        "states": n,
+        "level": eps,  # the bounds are on the (1 - level) quantile: eps, or what n states support
         "unsolved_labels": int(sum(not s for s in samples["solved"])),
         "units": units,
         "inf_norm": inf_u,
@@ -119,15 +124,13 @@ def action_claim(samples: dict[str, Any], eps: float, delta: float, units: str) 
     eta = (inf_u or {}).get("eta")
     eta_t = (inf_t or {}).get("eta")
     if eta is None:
-        claim["statement"] = (
-            f"none: {claim['states']} states are fewer than the {episodes_needed(eps, delta)} an order statistic needs"
-            f" for eps {eps:g} at confidence {1 - delta:g}"
-        )
+        claim["statement"] = "none: no on-policy state was labelled"
     else:
         torque = f" ({eta_t:.4g} of the torque limit)" if eta_t is not None and math.isfinite(eta_t) else ""
+        fewer = f" ({n} states: eps {asked:g} needs {needed})" if eps != asked else ""
         claim["statement"] = (
-            f"|u_pi - u_MPC|_inf <= {eta:.4g} {units}{torque} on at least {1 - eps:g} of on-policy states with"
-            f" confidence {1 - delta:g}"
+            f"|u_pi - u_MPC|_inf <= {eta:.4g} {units}{torque} on at least {1 - eps:.4g} of on-policy states with"
+            f" confidence {1 - delta:g}{fewer}"
         )
     return claim
 
