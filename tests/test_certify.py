@@ -316,7 +316,8 @@ def test_an_export_folder_is_certified_and_verified_like_a_checkpoint(fitted_che
     folder = tmp_path / "policy"
     export(fitted.last, folder, parity_decisions=60, log_to_mlflow=False)
     out = tmp_path / "cert.json"
-    assert main(["certify", str(folder), *TINY, "--out", str(out), "--tracking-uri", f"sqlite:///{tmp_path}/no.db"]) == 0
+    store = ["--tracking-uri", f"sqlite:///{tmp_path}/no.db"]
+    assert main(["certify", str(folder), *TINY, "--out", str(out), *store]) == 0
     assert "not logged to MLflow" in capsys.readouterr().out and not (tmp_path / "no.db").exists()
     cert = json.loads(out.read_text())
     assert cert["policy"]["kind"] == "export" and cert["fingerprints"]["dataset_fingerprint"]

@@ -32,6 +32,7 @@ class EpisodeResult:
     saturated: int
     ik_time_s: float
     action_bound_steps: int = 0  # steps at which the policy's output clamp bound (any joint)
+    fallback_steps: int = 0  # a guarded controller's: steps at which its expert decided (core/evaluation/guard.py)
     # closed-loop cost on the expert's own objective (its spec's closed_loop_cost; the linear
     # MPC's: sum of |x - x_ref|_Q^2 + |u|_R^2 over the steps plus |x_T - x_ref|_QN^2, x_ref =
     # [q_des, 0]; the NMPC's: its Cartesian stage and terminal costs), u the applied action; inf when failed
@@ -179,6 +180,9 @@ def summarize(
         "saturated_substeps": int(sum(r.saturated for r in results)),
         # control steps at which a policy's output clamp (the training labels' range) bound
         "action_bound_steps": int(sum(r.action_bound_steps for r in results)),
+        # a guarded controller's: control steps its expert decided, and the episodes where it did
+        "fallback_steps": int(sum(r.fallback_steps for r in results)),
+        "fallback_episodes": int(sum(r.fallback_steps > 0 for r in results)),
         "ik_time_us_per_target": float(results[0].ik_time_s * 1e6) if results else 0.0,
         "latency_us": {k: latency[k] for k in LATENCY_KEYS} if latency else None,
         "latency_decisions": latency.get("decisions") if latency else None,

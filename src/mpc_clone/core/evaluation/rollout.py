@@ -102,6 +102,7 @@ def run_batch(
             else:
                 monitors[b].update(t, errors[b, t], sim.data, info, sim.last_solved)
     warnings = sum(int(w.number) for sim in sims for w in sim.data.warning)
+    fallbacks = getattr(controller, "fallback_steps", None)  # a guard's: steps its expert decided, per episode
     results = []
     for b, spec in enumerate(specs):
         e = errors[b]
@@ -122,6 +123,7 @@ def run_batch(
                 failed=failed[b],
                 saturated=int(saturated[b]),
                 action_bound_steps=int(bound_steps[b]),
+                fallback_steps=int(fallbacks[b]) if fallbacks is not None else 0,
                 ik_time_s=ik_time,
                 cost=float(cost[b]) if ok else math.inf,
                 stop_reason=why.reason,
