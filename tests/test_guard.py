@@ -112,3 +112,41 @@ def test_bad_guard_settings_are_one_error():
         GuardParams(checks=("oracle",))
     with pytest.raises(InputError, match="window >= 1"):
         GuardParams(window=0)
+
+
+# ---------------------------------------------------------------------- through the commands
+def test_evaluate_and_certify_with_the_guard(fitted_checkpoint, tmp_path, capsys):
+    import json
+
+    from mpc_clone.workflows.cli import main
+
+    ckpt = fitted_checkpoint("mlp_small", "joint_error").last
+    out = tmp_path / "e.json"
+    argv = ["evaluate", "--policy", ckpt, "--episodes", "2", "--steps", "40", "--workers", "1", "--guard", "default"]
+    assert main([*argv, "--latency-decisions", "0", "--out", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert summary["controller"].startswith("guarded(") and "fallback_steps" in summary
+    assert sum(e["fallback_steps"] for e in summary["per_episode"]) == summary["fallback_steps"]
+    assert "the expert decided" in capsys.readouterr().out
+    cert = tmp_path / "c.json"
+    tiny = ["--fail-rate", "0.5", "--confidence", "0.75", "--steps", "40", "--workers", "1"]
+    assert main(["certify", ckpt, *tiny, "--guard", "progress", "--out", str(cert)]) == 0
+    record = json.loads(cert.read_text())
+    assert record["task"]["guard"] == "progress" and "fallback_steps" in record["evaluation"]
+    assert main(["certify", "--verify", str(cert), ckpt, "--workers", "1", "--rerun", "2"]) == 0
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["evaluate", "--policy", "expert", "--guard", "default"], "--policy expert has nothing to guard"),
+        (["evaluate", "--policy", "expert", "--guard", "oracle"], "--guard: guard checks must be among"),
+        (["certify", "expert", "--guard", "oracle"], "--guard: guard checks must be among"),
+    ],
+)
+def test_bad_guard_flags_are_one_line(argv, message, tmp_path, capsys):
+    from mpc_clone.workflows.cli import main
+
+    assert main(argv) == 2
+    text = capsys.readouterr().out
+    assert message in text and len(text.strip().splitlines()) <= 3

@@ -65,6 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--actuation", choices=ACTUATION_MODES, default=None, help="default: the policy's data")
     p.add_argument("--force-robot", action="store_true", help="certify on a --robot other than the policy's own")
     p.add_argument("--force-unchecked", action="store_true", help="certify an export without its parity record")
+    options.add_guard_argument(p)
     options.add_expert_arguments(p)  # `certify expert`: which expert (a policy's comes from its data)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="worker processes or Ray actors")
@@ -88,6 +89,7 @@ def check_flags(args: argparse.Namespace) -> tuple[float, float, int, str]:
     options.at_least(args.steps, 1, "--steps")
     options.at_least(args.workers, 1, "--workers")
     warm_start(args.warm_start)
+    options.guard_params(args.guard)
     if args.region:
         from mpc_clone.core.targets import parse_region
 
@@ -146,7 +148,8 @@ def certify(
                         out.wall_time_s, cfg.expert.closed_loop_cost(setup.robot).name)  # fmt: skip
     keep = ("controller", "observation", "actuation", "success_rate", "first_passage_rate", "mean_final_error_m",
             "median_final_error_m", "failed_episodes", "failure_reasons", "stop_reasons", "saturated_substeps",
-            "action_bound_steps", "mujoco_warnings", "target_rejection")  # fmt: skip
+            "action_bound_steps", "mujoco_warnings", "target_rejection", "fallback_steps",
+            "fallback_episodes")  # fmt: skip
     units = "rad/s^2" if cfg.actuation == "computed_torque" else "N*m"
     return build_certificate(
         policy=setup.policy, fingerprints=fingerprints(setup), task=setup.task | {"expert": cfg.expert.label},

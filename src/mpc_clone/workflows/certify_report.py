@@ -53,6 +53,12 @@ def render_certificate(console: Console, cert: dict[str, Any]) -> None:
             table.add_row("  unsolved labels", str(action["unsolved_labels"]), "the expert's action there: u = 0")
     else:
         table.add_row("action error", "—", "skipped (--no-action-bound)")
+    if cert["task"].get("guard"):
+        ev = cert["evaluation"]
+        steps = n * cert["task"]["steps"]
+        table.add_row("guard fallbacks", f"{ev.get('fallback_steps', 0)} steps",
+                      f"{100 * ev.get('fallback_steps', 0) / steps:.2f} % of {steps} steps, in"
+                      f" {ev.get('fallback_episodes', 0)} episodes (--guard {cert['task']['guard']})")  # fmt: skip
     wall = cert["wall_time_s"]
     table.add_row("wall time", f"{wall:.1f} s", f"{n / wall:.1f} episodes/s" if wall > 0 else "")
     console.print(table)

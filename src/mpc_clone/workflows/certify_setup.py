@@ -82,6 +82,13 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
     )  # fmt: skip
     if spec is None:  # the expert itself
         spec, factory = cfg.expert, expert_factory(cfg.expert)
+    guard = options.guard_params(t.get("guard"))
+    if guard is not None:
+        if path == "expert":
+            raise InputError("--guard guards a policy with its expert: `certify expert` has nothing to guard")
+        from mpc_clone.workflows.evaluate import guarded
+
+        factory, name = guarded(factory, spec, guard), f"guarded({name})"
     cfg = replace(cfg, expert=spec)
     from mpc_clone.core.certify.run import certify_config
 
@@ -104,6 +111,7 @@ def task_of(args: argparse.Namespace) -> dict[str, Any]:
         "protocol": args.protocol, "steps": args.steps, "seed": args.seed, "stream": CERTIFY_STREAM,
         "region": args.region, "tolerance_m": args.tolerance, "actuation": args.actuation,
         "robot": args.robot, "site": args.site, "joints": args.joints, "non_arm": args.non_arm,
+        "guard": args.guard,
     }  # fmt: skip
 
 

@@ -53,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency-decisions", type=int, default=2000, help="batch-1 decisions timed (0: skip)")
     p.add_argument("--render", type=int, default=0, help="save a GIF of the first N episodes")
     options.add_region_argument(p)
+    options.add_guard_argument(p)
     p.add_argument(
         "--force-robot", action="store_true", help="evaluate a policy on a --robot other than the one it was trained on"
     )
@@ -69,6 +70,9 @@ def run(args: argparse.Namespace, console: Console) -> None:
     options.at_least(args.render, 0, "--render")
     if args.region:
         parse_region(args.region)
+    guard = options.guard_params(args.guard)
+    if guard is not None and args.policy == "expert":
+        raise InputError("--guard guards a policy with its expert: --policy expert has nothing to guard")
     cfg = EvalConfig(
         episodes=args.episodes,
         steps=args.steps,
@@ -94,7 +98,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
     run_evaluate(
         console, policy, cfg, args.robot, args.site, args.out, args.actuation, args.latency_decisions,
         args.render, joints=options.joint_names(args.joints), non_arm=args.non_arm, force_robot=args.force_robot,
-        force_unchecked=args.force_unchecked, policy_uri=policy_uri,
+        force_unchecked=args.force_unchecked, policy_uri=policy_uri, guard=guard,
     )  # fmt: skip
 
 
@@ -191,12 +195,16 @@ def run_evaluate(
     force_robot: bool = False,
     force_unchecked: bool = False,
     policy_uri: str | None = None,
+    guard: Any = None,
 ) -> tuple[EvalResult, dict[str, Any]]:
     """Evaluate ``policy`` (resolved: ``expert``, a checkpoint or an export folder or file) on ``cfg``
-    beside the expert; ``policy_uri`` (the ``models:/`` URI it was resolved from) goes into the JSON."""
+    beside the expert; ``policy_uri`` (the ``models:/`` URI it was resolved from) goes into the JSON;
+    ``guard`` (:class:`~mpc_clone.core.evaluation.guard.GuardParams`) runs the policy under the guard."""
     robot, factory, name, spec = resolve_controller(
         policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked
     )
+    if guard is not None and factory is not None:
+        factory, name = guarded(factory, spec, guard), f"guarded({name})"
     if spec is None:
         spec = cfg.expert.with_actuation(actuation) if actuation else cfg.expert
     cfg = replace(cfg, expert=spec, record_qpos=render)
@@ -257,9 +265,22 @@ def run_evaluate(
     return result, expert
 
 
+def guarded(factory, spec, guard):
+    """The picklable factory of ``factory``'s policy under the runtime guard, ``spec`` its expert."""
+    from mpc_clone.core.evaluation.guard import guarded_factory
+
+    return partial(guarded_factory, factory, spec, guard)
+
+
 def render_stops(console: Console, summary: dict[str, Any]) -> None:
     """Why episodes ended 1 cm or more from their target, and how many target draws were rejected."""
     who = escape(str(summary.get("controller", "controller")))
+    if str(summary.get("controller", "")).startswith("guarded(") and "fallback_steps" in summary:
+        steps = summary["episodes"] * summary["steps"]
+        console.print(
+            f"{who}: the expert decided {summary['fallback_steps']} of {steps} steps"
+            f" ({100 * summary['fallback_steps'] / steps:.2f} %) in {summary['fallback_episodes']} episodes"
+        )
     reasons = summary.get("stop_reasons")
     if reasons is not None:
         text = ", ".join(f"{k} {v}" for k, v in reasons.items()) if reasons else "none"

@@ -86,6 +86,31 @@ def robot_from_args(args: argparse.Namespace) -> Robot:
     return Robot(args.robot, site=args.site, joints=joint_names(args.joints), non_arm=args.non_arm)
 
 
+def add_guard_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--guard",
+        default=None,
+        metavar="CHECKS",
+        help="run the policy under the runtime guard (core/evaluation/guard.py): the expert takes over an episode"
+        " where a check fails; CHECKS a comma list of progress,feasible ('default': progress)",
+    )
+
+
+def guard_params(text: str | None):
+    """The ``--guard`` flag's :class:`~mpc_clone.core.evaluation.guard.GuardParams` (None: no guard)."""
+    if text is None:
+        return None
+    from mpc_clone.core.evaluation.guard import GuardParams
+
+    if text == "default":
+        return GuardParams()
+    checks = tuple(c.strip() for c in text.split(",") if c.strip())
+    try:
+        return GuardParams(checks=checks)
+    except InputError as exc:
+        raise InputError(f"--guard: {exc}") from exc
+
+
 # ---------------------------------------------------------------------- values
 def at_least(value: int | float, minimum: int | float, flag: str) -> None:
     if not value >= minimum:
