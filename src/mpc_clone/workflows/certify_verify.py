@@ -21,8 +21,11 @@ from rich.markup import escape
 from mpc_clone.core.errors import InputError
 from mpc_clone.workflows import options
 
-RERUN_TOL_M = 1e-6  # a re-run episode's final error within this of the recorded one (batches differ)
-RERUN_REL_TOL = 1e-4  # and its action sample's errors within this (relative; 6 digits are stored)
+# a re-run runs its K episodes as one batch, not in the certificate's batches of 100: a policy's
+# outputs differ in the last bits with the batch size (BLAS), and the trajectories by as much
+RERUN_TOL_M = 1e-6  # a re-run episode's final error within this of the recorded one, m
+RERUN_ACTION_TOL = 1e-4  # and its action sample's errors within this (action units) ...
+RERUN_REL_TOL = 1e-3  # ... or this fraction of the recorded error
 
 
 def read_certificate(path: str) -> dict[str, Any]:
@@ -97,6 +100,6 @@ def compare_rerun(cert: dict[str, Any], out) -> str | None:
             if rec["step"][i] != s.step:
                 return f"episode {s.index}: the labelled step is {s.step} now, {rec['step'][i]} recorded"
             for now, was in zip(s.abs_error, rec["abs_error"][i], strict=True):
-                if was is None or abs(now - was) > RERUN_REL_TOL * max(abs(was), 1e-9) + 1e-9:
+                if was is None or abs(now - was) > max(RERUN_ACTION_TOL, RERUN_REL_TOL * abs(was)):
                     return f"episode {s.index}: its action error {now:.6g} differs from the recorded {was}"
     return None
