@@ -337,3 +337,13 @@ def test_ray_actors_give_the_local_episodes_and_samples(ray_local, paper_robot):
     remote = run_certify(paper_robot, _offset_expert, cfg, warm_start=2, mapper=ray_mapper(actors=2))
     assert [r.final_error for r in remote.results] == [r.final_error for r in local.results]
     assert [s.abs_error for s in remote.samples] == [s.abs_error for s in local.samples]
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
+def test_certify_on_ray_from_the_command_line_writes_what_a_local_run_writes(ray_local, tmp_path):
+    local, remote = tmp_path / "local.json", tmp_path / "ray.json"
+    assert main(["certify", "expert", *TINY, "--episodes", "3", "--out", str(local)]) == 0
+    assert main(["certify", "expert", *TINY, "--episodes", "3", "--backend", "ray", "--out", str(remote)]) == 0
+    a, b = (json.loads(p.read_text()) for p in (local, remote))
+    assert a["final_errors_m"] == b["final_errors_m"] and a["action_error"]["samples"] == b["action_error"]["samples"]
