@@ -31,9 +31,13 @@ class Constant:
         return np.tile(self.u, (len(step.sims), 1))
 
 
-def test_a_guarded_expert_never_falls_back_and_is_the_expert(paper_robot):
-    expert = evaluate(paper_robot, expert_factory(CFG.expert), CFG, "expert", latency_decisions=0)
-    guarded = evaluate(paper_robot, partial(guarded_factory, expert_factory(CFG.expert), CFG.expert, None), CFG,
+@pytest.mark.parametrize("protocol", ["paper", "random-start"])
+def test_a_guarded_expert_never_falls_back_and_is_the_expert(paper_robot, protocol):
+    """From random starts the arm often swings round to its target (joint-space progress while its
+    Cartesian error grows): that is progress, not a stall."""
+    cfg = replace(CFG, protocol=protocol, episodes=4)
+    expert = evaluate(paper_robot, expert_factory(cfg.expert), cfg, "expert", latency_decisions=0)
+    guarded = evaluate(paper_robot, partial(guarded_factory, expert_factory(cfg.expert), cfg.expert, None), cfg,
                        "guarded", latency_decisions=0)  # fmt: skip
     assert guarded.summary["fallback_steps"] == 0 and guarded.summary["fallback_episodes"] == 0
     assert [e.final_error for e in guarded.episodes] == [e.final_error for e in expert.episodes]

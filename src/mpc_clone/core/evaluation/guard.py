@@ -10,10 +10,13 @@ episode of the batch, the steps the expert decided (the evaluator records it per
 
 The checks (:data:`CHECKS`), each O(n) per episode and step:
 
-* ``progress`` (a watchdog): outside ``tol`` of the target, the end-effector error has not improved
-  on its best by ``min_progress_m`` for ``window`` steps, or has grown past ``diverge`` times its
-  best so far plus ``tol``: the policy stalls, or leaves the target it had reached (an unseen
-  target region, a payload it never saw);
+* ``progress`` (a watchdog): outside ``tol`` of the target, neither the end-effector error nor the
+  joint-space distance to the target's IK answer has improved on its best (by ``min_progress_m`` /
+  ``min_progress_rad``) for ``window`` steps (the stall rule of :mod:`mpc_clone.core.stall`: an arm
+  swinging round to its target makes joint-space progress while its Cartesian error grows), or,
+  once it came within ``near`` of the target, the error has grown past ``diverge`` times its best
+  plus ``tol``: the policy stalls, or leaves the target it had reached (an unseen target region, a
+  payload it never saw);
 * ``feasible``: the torque the proposed action asks for at this state (``M(q) u`` plus the bias
   under ``computed_torque``, ``u`` plus the bias under ``bias``) exceeds the actuators' limits by
   more than ``slack`` of them: a policy asking for what the arm cannot give;
@@ -33,10 +36,11 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch
 
 CHECKS = ("progress", "feasible")
-# measured on a joint-error MLP_Deep (200 DART episodes, 10 epochs), 40 paper-protocol episodes:
-# progress 0 fallbacks on the nominal case, and it took the one episode (of 40) the policy missed
-# at 1 cm in an unseen outer region (r 0.45-0.55 m) to the expert's 100 %; feasible (latched)
-# handed 5 of 40 nominal episodes to the expert: it is there to be chosen, not on by default
+# measured on a joint-error MLP_Deep (200 DART episodes, 10 epochs), 60 episodes per case: progress
+# handed no step to the expert on the nominal case, on random starts and on low targets (z 0-0.2 m),
+# and in an unseen outer region (r 0.45-0.55 m) took the one episode the policy missed at 1 cm to
+# the expert's 100 % (0.74 % of the steps); feasible (latched) handed 7 of 60 nominal episodes and 29
+# of 60 random starts to the expert without one failure to catch: it is there to be chosen
 DEFAULT_CHECKS = ("progress",)
 
 
@@ -46,8 +50,10 @@ class GuardParams:
     checks: which checks run (``finite`` always does).
     window: ``progress``: steps without improvement before the expert takes over.
     tol: ``progress``: inside this end-effector error (m) the policy is where it should be.
-    min_progress_m: ``progress``: an improvement of the best error by this much counts.
-    diverge: ``progress``: an error above ``diverge`` times the best so far (plus ``tol``) is a runaway.
+    min_progress_m: ``progress``: an improvement of the best Cartesian error by this much counts.
+    min_progress_rad: ``progress``: an improvement of the best joint-space distance (norm) counts.
+    near: ``progress``: the runaway rule applies once the best error is below this (m).
+    diverge: ``progress``: then an error above ``diverge`` times the best (plus ``tol``) is a runaway.
     slack: ``feasible``: torque above the limit by this fraction of it fails the check.
     latch: the expert keeps the episode once it took over (else: only the failing steps).
     """
@@ -56,6 +62,8 @@ class GuardParams:
     window: int = 20
     tol: float = 0.01
     min_progress_m: float = 1e-3
+    min_progress_rad: float = 5e-3
+    near: float = 0.05
     diverge: float = 1.5
     slack: float = 0.05
     latch: bool = True
@@ -95,7 +103,9 @@ class GuardedController:
         # would cost more than the checks themselves
         self._targets = [s.target.position.tolist() for s in episodes]
         self._taken = [False] * b
+        self._q_des = [s.target.ik.q.tolist() for s in episodes]
         self._best = [math.inf] * b
+        self._best_q = [math.inf] * b
         self._since = [0] * b
         self.fallback_steps = np.zeros(b, dtype=np.int64)
 
@@ -105,6 +115,7 @@ class GuardedController:
         progress, feasible = "progress" in p.checks, "feasible" in p.checks
         finite = np.isfinite(actions).all(axis=1).tolist()
         ee = step.ee_pos.tolist()
+        states = step.states.tolist() if progress else None
         out = []
         for b, active in enumerate(step.active.tolist()):
             if not active:
@@ -113,12 +124,16 @@ class GuardedController:
             bad = not finite[b]
             if progress:
                 err = math.dist(self._targets[b], ee[b])
+                dq = math.dist(self._q_des[b], states[b][: len(self._q_des[b])])
                 best = self._best[b]
+                moved = False  # each best moves only by its threshold: slow, steady progress adds up
                 if err < best - p.min_progress_m:
-                    self._best[b], self._since[b] = err, 0
-                else:
-                    self._since[b] = 0 if err < p.tol else self._since[b] + 1
-                bad |= err >= p.tol and (self._since[b] >= p.window or err > p.diverge * best + p.tol)
+                    self._best[b], moved = err, True
+                if dq < self._best_q[b] - p.min_progress_rad:
+                    self._best_q[b], moved = dq, True
+                self._since[b] = 0 if moved or err < p.tol else self._since[b] + 1
+                away = best < p.near and err > p.diverge * best + p.tol
+                bad |= err >= p.tol and (self._since[b] >= p.window or away)
             if feasible and not bad:
                 bad = not self._feasible(step.sims[b], actions[b])
             out.append(bad)
