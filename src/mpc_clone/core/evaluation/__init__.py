@@ -6,7 +6,8 @@
 * :mod:`.latency` batch-1 decision latency on replayed expert states;
 * :mod:`.results` per-episode results, the summary JSON, cost ratios, Wilson bounds;
 * :mod:`.cache` the expert's result for the same episodes, cached;
-* :mod:`.compare` a controller beside the expert on the same episodes (:func:`evaluate_with_expert`).
+* :mod:`.compare` a controller beside the expert on the same episodes (:func:`evaluate_with_expert`);
+* :mod:`.guard` a policy under a runtime guard, the expert taking over (:class:`GuardedController`).
 
 Episode ``i`` of a seed has the same target and start for every controller (evaluation stream of
 :mod:`mpc_clone.core.episodes`). Success at eps = end-effector error after the last step below
@@ -26,6 +27,7 @@ from mpc_clone.core.evaluation.controllers import (
     as_controller,
     expert_factory,
 )
+from mpc_clone.core.evaluation.guard import GuardedController, GuardParams, guarded_factory
 from mpc_clone.core.evaluation.latency import measure_latency, percentiles
 from mpc_clone.core.evaluation.results import (
     EpisodeResult,
@@ -46,6 +48,8 @@ __all__ = [
     "EvalConfig",
     "EvalResult",
     "ExpertController",
+    "GuardParams",
+    "GuardedController",
     "MixtureController",
     "PolicyController",
     "StepBatch",
@@ -58,6 +62,7 @@ __all__ = [
     "expert_factory",
     "expert_reference",
     "finite_or_null",
+    "guarded_factory",
     "measure_latency",
     "paper_success_rate",
     "percentiles",

@@ -1,8 +1,9 @@
 """A runtime guard: a policy checked at every step, the expert taking over when a check fails.
 
 :class:`GuardedController` is a controller like any other (the evaluator, ``certify``, the latency
-replay): each step the policy proposes its actions for the whole batch, cheap vectorised checks
-look at them, and the episodes whose check fails get the expert's action instead, from then on to
+replay): each step the policy proposes its actions for the whole batch, cheap checks (plain
+Python floats per episode: at batch 1 a dozen NumPy calls would cost more than the checks) look
+at them, and the episodes whose check fails get the expert's action instead, from then on to
 the end of the episode (``latch``, the default: a policy that went wrong once is not trusted back)
 or for that step only. The expert (any kind) is reset with every episode but decides only where it
 is needed, so a guard that never fires costs the checks alone. ``fallback_steps`` counts, per
