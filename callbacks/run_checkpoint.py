@@ -45,8 +45,8 @@ def run_metadata(trainer: L.Trainer, pl_module: L.LightningModule | None = None)
                 meta[key] = getattr(dm, key)
         header = getattr(dm, "header", {}) or {}
         # the robot (with its assets and joint selection), the plant, and the expert of the labels
-        for key in (*ROBOT_HEADER_KEYS, "actuation", "control_period", "expert_params", "split_seed"):
-            if key in header:
+        for key in (*ROBOT_HEADER_KEYS, "actuation", "control_period", "expert_params", "split_seed", "perturbation"):
+            if key in header and (key != "perturbation" or header[key]):  # the data's plant, when perturbed
                 value = header[key]
                 meta[key] = value.item() if hasattr(value, "item") else value
     return meta

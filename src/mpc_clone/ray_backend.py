@@ -34,6 +34,7 @@ from mpc_clone.core.generation import (
     run_expert,
     run_header,
 )
+from mpc_clone.core.perturbation import NONE, PerturbationSpec
 
 # what every Ray worker process must see: one BLAS/torch thread per CPU Ray hands out, and Tune
 # trials left in the driver's working directory (relative paths stay what they were)
@@ -76,10 +77,15 @@ def cluster_cpus() -> int:
     return max(1, int(ray.cluster_resources().get("CPU", 1)))
 
 
-def _shard_task(out: str, episodes: int, seed: int, robot, shard: tuple[int, int], resume: bool, profile, expert):
+def _shard_task(
+    out: str, episodes: int, seed: int, robot, shard: tuple[int, int], resume: bool, profile, expert, perturbation=NONE
+):
     import ray
 
-    res = generate(out, episodes, seed, robot, workers=1, shard=shard, resume=resume, profile=profile, expert=expert)
+    res = generate(
+        out, episodes, seed, robot, workers=1, shard=shard, resume=resume, profile=profile, expert=expert,
+        perturbation=perturbation,
+    )  # fmt: skip
     return {
         "shard": shard[0],
         # the Ray node that wrote it: "<ip> <node id>"
@@ -139,6 +145,7 @@ def generate_ray(
     expert=None,
     address: str | None = None,
     on_progress=None,
+    perturbation: PerturbationSpec = NONE,
 ) -> RayGenerateResult:
     """Write ``episodes`` expert episodes as ``tasks`` shard files into the directory ``out``.
 
@@ -155,6 +162,7 @@ def generate_ray(
         expert: the expert (a spec of any kind, :mod:`mpc_clone.core.experts`), the profile's by default.
         address: Ray cluster address (local Ray when ``None``).
         on_progress: ``(shards done, shards)`` after each finished task.
+        perturbation: the plant of each episode (domain randomisation), as in a local run.
     """
     import time
 
@@ -170,7 +178,7 @@ def generate_ray(
     if have is not None and not resume:
         raise InputError(f"{out} already holds shard files: use --resume to complete them, or a fresh --out")
     spec = run_expert(prof, expert)
-    EpisodeMaker(robot, seed, prof, spec).preflight(0)  # the expert and the region, before Ray starts
+    EpisodeMaker(robot, seed, prof, spec, perturbation).preflight(0)  # the expert and the region, before Ray starts
     init_ray(address)
     import ray
 
@@ -182,10 +190,12 @@ def generate_ray(
     refs, skipped_shards = [], 0
     for i in range(n):
         path = out / SHARD_NAME.format(i=i, n=n)
-        if path.exists() and _is_complete(path, run_header(robot, prof, spec, seed, episodes, (i, n))):
+        if path.exists() and _is_complete(path, run_header(robot, prof, spec, seed, episodes, (i, n), perturbation)):
             skipped_shards += 1
             continue
-        refs.append(remote.remote(str(path.resolve()), episodes, seed, robot, (i, n), path.exists(), prof, expert))
+        refs.append(
+            remote.remote(str(path.resolve()), episodes, seed, robot, (i, n), path.exists(), prof, expert, perturbation)
+        )
     results = []
     pending = list(refs)
     while pending:

@@ -13,13 +13,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mpc_clone.core.dataset import DatasetWriter, EpisodeRecord, dataset_header, header_json
-from mpc_clone.core.episodes import DART_STREAM, episode_rng, make_episode
+from mpc_clone.core.episodes import DART_STREAM, DATA_STREAM, episode_rng, make_episode
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts import ExpertSpecProtocol, preflight
 from mpc_clone.core.experts.episode import run_expert_episode
 from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.parallel import make_pool
+from mpc_clone.core.perturbation import NONE, PerturbationSpec
+from mpc_clone.core.plant import make_plant
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
 from mpc_clone.core.targets import REJECT_REASONS, make_sampler, rejection_summary
@@ -88,10 +90,14 @@ def shard_range(episodes: int, shard: tuple[int, int]) -> range:
 
 # ---------------------------------------------------------------------- one episode
 class EpisodeMaker:
-    """Builds the expert (any kind) and simulation once; makes episode ``i`` on demand."""
+    """Builds the expert (any kind) and simulation once; makes episode ``i`` on demand (on a
+    plant of its own when ``perturbation`` is not none: domain randomisation)."""
 
-    def __init__(self, robot: Robot, seed: int, profile: Profile, expert: ExpertSpecProtocol):
-        self.robot, self.spec = robot, expert
+    def __init__(
+        self, robot: Robot, seed: int, profile: Profile, expert: ExpertSpecProtocol,
+        perturbation: PerturbationSpec = NONE,
+    ):  # fmt: skip
+        self.robot, self.spec, self.perturbation = robot, expert, perturbation
         self.expert = expert.make_expert(robot)
         self.sim = expert.make_sim(robot)
         self.sampler = make_sampler(profile.sampler, IKSolver(robot, expert.ik))
@@ -115,9 +121,12 @@ class EpisodeMaker:
         noise = None
         if p.dart_noise > 0:
             noise = episode_rng(self.seed, index, DART_STREAM).normal(0.0, p.dart_noise, (p.steps, self.robot.n))
+        sim = self.sim
+        if not self.perturbation.is_none:
+            sim = make_plant(self.spec, self.robot, self.perturbation, self.seed, index, DATA_STREAM)
         traj = run_expert_episode(
             self.expert,
-            self.sim,
+            sim,
             spec.target.position,
             spec.q0,
             spec.qd0,
@@ -211,8 +220,9 @@ def run_expert(prof: Profile, expert: ExpertSpecProtocol | None) -> ExpertSpecPr
 
 
 def run_header(
-    robot: Robot, prof: Profile, spec: ExpertSpecProtocol, seed: int, episodes: int, shard: tuple[int, int]
-) -> dict:
+    robot: Robot, prof: Profile, spec: ExpertSpecProtocol, seed: int, episodes: int, shard: tuple[int, int],
+    perturbation: PerturbationSpec = NONE,
+) -> dict:  # fmt: skip
     """The header of the file a run writes (and that a resumed file must share, ``resume_mismatch``)."""
     return dataset_header(
         robot,
@@ -223,6 +233,7 @@ def run_header(
         profile_params=prof.to_json(),
         episodes_planned=episodes,
         shard=f"{shard[0]}/{shard[1]}",
+        perturbation=perturbation,
     )
 
 
@@ -237,6 +248,7 @@ def generate(
     profile: Profile | str = DEFAULT_PROFILE,
     expert: ExpertSpecProtocol | None = None,
     on_progress: Callable[[Progress], None] | None = None,
+    perturbation: PerturbationSpec = NONE,
 ) -> GenerateResult:
     """Generate (or complete, with ``resume``) a dataset file.
 
@@ -252,6 +264,8 @@ def generate(
         expert: the plant and the expert (any kind: linear, NMPC, a user's controller); the
             profile's linear expert (:data:`PROFILE_EXPERTS`) when ``None``.
         on_progress: called after every episode.
+        perturbation: the plant each episode runs on, drawn per episode from ``(seed, index)``
+            (domain randomisation; recorded in the header); ``none``: the nominal plant.
     """
     prof = PROFILES[profile] if isinstance(profile, str) else profile
     spec = run_expert(prof, expert)
@@ -264,10 +278,10 @@ def generate(
     if not prof.dart_noise >= 0:
         raise InputError(f"--dart-noise must be >= 0, got {prof.dart_noise}")
     indices = shard_range(episodes, shard)
-    probe = EpisodeMaker(robot, seed, prof, spec)
+    probe = EpisodeMaker(robot, seed, prof, spec, perturbation)
     if len(indices):  # pre-flight: the region and the expert's first decision, before any file exists
         probe.preflight(indices[0])
-    header = run_header(robot, prof, spec, seed, episodes, shard)
+    header = run_header(robot, prof, spec, seed, episodes, shard, perturbation)
     t0 = time.perf_counter()
     with DatasetWriter(out, header, resume=resume) as writer:
         done = writer.done_indices()
@@ -302,7 +316,7 @@ def generate(
             for i in todo:
                 consume(*probe.make(i))
         else:
-            with make_pool(workers, _init_worker, (robot, seed, prof, spec)) as pool:
+            with make_pool(workers, _init_worker, (robot, seed, prof, spec, perturbation)) as pool:
                 for result in pool.imap(_make_in_worker, todo, chunksize=1):
                     consume(*result)
         writer.finish()

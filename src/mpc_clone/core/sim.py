@@ -167,6 +167,11 @@ class ArmSim:
     def ee_pos(self) -> np.ndarray:
         return self.data.site_xpos[self.robot.site_id].copy()
 
+    def observed_ee_pos(self) -> np.ndarray:
+        """The end-effector position the controller sees (a perturbed plant's measured one differs,
+        :mod:`mpc_clone.core.plant`)."""
+        return self.ee_pos()
+
     def _ensure_step1(self) -> None:
         if not self._step1_done:
             mujoco.mj_step1(self.model, self.data)

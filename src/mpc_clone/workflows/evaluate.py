@@ -41,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     options.add_tracking_argument(p)
     options.add_expert_arguments(p)  # --policy expert: which expert (a policy's comes from its data)
+    options.add_perturb_argument(p, "the plant every controller runs on (the same draw per episode)")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
@@ -76,6 +77,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
         protocol=args.protocol,
         workers=args.workers,
         sampler=args.region or "auto",
+        perturbation=options.perturbation_from_args(args),
     )  # checks the counts; the plant (actuation, control period) comes from the policy in run_evaluate
     if args.policy == "expert":
         cfg = replace(cfg, expert=options.expert_from_args(args, actuation=args.actuation))
@@ -273,6 +275,12 @@ def render_stops(console: Console, summary: dict[str, Any]) -> None:
         )
 
 
+def plant_note(summary: dict[str, Any]) -> str:
+    """``, plant perturbed (NAME)`` for a perturbed plant, else nothing."""
+    pert = summary.get("perturbation") or {}
+    return f", plant perturbed ({pert.get('name', 'custom')})" if summary.get("perturbation_fingerprint") else ""
+
+
 def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any]) -> None:
     """Our rows (final-error success with its 95 % lower bound, first passage, cost ratio) beside
     the expert on the same episodes and the paper's rows under the paper's own definition."""
@@ -280,7 +288,7 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
     passage = [t for t in ("0.02", "0.03", "0.05") if t in policy["first_passage_rate"]]
     table = Table(
         title=f"closed loop: {policy['episodes']} episodes x {policy['steps']} steps, {policy['protocol']} protocol,"
-        f" seed {policy['seed']}, {policy['actuation']} actuation",
+        f" seed {policy['seed']}, {policy['actuation']} actuation{plant_note(policy)}",
         caption="success at ε: error after the last step < ε (with its one-sided 95 % Wilson bound); first passage:"
         " error < ε at some step. The paper's rows are its own definition (2 cm: first passage with early stop;"
         " 3/5 cm: the error when the episode stopped), so they sit under first passage. Cost ratio: the episode's"

@@ -209,6 +209,8 @@ def base_manifest(
         "expert_fingerprint": spec.fingerprint(),
         "mlflow_run_id": meta.get("mlflow_run_id"),
         "dataset": meta.get("fingerprint"),
+        # the plant perturbation of the training data (domain randomisation), when it had one
+        **({"training_perturbation": json.loads(meta["perturbation"])} if meta.get("perturbation") else {}),
         "checkpoint": str(checkpoint),
         "package_version": __version__,
     }

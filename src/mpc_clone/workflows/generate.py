@@ -59,6 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " every episode, computed_torque, labels inside the actuator limits",
     )
     options.add_expert_arguments(p)
+    options.add_perturb_argument(p, "domain randomisation: each episode's plant (recorded in the header)")
     p.add_argument(
         "--actuation",
         choices=ACTUATION_MODES,
@@ -152,6 +153,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
     options.at_least(args.workers, 1, "--workers")
     shard = parse_shard(args.shard)
     profile, expert = profile_from_args(args), expert_from_args(args)
+    perturbation = options.perturbation_from_args(args)
     if args.backend == "ray":
         if args.tasks is not None:
             options.at_least(args.tasks, 1, "--tasks")
@@ -162,7 +164,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
         robot = options.robot_from_args(args)
         run_generate_ray(
             console, robot, out=out, episodes=args.episodes, seed=args.seed, tasks=args.tasks, resume=args.resume,
-            profile=profile, expert=expert, address=args.address,
+            profile=profile, expert=expert, address=args.address, perturbation=perturbation,
         )  # fmt: skip
         return
     hint = "" if args.resume else ": pass --resume to complete it, or choose another --out"
@@ -170,7 +172,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
     robot = options.robot_from_args(args)
     run_generate(
         console, robot, out=out, episodes=args.episodes, seed=args.seed, workers=args.workers, shard=shard,
-        resume=args.resume, profile=profile, expert=expert,
+        resume=args.resume, profile=profile, expert=expert, perturbation=perturbation,
     )  # fmt: skip
 
 

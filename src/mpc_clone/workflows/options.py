@@ -69,6 +69,20 @@ def expert_from_args(
     return expert_spec(args.expert or "linear", options, actuation, linear)
 
 
+def add_perturb_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--perturb SPEC``: the plant's perturbation (core/perturbation.py), parsed in the command's checks."""
+    from mpc_clone.core.perturbation import PERTURB_HELP
+
+    p.add_argument("--perturb", default=None, metavar="SPEC", help=f"{what}: {PERTURB_HELP}")
+
+
+def perturbation_from_args(args: argparse.Namespace):
+    """The ``--perturb`` spec (a bad preset, file or field is one error naming the flag)."""
+    from mpc_clone.core.perturbation import parse_perturbation
+
+    return parse_perturbation(getattr(args, "perturb", None))
+
+
 def add_region_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--region", default=None, help=REGION_HELP)
 

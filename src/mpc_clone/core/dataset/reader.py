@@ -109,6 +109,8 @@ class DatasetInfo:
         h = hashlib.sha256()
         for key in ("robot_sha256", "seed", "profile", "profile_params", "actuation", "expert_params"):
             h.update(str(self.header.get(key)).encode())
+        if self.header.get("perturbation"):  # domain-randomised data; nominal data keep their fingerprint
+            h.update(str(self.header["perturbation"]).encode())
         h.update(f"{self.episodes}:{self.samples}:{self.keys_digest}".encode())
         return h.hexdigest()[:16]
 

@@ -20,6 +20,7 @@ EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
 # states a policy visited (DAgger round r); all labelled by the expert at the recorded state
 ORIGINS = ("expert", "dart", "relabel", "dagger")
 OPTIONAL_FILE_ATTRS = {"origin": "expert", "round": 0, "robot_assets": "", "robot_joints": "", "robot_non_arm": "hold"}
+OPTIONAL_FILE_ATTRS["perturbation"] = ""  # JSON of the plant's PerturbationSpec; "": the nominal plant
 ASSETS = "robot_assets"  # dataset holding the model's asset files (JSON, utf-8 bytes)
 STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
     "states": ("float32", lambda n: (2 * n,)),

@@ -37,7 +37,7 @@ if TYPE_CHECKING:  # an annotation only: the header reads the expert's plant and
 
 # what a file must share with the run that resumes it
 RESUME_KEYS = ("schema_version", "robot_sha256", "seed", "origin", "round", "profile", "profile_params")
-RESUME_KEYS += ("actuation", "shard", "episodes_planned", "expert_params", "control_period", "site")
+RESUME_KEYS += ("actuation", "shard", "episodes_planned", "expert_params", "control_period", "site", "perturbation")
 
 
 def resume_mismatch(attrs, header: dict) -> str | None:
@@ -61,6 +61,7 @@ def dataset_header(
     episodes_planned: int,
     round: int = 0,
     shard: str = "0/1",
+    perturbation: Any = None,
 ) -> dict[str, Any]:
     """The root attributes of a dataset file (the schema above), for every writer (generation,
     relabelling, DAgger rounds): the robot, the plant and expert, and what made the file.
@@ -77,7 +78,10 @@ def dataset_header(
         episodes_planned: episodes the run means to write (all shards).
         round: the DAgger round (0 for expert data).
         shard: ``"i/N"``.
+        perturbation: the plant's :class:`~mpc_clone.core.perturbation.PerturbationSpec` (domain
+            randomisation), recorded as the ``perturbation`` attribute (JSON) unless it is none.
     """
+    extra = {} if perturbation is None or perturbation.is_none else {"perturbation": perturbation.to_json()}
     return {
         "schema_version": SCHEMA_VERSION,
         **robot.header_attrs(),
@@ -93,6 +97,7 @@ def dataset_header(
         "shard": shard,
         "package_version": __version__,
         "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        **extra,
     }
 
 

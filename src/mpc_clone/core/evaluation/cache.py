@@ -27,6 +27,9 @@ def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
 
     key = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker", "record_qpos", "expert")}
     key.pop("record_trajectories", None)
+    key.pop("perturbation", None)
+    if not cfg.perturbation.is_none:  # a perturbed plant; the nominal key stays as it was
+        key["perturbation"] = cfg.perturbation.to_dict()
     key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__, format=CACHE_FORMAT)
     if cfg.expert.kind != "linear":  # the NMPC's also names the CasADi build; the linear key stays as it was
         key["expert_fingerprint"] = cfg.expert.fingerprint()

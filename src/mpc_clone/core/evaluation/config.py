@@ -17,6 +17,7 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.perturbation import NONE, PerturbationSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
 
@@ -50,6 +51,8 @@ class EvalConfig:
         batch_per_worker: episodes run in lockstep per batch (results do not depend on it).
         record_qpos: keep the full ``qpos`` per step of the first this-many episodes (videos).
         record_trajectories: keep every episode's states and applied actions (DAgger).
+        perturbation: how the simulated plant differs from the expert's model, drawn per episode
+            (:mod:`mpc_clone.core.perturbation`); ``none``: the nominal plant.
     """
 
     episodes: int = 1000
@@ -63,6 +66,7 @@ class EvalConfig:
     batch_per_worker: int = 100
     record_qpos: int = 0
     record_trajectories: bool = False
+    perturbation: PerturbationSpec = NONE
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:

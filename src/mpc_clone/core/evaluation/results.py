@@ -154,6 +154,9 @@ def summarize(
         "expert_kind": cfg.expert.kind,
         "expert": {"label": cfg.expert.label, **cfg.expert.to_dict()},
         "cost_objective": cost_objective,
+        # the plant's perturbation (core/perturbation.py), drawn per episode; none: the nominal plant
+        "perturbation": cfg.perturbation.to_dict(),
+        "perturbation_fingerprint": None if cfg.perturbation.is_none else cfg.perturbation.fingerprint(),
         # success at eps: the end-effector error after the last step is below eps
         "success_rate": {k: successes[k] / n for k in tol_keys},
         "success_lower95": {k: wilson_lower(successes[k], n) for k in tol_keys},

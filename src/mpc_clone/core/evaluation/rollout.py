@@ -14,13 +14,14 @@ from typing import Any
 
 import numpy as np
 
-from mpc_clone.core.episodes import EpisodeSpec
+from mpc_clone.core.episodes import EVAL_STREAM, EpisodeSpec
 from mpc_clone.core.evaluation.config import EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch, as_controller
 from mpc_clone.core.evaluation.latency import measure_latency
 from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, summarize
 from mpc_clone.core.experts import ClosedLoopCost
 from mpc_clone.core.parallel import check_picklable, make_pool
+from mpc_clone.core.plant import make_plant
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import EpisodeMonitor
 
@@ -40,7 +41,8 @@ def run_batch(
     Each episode's cost is on the expert's own objective (``cfg.expert.closed_loop_cost``, built
     here unless given)."""
     n, steps, batch = robot.n, cfg.steps, len(specs)
-    sims = [cfg.expert.make_sim(robot) for _ in specs]
+    # the plant of each episode: the expert's nominal one, or its draw of cfg.perturbation
+    sims = [make_plant(cfg.expert, robot, cfg.perturbation, s.seed, s.index, EVAL_STREAM) for s in specs]
     for sim, spec in zip(sims, specs, strict=True):
         sim.reset(spec.q0, spec.qd0)
     targets = np.array([s.target.position for s in specs])
@@ -81,7 +83,8 @@ def run_batch(
             for b in np.flatnonzero(active):
                 cost[b] += cost_model.terminal(states[b], ee[b], specs[b].target)
             break
-        actions = controller.act(StepBatch(states, ee, sims, active.copy()))
+        seen = ee if cfg.perturbation.is_none else np.array([sim.observed_ee_pos() for sim in sims])
+        actions = controller.act(StepBatch(states, seen, sims, active.copy()))
         if bounds is not None:
             with np.errstate(invalid="ignore"):
                 bound_steps += active & np.any((actions <= bounds[0]) | (actions >= bounds[1]), axis=1)
