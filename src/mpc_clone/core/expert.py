@@ -63,6 +63,14 @@ class ExpertSpec:
             for more than the actuators give.
         mpc_impl: ``fast`` (condensed QP), ``reference`` (the paper's ``Opti("conic")``, our
             constraints, strict settings) or ``paper`` (``Opti`` as the paper ran it).
+        offset_free: offset-free MPC (fast MPC only): one integrating acceleration disturbance
+            per joint, ``qdd = u + d``, estimated by a Luenberger observer
+            (:class:`DisturbanceObserver`) and fed into the MPC's prediction as the steady-state
+            control ``u_s = -d`` (Pannocchia & Rawlings 2003); removes the constant offset that
+            unmodelled friction and model error leave. Recorded only when on, so the plain
+            expert's record and fingerprint are what they were.
+        observer_gain: the observer's gain per control step, in (0, 1] (1: the last step's
+            acceleration residual; smaller: a slower, less noisy estimate).
     """
 
     actuation: str = DEFAULT_ACTUATION
@@ -73,6 +81,8 @@ class ExpertSpec:
     torque_margin: float = 0.1
     torque_constraint: bool = True
     mpc_impl: str = "fast"
+    offset_free: bool = False
+    observer_gain: float = 0.5
 
     kind: ClassVar[str] = "linear"
 
@@ -83,6 +93,12 @@ class ExpertSpec:
             raise InputError(f"mpc must be one of {MPC_KINDS}, got {self.mpc_impl!r}")
         if not self.control_period > 0:
             raise InputError(f"control period must be > 0 s, got {self.control_period}")
+        if not isinstance(self.offset_free, bool):
+            raise InputError(f"offset_free must be true or false, got {self.offset_free!r}")
+        if self.offset_free and self.mpc_impl != "fast":
+            raise InputError(f"offset_free needs the fast MPC, not mpc {self.mpc_impl!r}")
+        if not 0 < self.observer_gain <= 1:
+            raise InputError(f"observer_gain must be in (0, 1], got {self.observer_gain}")
         if self.mpc.dt != self.control_period:
             object.__setattr__(self, "mpc", replace(self.mpc, dt=float(self.control_period)))
 
@@ -97,7 +113,7 @@ class ExpertSpec:
 
     @property
     def label(self) -> str:
-        return f"linear MPC ({self.mpc_impl})"
+        return f"linear MPC ({self.mpc_impl}{', offset-free' if self.offset_free else ''})"
 
     def with_actuation(self, actuation: str) -> ExpertSpec:
         return replace(self, actuation=actuation)
@@ -111,10 +127,15 @@ class ExpertSpec:
             from mpc_clone.core.mpc_reference import ReferenceMPC
 
             mpc = ReferenceMPC(robot.n, self.mpc, settings="strict" if self.mpc_impl == "reference" else "paper")
-        return Expert(robot, self.ik, self.mpc, mpc=mpc, torque_constraint=self.torque_constraint)
+        observer = DisturbanceObserver(robot.n, self.control_period, self.observer_gain) if self.offset_free else None
+        return Expert(robot, self.ik, self.mpc, mpc=mpc, torque_constraint=self.torque_constraint, observer=observer)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if not self.offset_free:  # the plain expert's record (and fingerprint) as before the option
+            d.pop("offset_free")
+            d.pop("observer_gain")
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ExpertSpec:
@@ -166,6 +187,41 @@ class JointSpaceCost:
         return float(self._dx(x, target) ** 2 @ self.w_qn)
 
 
+class DisturbanceObserver:
+    """A Luenberger observer of one integrating acceleration disturbance per joint.
+
+    The MPC's model is ``qd+ = qd + dt (u + d)`` with ``d`` constant: at each decision the
+    residual of the last period, ``r = (qd_k - qd_{k-1}) / dt - u_{k-1} - d``, corrects the
+    estimate ``d += gain * r`` (the observer of the augmented model's velocity channel; with a
+    full state measurement its error decays as ``(1 - gain)^k``).
+
+    Args:
+        n: joints.
+        dt: control period, s.
+        gain: correction per step in (0, 1].
+    """
+
+    def __init__(self, n: int, dt: float, gain: float):
+        self.n, self.dt, self.gain = n, float(dt), float(gain)
+        self.reset()
+
+    def reset(self) -> None:
+        self.d = np.zeros(self.n)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        """The estimate at the measured state ``x = [q, qd]`` (before this step's decision)."""
+        if self._last is not None:
+            qd_prev, u_prev = self._last
+            residual = (x[self.n :] - qd_prev) / self.dt - u_prev - self.d
+            self.d = self.d + self.gain * residual
+        return self.d
+
+    def record(self, x: np.ndarray, u: np.ndarray) -> None:
+        """The decision ``u`` taken at ``x`` (what the next residual compares against)."""
+        self._last = (np.array(x[self.n :], dtype=float), np.array(u, dtype=float))
+
+
 class Expert:
     """IK + MPC controller for one arm.
 
@@ -179,6 +235,7 @@ class Expert:
             paper-style :class:`~mpc_clone.core.mpc_reference.ReferenceMPC`.
         torque_constraint: pass the simulation's torque bounds (``sim.torque_bounds()``) to the MPC
             so that labels are feasible for the actuators; ``False``: the paper's ``|u| <= u_max``.
+        observer: a :class:`DisturbanceObserver` (offset-free MPC), reset with every target.
     """
 
     def __init__(
@@ -188,8 +245,10 @@ class Expert:
         mpc_params: MPCParams | None = None,
         mpc: object | None = None,
         torque_constraint: bool = True,
+        observer: DisturbanceObserver | None = None,
     ):
         self.robot = robot
+        self.observer = observer
         self.torque_constraint = torque_constraint
         self.ik = IKSolver(robot, ik_params)
         self.mpc_params = mpc_params or MPCParams()
@@ -203,6 +262,8 @@ class Expert:
     def set_joint_target(self, q_des: np.ndarray) -> None:
         self.q_des = np.asarray(q_des, dtype=float)
         self.mpc.reset()
+        if self.observer is not None:
+            self.observer.reset()
 
     def set_target(self, p_des: np.ndarray) -> IKResult:
         """IK for ``p_des`` from the canonical start; the caller must check ``converged``."""
@@ -216,11 +277,14 @@ class Expert:
             raise RuntimeError("Expert.act called before reset")
         x0 = sim.state()
         x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
+        shift = {} if self.observer is None else {"u_shift": -self.observer.update(x0)}
         if self.torque_constraint:
             tmap, lo, hi = sim.torque_bounds()
-            sol = self.mpc.solve(x0, x_ref, tmap, lo, hi)
+            sol = self.mpc.solve(x0, x_ref, tmap, lo, hi, **shift)
         else:
-            sol = self.mpc.solve(x0, x_ref)
+            sol = self.mpc.solve(x0, x_ref, **shift)
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
+        if self.observer is not None:
+            self.observer.record(x0, u)
         sim.last_solved = bool(sol.solved)  # what a stall diagnosis reads (mpc_infeasible)
         return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s)

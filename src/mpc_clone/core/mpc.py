@@ -102,6 +102,7 @@ class LinearMPC:
         self._last_map: np.ndarray | None = None
         self._ax_template: np.ndarray | None = None
         self._ax_index: np.ndarray | None = None
+        self._box: tuple[np.ndarray, np.ndarray] | None = None  # (lower, upper) of u in a shifted solve
 
     @staticmethod
     def _condense(n: int, p: MPCParams) -> tuple[np.ndarray, np.ndarray]:
@@ -188,6 +189,7 @@ class LinearMPC:
         torque_map: np.ndarray | None = None,
         tau_lo: np.ndarray | None = None,
         tau_hi: np.ndarray | None = None,
+        u_shift: np.ndarray | None = None,
     ) -> MPCSolution:
         """Solve from state ``x0`` (2n,) towards ``x_ref`` (2n,). A Ctrl-C during the solve is
         raised when it ends (:func:`~mpc_clone.core.interrupts.deferred`), never an unsolved step.
@@ -199,9 +201,32 @@ class LinearMPC:
                 identity when ``None``.
             tau_lo: lower bound (n,); unbounded when ``None``.
             tau_hi: upper bound (n,); unbounded when ``None``.
+            u_shift: the steady-state control ``u_s`` (n,) of offset-free MPC: the QP is solved in
+                ``du = u - u_s`` (cost ``|du|_R^2``, every bound on ``u`` moved by ``u_s``) and
+                ``u = du + u_s`` returned; with the disturbance estimate ``d`` of the model
+                ``qdd = u + d``, ``u_s = -d`` holds ``x_ref`` exactly (Pannocchia & Rawlings 2003).
         """
         with deferred():
-            return self._solve(x0, x_ref, torque_map, tau_lo, tau_hi)
+            if u_shift is None:
+                return self._solve(x0, x_ref, torque_map, tau_lo, tau_hi)
+            return self._solve_shifted(x0, x_ref, torque_map, tau_lo, tau_hi, np.asarray(u_shift, dtype=float))
+
+    def _solve_shifted(self, x0, x_ref, torque_map, tau_lo, tau_hi, shift: np.ndarray) -> MPCSolution:
+        """:meth:`_solve` in ``du = u - shift``: the u box and the torque bounds move by ``shift``."""
+        n = self.n
+        tmap = np.eye(n) if torque_map is None else np.asarray(torque_map, dtype=float)
+        offset = tmap @ shift
+        lo = None if tau_lo is None else np.asarray(tau_lo, dtype=float) - offset
+        hi = None if tau_hi is None else np.asarray(tau_hi, dtype=float) - offset
+        box = self._u_box
+        self._box = (-box - np.resize(shift, self._nu), box - np.resize(shift, self._nu))
+        try:
+            sol = self._solve(x0, x_ref, torque_map, lo, hi)
+        finally:
+            self._box = None
+        sol.u = sol.u + shift
+        sol.plan = sol.plan + shift
+        return sol
 
     def _solve(
         self,
@@ -216,9 +241,10 @@ class LinearMPC:
         q_vec = self._grad_map @ np.concatenate([x0, x_ref])
         lo = np.full(n, -1e20) if tau_lo is None else np.asarray(tau_lo, dtype=float)
         hi = np.full(n, 1e20) if tau_hi is None else np.asarray(tau_hi, dtype=float)
+        box_lo, box_hi = self._box if self._box is not None else (-self._u_box, self._u_box)
         if torque_map is None:
-            lower = np.maximum(-self._u_box, np.resize(lo, self._nu))
-            upper = np.minimum(self._u_box, np.resize(hi, self._nu))
+            lower = np.maximum(box_lo, np.resize(lo, self._nu))
+            upper = np.minimum(box_hi, np.resize(hi, self._nu))
             return self._finish(self._run("identity", q_vec, lower, upper), t0)
         tmap = np.asarray(torque_map, dtype=float)
         if np.any(lo > hi):
@@ -226,14 +252,14 @@ class LinearMPC:
         # Fast path, exact: solve with the u_max box only; when that plan already satisfies
         # lo <= T u_k <= hi at every step it is the optimum of the full problem too (optimal for a
         # relaxation and feasible). Otherwise solve the full problem with the map rows.
-        relaxed = self._run("identity", q_vec, -self._u_box, self._u_box)
+        relaxed = self._run("identity", q_vec, box_lo, box_hi)
         if relaxed[0] is not None:
             mapped = relaxed[0].reshape(p.horizon, n) @ tmap.T
             slack = 1e-6 * (1.0 + np.abs(hi - lo))
             if np.all(mapped >= lo - slack) and np.all(mapped <= hi + slack):
                 return self._finish(relaxed, t0)
-        lower = np.concatenate([-self._u_box, np.resize(lo, self._nu)])
-        upper = np.concatenate([self._u_box, np.resize(hi, self._nu)])
+        lower = np.concatenate([box_lo, np.resize(lo, self._nu)])
+        upper = np.concatenate([box_hi, np.resize(hi, self._nu)])
         return self._finish(self._run("dense", q_vec, lower, upper, tmap), t0)
 
     def _infeasible(self, status: str) -> tuple[None, str, int]:
