@@ -7,7 +7,8 @@ Schema (version 1), documented in ``docs/dataset.md``::
                                   profile_params (JSON), episodes_planned, shard, package_version,
                                   created_at, complete; optional: robot_joints (JSON list, an
                                   explicit joint selection), robot_non_arm, stop_reasons (JSON),
-                                  target_rejection (JSON)
+                                  target_rejection (JSON), perturbation (JSON of the plant's
+                                  PerturbationSpec, domain-randomised data only)
     /robot_assets          uint8: JSON {name: {sha256, data (base64)}} of the model's mesh,
                            texture, height-field and skin files (absent when it uses none)
     /episodes/000042       one group per kept episode (6-digit zero-padded index)
