@@ -225,3 +225,18 @@ def test_bad_perturb_is_one_line_naming_the_flag(value, message, tmp_path, capsy
     assert main(["generate", "--out", str(tmp_path / "x.h5"), "--episodes", "1", "--seed", "0",
                  "--perturb", str(tmp_path / "bad.yaml")]) == 2  # fmt: skip
     assert "not valid YAML" in capsys.readouterr().out and not (tmp_path / "x.h5").exists()
+
+
+def test_a_checkpoint_copies_the_datas_perturbation_only_when_perturbed():
+    from types import SimpleNamespace
+
+    from mpc_clone.callbacks.run_checkpoint import run_metadata
+
+    def meta(header: dict) -> dict:
+        trainer = SimpleNamespace(logger=None, is_global_zero=True, datamodule=SimpleNamespace(header=header))
+        return run_metadata(trainer)
+
+    record = PRESETS["realistic"].to_json()
+    copied = meta({"actuation": "bias", "perturbation": record})["perturbation"]
+    assert perturbation_from_record(copied) == PRESETS["realistic"]
+    assert "perturbation" not in meta({"actuation": "bias", "perturbation": ""})
