@@ -173,7 +173,7 @@ def test_gain_friction_damping_and_pushes_act_on_the_plant(paper_robot):
 SHORT = Profile("coverage", steps=5)
 
 
-def test_generate_records_the_perturbation_and_resume_checks_it(paper_robot, tmp_path):
+def test_generate_records_the_perturbation_and_resume_checks_it(paper_robot, tmp_path, capsys):
     plain, perturbed = tmp_path / "plain.h5", tmp_path / "dr.h5"
     generate(plain, 2, seed=1, robot=paper_robot, profile=SHORT)
     generate(perturbed, 2, seed=1, robot=paper_robot, profile=SHORT, perturbation=PRESETS["realistic"])
@@ -187,6 +187,9 @@ def test_generate_records_the_perturbation_and_resume_checks_it(paper_robot, tmp
         assert not np.array_equal(a["episodes/000000/states"][()], b["episodes/000000/states"][()])
     with pytest.raises(InputError, match="perturbation"):
         generate(perturbed, 2, seed=1, robot=paper_robot, profile=SHORT, perturbation=PRESETS["mild"], resume=True)
+    capsys.readouterr()
+    assert main(["check", str(perturbed)]) == 0 and "perturbed per episode" in capsys.readouterr().out
+    assert main(["check", str(plain)]) == 0 and "nominal" in capsys.readouterr().out
 
 
 # ---------------------------------------------------------------------- the flag

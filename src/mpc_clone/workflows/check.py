@@ -21,6 +21,13 @@ def run(args: argparse.Namespace, console: Console) -> None:
     render_check(validate(args.paths), console)
 
 
+def plant_label(record: str | None) -> str:
+    """``nominal``, or the perturbation each episode's plant was drawn from (domain randomisation)."""
+    if not record:
+        return "nominal"
+    return f"perturbed per episode: {record}"
+
+
 def render_check(info: DatasetInfo, console: Console) -> None:
     h = info.header
     table = Table(title="dataset ok", show_header=False)
@@ -39,6 +46,7 @@ def render_check(info: DatasetInfo, console: Console) -> None:
         ("robot", f"{h['n_joints']} joints, sha256 {str(h['robot_sha256'])[:12]}…, site {h['site']}"),
         ("expert", escape(record_label(h))),
         ("actuation", f"{h['actuation']}, control period {h['control_period']} s"),
+        ("plant", escape(plant_label(h.get("perturbation")))),
         ("seed / planned", f"{h['seed']} / {h['episodes_planned']} episodes, shard {h['shard']}"),
         (
             "complete",

@@ -77,7 +77,7 @@ def record_label(header: dict[str, Any]) -> str:
         return "unreadable expert_params"
     kind = params.get("kind", "linear")
     if kind == "linear":
-        return f"linear MPC ({params.get('mpc_impl', 'fast')})"
+        return f"linear MPC ({params.get('mpc_impl', 'fast')}{', offset-free' if params.get('offset_free') else ''})"
     if kind == "nmpc":
         p = params.get("nmpc", {})
         return f"NMPC ({p.get('solver', 'ipopt')}, {p.get('hessian', 'exact')} Hessian, horizon {p.get('horizon')})"
