@@ -221,17 +221,19 @@ PRESETS: dict[str, PerturbationSpec] = {
     "none": NONE,
     "mild": PerturbationSpec(
         name="mild", mass_scale=(0.9, 1.1), payload_rel=(0.0, 0.1), extra_damping=(0.0, 0.01),
-        extra_friction=(0.0, 0.005), gain_scale=(0.95, 1.05), q_noise=2e-4, qd_noise=2e-3,
+        extra_friction=(0.0, 0.005), q_noise=2e-4, qd_noise=2e-3,
     ),
-    # the floor: mass and inertia +-30 %, 20 % of the distal link as payload, friction the
-    # feed-forward does not know, one control period of delay, 1 mrad encoder noise
+    # the floor and nothing else: mass and inertia +-30 %, 20 % of the distal link as
+    # payload, friction the feed-forward does not know (+50 to +100 % of the paper arm's), one
+    # control period of delay, 1 mrad encoder noise (and 0.01 rad/s on the velocity)
     "realistic": PerturbationSpec(
         name="realistic", mass_scale=(0.7, 1.3), payload_rel=(0.2, 0.2), extra_damping=(0.0, 0.02),
-        extra_friction=(0.005, 0.01), gain_scale=(0.9, 1.1), delay_steps=(1, 1), q_noise=1e-3, qd_noise=1e-2,
+        extra_friction=(0.01, 0.02), delay_steps=(1, 1), q_noise=1e-3, qd_noise=1e-2,
     ),
+    # beyond: actuator gains +-20 %, up to two periods of delay, 3 mrad noise, random pushes
     "harsh": PerturbationSpec(
         name="harsh", mass_scale=(0.5, 1.5), payload_rel=(0.3, 0.5), extra_damping=(0.0, 0.05),
-        extra_friction=(0.01, 0.03), gain_scale=(0.8, 1.2), delay_steps=(1, 2), q_noise=3e-3, qd_noise=3e-2,
+        extra_friction=(0.02, 0.04), gain_scale=(0.8, 1.2), delay_steps=(1, 2), q_noise=3e-3, qd_noise=3e-2,
         push_prob=0.02, push_steps=2, push_force=(0.02, 0.1),
     ),
 }  # fmt: skip
