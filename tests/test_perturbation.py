@@ -243,3 +243,32 @@ def test_a_checkpoint_copies_the_datas_perturbation_only_when_perturbed():
     copied = meta({"actuation": "bias", "perturbation": record})["perturbation"]
     assert perturbation_from_record(copied) == PRESETS["realistic"]
     assert "perturbation" not in meta({"actuation": "bias", "perturbation": ""})
+
+
+class _HoldPolicy:
+    """A policy that always asks for zero acceleration (the plant's own sag shows the draw)."""
+
+    observation = "joint_error"
+    window = 1
+    name = "hold"
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros((len(obs), 3))
+
+
+def _hold(robot):
+    return _HoldPolicy()
+
+
+def test_a_policy_runs_on_the_same_draws_as_the_expert_whatever_the_batching(paper_robot):
+    payload = PerturbationSpec(name="p", payload_rel=(0, 1))
+    cfg = EvalConfig(episodes=3, steps=10, seed=5, workers=1, protocol="random-start", perturbation=payload)
+    a = evaluate(paper_robot, _hold, cfg, latency_decisions=0)
+    b = evaluate(paper_robot, _hold, replace(cfg, batch_per_worker=1), latency_decisions=0)
+    nominal = evaluate(paper_robot, _hold, replace(cfg, perturbation=NONE), latency_decisions=0)
+    assert [e.errors for e in a.episodes] == [e.errors for e in b.episodes]
+    assert all(x.errors != y.errors for x, y in zip(a.episodes, nominal.episodes, strict=True))
+    # the plant of episode i is the draw of (seed, EVAL_STREAM, i), whoever drives it
+    sims = [make_plant(cfg.expert, paper_robot, cfg.perturbation, 5, i, EVAL_STREAM) for i in range(3)]
+    assert [s.draw.payload_kg for s in sims] == [cfg.perturbation.draw(paper_robot, 5, i, EVAL_STREAM).payload_kg
+                                                 for i in range(3)]  # fmt: skip
