@@ -7,8 +7,10 @@ every worker), the way Lightning's ``class_path`` names a class. The factory is 
 controller: an object with
 
 * ``act(sim)``: the action at the simulation's current state (``sim.state()`` is ``[q, qd]``,
-  ``sim.ee_pos()`` the end-effector position, ``sim.bias()`` and ``sim.mass_matrix()`` the
-  dynamics, ``sim.torque_bounds()`` the actuators' room), in the dataset's action units (the
+  ``sim.observed_ee_pos()`` the end-effector position, ``sim.bias()`` and ``sim.mass_matrix()``
+  the dynamics, ``sim.torque_bounds()`` the actuators' room: on a perturbed plant, ``--perturb``,
+  all of them measured and nominal, while ``sim.ee_pos()`` and ``sim.data`` are the true
+  plant's), in the dataset's action units (the
   spec's actuation mode: rad/s^2 for ``computed_torque``, N*m beyond ``qfrc_bias`` for ``bias``):
   an array ``(n,)``, or a :class:`~mpc_clone.core.experts.protocol.Decision` to report whether it
   solved and its own timing (a plain array is timed here);
