@@ -272,3 +272,20 @@ def test_a_policy_runs_on_the_same_draws_as_the_expert_whatever_the_batching(pap
     sims = [make_plant(cfg.expert, paper_robot, cfg.perturbation, 5, i, EVAL_STREAM) for i in range(3)]
     assert [s.draw.payload_kg for s in sims] == [cfg.perturbation.draw(paper_robot, 5, i, EVAL_STREAM).payload_kg
                                                  for i in range(3)]  # fmt: skip
+
+
+@pytest.mark.parametrize("arm", ["servo6dof/arm.xml", "arm7dof_table.xml"])
+def test_a_neutral_draw_is_the_plain_simulation_on_affine_servos_and_held_fingers(arm):
+    from mpc_clone.core.robot import Robot, asset_path
+
+    robot = Robot(asset_path(arm))
+    plain = ExpertSpec().make_sim(robot)
+    neutral = PerturbedSim(ExpertSpec().make_sim(robot), PerturbationSpec(name="t").draw(robot, 0, 0, EVAL_STREAM))
+    plain.reset(robot.home)
+    neutral.reset(robot.home)
+    rng = np.random.default_rng(1)
+    for _ in range(8):
+        u = rng.normal(0.0, 1.0, robot.n)
+        a, b = plain.step(u), neutral.step(u)
+        np.testing.assert_array_equal(plain.data.qpos, neutral.data.qpos)
+        np.testing.assert_allclose(a.torque, b.torque, rtol=0, atol=1e-12)  # applied = asked, to rounding
