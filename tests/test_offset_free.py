@@ -42,14 +42,16 @@ def test_the_observer_finds_a_constant_disturbance_on_the_mpcs_model():
     obs = DisturbanceObserver(3, dt, gain=0.5)
     x = np.zeros(6)
     rng = np.random.default_rng(0)
+    u = None
     for _ in range(30):
-        obs.update(x)
+        obs.update(x, u)
+        obs.record(x)
         u = rng.normal(0.0, 1.0, 3)
-        obs.record(x, u)
         x = a @ x + b @ (u + d_true)
-    assert np.allclose(obs.update(x), d_true, atol=1e-6)  # the error decays as 0.5^k
+    assert np.allclose(obs.update(x, u), d_true, atol=1e-6)  # the error decays as 0.5^k
+    assert np.array_equal(obs.update(x, None), obs.d)  # no period elapsed: held
     obs.reset()
-    assert np.all(obs.update(x) == 0.0)
+    assert np.all(obs.update(x, u) == 0.0)
 
 
 def test_record_plain_unchanged_offset_free_distinct_and_bad_settings():
@@ -75,3 +77,22 @@ def test_offset_free_removes_the_offset_on_the_paper_arm(paper_robot, perturb):
         finals[of] = np.array([e.final_error for e in res.episodes])
     assert np.all(finals[True] < 0.0025) and finals[True].mean() < 0.001
     assert finals[False].mean() > 0.0025  # the plain expert's residual: friction and model error
+
+
+def test_the_observer_reads_the_executed_command_dart_noise_included(paper_robot):
+    spec = ExpertSpec(offset_free=True)
+    expert, sim = spec.make_expert(paper_robot), spec.make_sim(paper_robot)
+    sim.reset(np.zeros(3))
+    assert sim.last_command is None
+    noise = np.array([0.5, -0.2, 0.1])
+    from mpc_clone.core.experts.protocol import joint_goal
+
+    expert.reset(joint_goal(paper_robot, np.array([0.3, 0.2, -0.4])))
+    u = expert.act(sim).u
+    sim.step(u + noise)
+    np.testing.assert_array_equal(sim.last_command, u + noise)
+    x_prev = np.concatenate([np.zeros(3), np.zeros(3)])
+    x = sim.state()
+    expert.act(sim)  # the estimate's first correction: gain * ((qd - qd_prev) / dt - (u + noise))
+    expected = 0.5 * ((x[3:] - x_prev[3:]) / spec.control_period - (u + noise))
+    np.testing.assert_allclose(expert.observer.d, expected, atol=1e-12)

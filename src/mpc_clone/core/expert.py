@@ -193,7 +193,10 @@ class DisturbanceObserver:
     The MPC's model is ``qd+ = qd + dt (u + d)`` with ``d`` constant: at each decision the
     residual of the last period, ``r = (qd_k - qd_{k-1}) / dt - u_{k-1} - d``, corrects the
     estimate ``d += gain * r`` (the observer of the augmented model's velocity channel; with a
-    full state measurement its error decays as ``(1 - gain)^k``).
+    full state measurement its error decays as ``(1 - gain)^k``). ``u_{k-1}`` is the command the
+    simulation executed (``sim.last_command``: DART's noise included, so the estimate is not
+    corrupted by it); after a reset (no period elapsed, as when :func:`label_states` labels
+    states one by one) the estimate is held.
 
     Args:
         n: joints.
@@ -209,17 +212,17 @@ class DisturbanceObserver:
         self.d = np.zeros(self.n)
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
-    def update(self, x: np.ndarray) -> np.ndarray:
-        """The estimate at the measured state ``x = [q, qd]`` (before this step's decision)."""
-        if self._last is not None:
-            qd_prev, u_prev = self._last
-            residual = (x[self.n :] - qd_prev) / self.dt - u_prev - self.d
+    def update(self, x: np.ndarray, executed: np.ndarray | None) -> np.ndarray:
+        """The estimate at the measured state ``x = [q, qd]`` (before this step's decision), after
+        the period that executed ``executed`` from the last recorded state (None: no period)."""
+        if self._last is not None and executed is not None:
+            residual = (x[self.n :] - self._last) / self.dt - executed - self.d
             self.d = self.d + self.gain * residual
         return self.d
 
-    def record(self, x: np.ndarray, u: np.ndarray) -> None:
-        """The decision ``u`` taken at ``x`` (what the next residual compares against)."""
-        self._last = (np.array(x[self.n :], dtype=float), np.array(u, dtype=float))
+    def record(self, x: np.ndarray) -> None:
+        """The state a decision was taken at (what the next residual starts from)."""
+        self._last = np.array(x[self.n :], dtype=float)
 
 
 class Expert:
@@ -277,7 +280,7 @@ class Expert:
             raise RuntimeError("Expert.act called before reset")
         x0 = sim.state()
         x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
-        shift = {} if self.observer is None else {"u_shift": -self.observer.update(x0)}
+        shift = {} if self.observer is None else {"u_shift": -self.observer.update(x0, sim.last_command)}
         if self.torque_constraint:
             tmap, lo, hi = sim.torque_bounds()
             sol = self.mpc.solve(x0, x_ref, tmap, lo, hi, **shift)
@@ -285,6 +288,6 @@ class Expert:
             sol = self.mpc.solve(x0, x_ref, **shift)
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
         if self.observer is not None:
-            self.observer.record(x0, u)
+            self.observer.record(x0)
         sim.last_solved = bool(sol.solved)  # what a stall diagnosis reads (mpc_infeasible)
         return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s)

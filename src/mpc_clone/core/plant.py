@@ -157,6 +157,7 @@ class PerturbedSim(ArmSim):
         step's pushes; then measure."""
         if not np.all(np.isfinite(u)):
             return StepInfo(torque=np.full(self.n, np.nan), saturated=0, unstable=True)
+        self.last_command = np.array(u, dtype=float)  # what the controller sent (it does not see the delay)
         self._fifo.append(np.array(u, dtype=float))
         command = self._fifo.popleft()
         force = np.zeros(3)

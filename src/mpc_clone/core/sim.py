@@ -120,6 +120,8 @@ class ArmSim:
         self._bad_qacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
         # the MPC solve status of the last decision taken on this simulation (None: no MPC acted)
         self.last_solved: bool | None = None
+        # the command the last step executed (a DART step's includes its noise); None after a reset
+        self.last_command: np.ndarray | None = None
         # affine actuators (anything but plain motors, or held non-arm actuators): the general loop
         self._affine = not robot.plain_motors or any(h.mode != "servo" for h in robot.held)
         self._act_laws = [a.law for a in robot.actuators]
@@ -152,6 +154,7 @@ class ArmSim:
         mujoco.mj_step1(m, d)
         self._step1_done = True
         self.last_solved = None
+        self.last_command = None
         for h in self.robot.held:  # a servo holds its initial length: force 0 there
             a = h.actuator
             if h.mode == "servo":
@@ -236,6 +239,7 @@ class ArmSim:
         """
         if not np.all(np.isfinite(u)):
             return StepInfo(torque=np.full(self.n, np.nan), saturated=0, unstable=True)
+        self.last_command = np.array(u, dtype=float)
         if self._affine:
             return self._step_affine(u)
         m, d = self.model, self.data
