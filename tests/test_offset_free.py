@@ -13,7 +13,7 @@ from mpc_clone.core.evaluation import EvalConfig, evaluate, expert_factory
 from mpc_clone.core.expert import DisturbanceObserver, ExpertSpec
 from mpc_clone.core.experts.registry import expert_spec, expert_spec_from_dict
 from mpc_clone.core.mpc import LinearMPC, MPCParams, double_integrator
-from mpc_clone.core.perturbation import PRESETS
+from mpc_clone.core.perturbation import PRESETS, PerturbationSpec
 
 
 def test_the_shifted_qp_is_the_qp_in_du_with_moved_bounds():
@@ -45,8 +45,8 @@ def test_the_observer_finds_a_constant_disturbance_on_the_mpcs_model():
     u = None
     for _ in range(30):
         obs.update(x, u)
-        obs.record(x)
         u = rng.normal(0.0, 1.0, 3)
+        obs.record(x, u)
         x = a @ x + b @ (u + d_true)
     assert np.allclose(obs.update(x, u), d_true, atol=1e-6)  # the error decays as 0.5^k
     assert np.array_equal(obs.update(x, None), obs.d)  # no period elapsed: held
@@ -96,3 +96,24 @@ def test_the_observer_reads_the_executed_command_dart_noise_included(paper_robot
     expert.act(sim)  # the estimate's first correction: gain * ((qd - qd_prev) / dt - (u + noise))
     expected = 0.5 * ((x[3:] - x_prev[3:]) / spec.control_period - (u + noise))
     np.testing.assert_allclose(expert.observer.d, expected, atol=1e-12)
+
+
+def test_an_assumed_delay_predicts_through_the_commands_in_flight_and_holds_two_periods(paper_robot):
+    obs = DisturbanceObserver(3, 0.05, gain=0.5, delay=2)
+    x = np.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.0])
+    obs.record(x, np.ones(3))
+    obs.record(x, 2.0 * np.ones(3))  # in flight: 1 then 2 rad/s^2 (d = 0)
+    q, qd = x[:3] + 0.05 * x[3:], x[3:] + 0.05 * 1.0
+    q, qd = q + 0.05 * qd, qd + 0.05 * 2.0
+    np.testing.assert_allclose(obs.predict(x), np.concatenate([q, qd]), atol=1e-15)
+    with pytest.raises(InputError, match="assumed_delay needs offset_free"):
+        ExpertSpec(assumed_delay=1)
+    assert "assumed_delay" not in ExpertSpec(offset_free=True).to_dict()
+    late = PerturbationSpec.from_dict({"base": "realistic", "delay_steps": [2, 2]})
+    cfg = EvalConfig(episodes=3, steps=150, seed=1000, workers=1, perturbation=late)
+    finals = {}
+    for delay in (0, 2):
+        spec = ExpertSpec(offset_free=True, assumed_delay=delay)
+        res = evaluate(paper_robot, expert_factory(spec), replace(cfg, expert=spec), latency_decisions=0)
+        finals[delay] = np.array([e.final_error for e in res.episodes])
+    assert np.all(finals[2] < 0.01) and np.all(finals[0] > 0.01)  # two periods late: the observer alone rings

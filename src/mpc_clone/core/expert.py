@@ -71,6 +71,10 @@ class ExpertSpec:
             expert's record and fingerprint are what they were.
         observer_gain: the observer's gain per control step, in (0, 1] (1: the last step's
             acceleration residual; smaller: a slower, less noisy estimate).
+        assumed_delay: control periods of actuation delay the offset-free expert compensates: its
+            observer compares against the command executed that long ago and the MPC starts from
+            the state predicted through the commands still in flight (a Smith predictor). 0 (the
+            default): none; recorded only when set.
     """
 
     actuation: str = DEFAULT_ACTUATION
@@ -83,6 +87,7 @@ class ExpertSpec:
     mpc_impl: str = "fast"
     offset_free: bool = False
     observer_gain: float = 0.5
+    assumed_delay: int = 0
 
     kind: ClassVar[str] = "linear"
 
@@ -99,6 +104,12 @@ class ExpertSpec:
             raise InputError(f"offset_free needs the fast MPC, not mpc {self.mpc_impl!r}")
         if not 0 < self.observer_gain <= 1:
             raise InputError(f"observer_gain must be in (0, 1], got {self.observer_gain}")
+        delay = self.assumed_delay
+        if isinstance(delay, bool) or not isinstance(delay, (int, float)) or delay != int(delay) or delay < 0:
+            raise InputError(f"assumed_delay must be whole control periods >= 0, got {self.assumed_delay!r}")
+        if self.assumed_delay and not self.offset_free:
+            raise InputError("assumed_delay needs offset_free: true (the offset-free expert's observer and predictor)")
+        object.__setattr__(self, "assumed_delay", int(self.assumed_delay))
         if self.mpc.dt != self.control_period:
             object.__setattr__(self, "mpc", replace(self.mpc, dt=float(self.control_period)))
 
@@ -127,7 +138,9 @@ class ExpertSpec:
             from mpc_clone.core.mpc_reference import ReferenceMPC
 
             mpc = ReferenceMPC(robot.n, self.mpc, settings="strict" if self.mpc_impl == "reference" else "paper")
-        observer = DisturbanceObserver(robot.n, self.control_period, self.observer_gain) if self.offset_free else None
+        observer = None
+        if self.offset_free:
+            observer = DisturbanceObserver(robot.n, self.control_period, self.observer_gain, self.assumed_delay)
         return Expert(robot, self.ik, self.mpc, mpc=mpc, torque_constraint=self.torque_constraint, observer=observer)
 
     def to_dict(self) -> dict[str, Any]:
@@ -135,6 +148,8 @@ class ExpertSpec:
         if not self.offset_free:  # the plain expert's record (and fingerprint) as before the option
             d.pop("offset_free")
             d.pop("observer_gain")
+        if not self.assumed_delay:
+            d.pop("assumed_delay")
         return d
 
     @classmethod
@@ -196,33 +211,49 @@ class DisturbanceObserver:
     full state measurement its error decays as ``(1 - gain)^k``). ``u_{k-1}`` is the command the
     simulation executed (``sim.last_command``: DART's noise included, so the estimate is not
     corrupted by it); after a reset (no period elapsed, as when :func:`label_states` labels
-    states one by one) the estimate is held.
+    states one by one) the estimate is held. With an assumed ``delay`` of D periods, the command
+    that acted is the one sent D periods earlier (zeros before the first), and :meth:`predict`
+    carries the measured state through the D commands still in flight.
 
     Args:
         n: joints.
         dt: control period, s.
         gain: correction per step in (0, 1].
+        delay: assumed actuation delay in control periods.
     """
 
-    def __init__(self, n: int, dt: float, gain: float):
-        self.n, self.dt, self.gain = n, float(dt), float(gain)
+    def __init__(self, n: int, dt: float, gain: float, delay: int = 0):
+        self.n, self.dt, self.gain, self.delay = n, float(dt), float(gain), int(delay)
         self.reset()
 
     def reset(self) -> None:
         self.d = np.zeros(self.n)
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._last: np.ndarray | None = None
+        self._sent: list[np.ndarray] = [np.zeros(self.n) for _ in range(self.delay)]
 
     def update(self, x: np.ndarray, executed: np.ndarray | None) -> np.ndarray:
         """The estimate at the measured state ``x = [q, qd]`` (before this step's decision), after
-        the period that executed ``executed`` from the last recorded state (None: no period)."""
+        the period in which ``executed`` was sent from the last recorded state (None: no period)."""
         if self._last is not None and executed is not None:
-            residual = (x[self.n :] - self._last) / self.dt - executed - self.d
+            self._sent[-1] = np.asarray(executed, dtype=float)  # what was sent, DART's noise included
+            residual = (x[self.n :] - self._last) / self.dt - self._sent[-1 - self.delay] - self.d
             self.d = self.d + self.gain * residual
         return self.d
 
-    def record(self, x: np.ndarray) -> None:
-        """The state a decision was taken at (what the next residual starts from)."""
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """``x`` carried through the commands sent but not executed yet (``x`` itself without delay)."""
+        if not self.delay:
+            return x
+        q, qd = np.array(x[: self.n], dtype=float), np.array(x[self.n :], dtype=float)
+        for u in self._sent[-self.delay :]:
+            q, qd = q + self.dt * qd, qd + self.dt * (u + self.d)
+        return np.concatenate([q, qd])
+
+    def record(self, x: np.ndarray, u: np.ndarray) -> None:
+        """The decision ``u`` taken at ``x`` (the next residual starts from ``x``)."""
         self._last = np.array(x[self.n :], dtype=float)
+        sent = np.array(u, dtype=float)
+        self._sent = [*self._sent[-self.delay :], sent] if self.delay else [sent]
 
 
 class Expert:
@@ -280,14 +311,17 @@ class Expert:
             raise RuntimeError("Expert.act called before reset")
         x0 = sim.state()
         x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
-        shift = {} if self.observer is None else {"u_shift": -self.observer.update(x0, sim.last_command)}
+        shift, x_start = {}, x0
+        if self.observer is not None:
+            shift = {"u_shift": -self.observer.update(x0, sim.last_command)}
+            x_start = self.observer.predict(x0)  # x0 itself unless a delay is assumed
         if self.torque_constraint:
             tmap, lo, hi = sim.torque_bounds()
-            sol = self.mpc.solve(x0, x_ref, tmap, lo, hi, **shift)
+            sol = self.mpc.solve(x_start, x_ref, tmap, lo, hi, **shift)
         else:
-            sol = self.mpc.solve(x0, x_ref, **shift)
+            sol = self.mpc.solve(x_start, x_ref, **shift)
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
         if self.observer is not None:
-            self.observer.record(x0)
+            self.observer.record(x0, u)
         sim.last_solved = bool(sol.solved)  # what a stall diagnosis reads (mpc_infeasible)
         return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s)
