@@ -66,6 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force-robot", action="store_true", help="certify on a --robot other than the policy's own")
     p.add_argument("--force-unchecked", action="store_true", help="certify an export without its parity record")
     options.add_guard_argument(p)
+    options.add_perturb_argument(p, "the plant of the episodes (the same draw per episode for policy and expert)")
     options.add_expert_arguments(p)  # `certify expert`: which expert (a policy's comes from its data)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="worker processes or Ray actors")

@@ -26,7 +26,7 @@ def render_certificate(console: Console, cert: dict[str, Any]) -> None:
     table = Table(
         title=f"certificate: {escape(cert['policy']['name'])}, {n:,} fresh {cert['task']['protocol']}-protocol"
         f" episodes x {cert['task']['steps']} steps, tolerance {100 * cert['tolerance_m']:g} cm, perturbation"
-        f" {cert['perturbation']}",
+        f" {_plant(cert['perturbation'])}",
         caption="failure: end-effector error after the last step at or above the tolerance. Bound: exact one-sided"
         " Clopper-Pearson at the confidence. Action error: one on-policy state per episode (uniform step), the expert"
         " labelling it; eta = the order statistic that bounds the (1 - eps) quantile at the confidence.",
@@ -97,3 +97,8 @@ def log_certificate(cert: dict[str, Any], records: dict[str, Any], tracking_uri:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         return f"not logged to MLflow run {run_id} ({first})"
     return f"logged to MLflow run {run_id} as {name}"
+
+
+def _plant(record) -> str:
+    """The certificate's perturbation in a few words: ``none``, or the preset's name."""
+    return record if isinstance(record, str) else f"{record.get('name', 'custom')} (plant perturbed)"

@@ -30,14 +30,10 @@ def warm_start(text: str) -> int | None:
 
 
 def perturbation_record(cfg: Any) -> Any:
-    """The plant perturbation of the episodes, for the certificate: ``"none"`` until the evaluator
-    runs perturbed plants. The one place to pass one through: once ``EvalConfig`` carries a
-    ``perturbation`` (the robustness issue's ``--perturb``), the episodes run on it and its record
-    (``to_dict()``) lands here."""
-    p = getattr(cfg, "perturbation", None)
-    if p is None or p == "none":
-        return "none"
-    return p.to_dict() if hasattr(p, "to_dict") else str(p)
+    """The plant perturbation of the episodes (``--perturb``), for the certificate: ``"none"`` for
+    the nominal plant, else the spec's fields."""
+    p = cfg.perturbation
+    return "none" if p.is_none else p.to_dict()
 
 
 @dataclass
@@ -64,12 +60,14 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
     from mpc_clone.core.evaluation import EvalConfig, expert_factory, specs_for
     from mpc_clone.core.evaluation.controllers import as_controller
     from mpc_clone.core.experts import preflight
+    from mpc_clone.core.perturbation import perturbation_from_record
     from mpc_clone.workflows.evaluate import resolve_controller
 
     t = task or task_of(args)
     cfg = EvalConfig(
         episodes=episodes, steps=t["steps"], seed=t["seed"], protocol=t["protocol"], workers=args.workers,
         sampler=t["region"] or "auto", tolerances=(t["tolerance_m"],),
+        perturbation=perturbation_from_record(t.get("perturbation")),
     )  # fmt: skip
     if args.policy == "expert":
         cfg = replace(cfg, expert=options.expert_from_args(args, actuation=t["actuation"]))
@@ -111,8 +109,14 @@ def task_of(args: argparse.Namespace) -> dict[str, Any]:
         "protocol": args.protocol, "steps": args.steps, "seed": args.seed, "stream": CERTIFY_STREAM,
         "region": args.region, "tolerance_m": args.tolerance, "actuation": args.actuation,
         "robot": args.robot, "site": args.site, "joints": args.joints, "non_arm": args.non_arm,
-        "guard": args.guard,
+        "guard": args.guard, "perturbation": _perturbation_task(args),
     }  # fmt: skip
+
+
+def _perturbation_task(args: argparse.Namespace) -> dict[str, Any] | None:
+    """``--perturb`` as the task records it: the spec's fields (a file's too), None for nominal."""
+    spec = options.perturbation_from_args(args)
+    return None if spec.is_none else spec.to_dict()
 
 
 def policy_records(path: str) -> dict[str, Any]:

@@ -30,6 +30,9 @@ def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
     key.pop("record_trajectories", None)
     if cfg.stream == EVAL_STREAM:  # the evaluation stream's keys stay what they were before streams were chosen
         key.pop("stream")
+    key.pop("perturbation", None)
+    if not cfg.perturbation.is_none:  # a perturbed plant; the nominal key stays as it was
+        key["perturbation"] = cfg.perturbation.to_dict()
     key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__, format=CACHE_FORMAT)
     if cfg.expert.kind != "linear":  # the NMPC's also names the CasADi build; the linear key stays as it was
         key["expert_fingerprint"] = cfg.expert.fingerprint()

@@ -17,6 +17,7 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.ik import IKSolver
+from mpc_clone.core.perturbation import NONE, PerturbationSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
 
@@ -52,6 +53,8 @@ class EvalConfig:
         record_trajectories: keep every episode's states and applied actions (DAgger).
         stream: the random stream of the episodes (:mod:`mpc_clone.core.episodes`): the
             evaluation stream, or ``CERTIFY_STREAM`` for `mpc-clone certify`'s fresh episodes.
+        perturbation: how the simulated plant differs from the expert's model, drawn per episode
+            (:mod:`mpc_clone.core.perturbation`); ``none``: the nominal plant.
     """
 
     episodes: int = 1000
@@ -66,6 +69,7 @@ class EvalConfig:
     record_qpos: int = 0
     record_trajectories: bool = False
     stream: int = EVAL_STREAM
+    perturbation: PerturbationSpec = NONE
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
