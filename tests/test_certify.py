@@ -235,6 +235,24 @@ def test_certify_the_expert_with_prefix_labels_gives_eta_zero(tmp_path):
     assert cert["policy"]["kind"] == "expert" and statement_problems(cert) == []
 
 
+def test_certify_on_a_perturbed_plant_records_it_and_reruns_on_it(tmp_path):
+    """``--perturb``: the episodes run on the certify stream's draws of the spec, the certificate
+    records the spec in its task and its perturbation, and --verify --rerun replays the same plants."""
+    out = tmp_path / "mild.json"
+    argv = ["certify", "expert", *TINY, "--perturb", "mild", "--out", str(out), "--no-action-bound"]
+    assert main(argv) == 0
+    cert = json.loads(out.read_text())
+    assert cert["perturbation"]["name"] == "mild" and cert["task"]["perturbation"] == cert["perturbation"]
+    nominal = tmp_path / "none.json"
+    assert main(["certify", "expert", *TINY, "--out", str(nominal), "--no-action-bound"]) == 0
+    plain = json.loads(nominal.read_text())
+    assert plain["perturbation"] == "none" and plain["task"]["perturbation"] is None
+    assert cert["final_errors_m"] != plain["final_errors_m"]  # the mild plants are not the nominal one
+    assert main(["certify", "--verify", str(out), "expert", "--rerun", "2", "--workers", "1"]) == 0
+    assert main(["certify", "expert", *TINY, "--perturb", "nonsense", "--out", str(tmp_path / "x.json")]) == 2
+    assert not (tmp_path / "x.json").exists()
+
+
 # ---------------------------------------------------------------------- bad input, before any episode
 @pytest.mark.parametrize(
     "flags, message",
