@@ -28,7 +28,7 @@ from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.perturbation import PerturbationSpec, PlantDraw
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.robot.actuators import affine_law
-from mpc_clone.core.sim import HOLD_OMEGA, ArmSim, StepInfo
+from mpc_clone.core.sim import HOLD_OMEGA, ArmSim, StepInfo, demanded_torque
 
 
 def perturbed_model(robot: Robot, draw: PlantDraw) -> mujoco.MjModel:
@@ -188,7 +188,7 @@ class PerturbedSim(ArmSim):
         if computed:
             vec[:] = 0.0
             vec[self._didx] = u
-        tanh, inf = math.tanh, math.inf
+        inf = math.inf
         torque_sum = [0.0] * self.n
         sat = [0] * self.n
         warn0 = d.warning[self._bad_qacc].number
@@ -208,10 +208,7 @@ class PerturbedSim(ArmSim):
             for k in range(self.n):
                 j = dofs[k]
                 if computed:
-                    mu = mu_all[j]
-                    tau = mu + b[j] + damping[k] * v[j]
-                    if friction[k]:
-                        tau += friction[k] * tanh(mu * inv_eps[k])
+                    tau = demanded_torque(mu_all[j], b[j], damping[k], v[j], friction[k], inv_eps[k])
                 else:
                     tau = u_list[k] + b[j]
                 a = acts[k]

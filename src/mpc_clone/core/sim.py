@@ -55,6 +55,16 @@ class StepInfo:
     saturated_joints: tuple[int, ...] = ()  # clamped substeps per joint (n,) in this period
 
 
+
+def demanded_torque(mu: float, bias: float, damping: float, qvel: float, friction: float, inv_eps: float) -> float:
+    """One joint's torque under ``computed_torque`` (the one statement of the law every substep loop
+    uses): ``M(q) u`` (``mu``) + ``qfrc_bias`` + ``D qd``, plus the friction feed-forward
+    ``f tanh(M(q) u / eps)``. Python floats: it runs per joint per physics substep."""
+    tau = mu + bias + damping * qvel
+    if friction:
+        tau += friction * math.tanh(mu * inv_eps)
+    return tau
+
 # acceleration (rad/s^2) at which the friction feed-forward's tanh reaches 76 % on light joints
 FRICTION_EPS_ACC = 0.1
 # angular frequency (rad/s) of the PD that holds actuated non-arm joints that have no position feedback
@@ -254,7 +264,6 @@ class ArmSim:
         if computed:
             vec[:] = 0.0
             vec[self._didx] = u
-        tanh = math.tanh
         step1, step2, mul_m = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_mulM
         torque_sum = [0.0] * self.n
         ctrl_out = [0.0] * self.n
@@ -271,10 +280,7 @@ class ArmSim:
             for k in joints:
                 j = dofs[k]
                 if computed:
-                    mu = mu_all[j]
-                    tau = mu + b[j] + damping[k] * v[j]
-                    if friction[k]:
-                        tau += friction[k] * tanh(mu * inv_eps[k])
+                    tau = demanded_torque(mu_all[j], b[j], damping[k], v[j], friction[k], inv_eps[k])
                 else:
                     tau = u_list[k] + b[j]
                 lim = limits[k]
@@ -322,7 +328,7 @@ class ArmSim:
         if computed:
             vec[:] = 0.0
             vec[self._didx] = u
-        tanh, inf, law_at = math.tanh, math.inf, affine_law
+        inf, law_at = math.inf, affine_law
         step1, step2, mul_m = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_mulM
         torque_sum = [0.0] * self.n
         sat = [0] * self.n
@@ -339,10 +345,7 @@ class ArmSim:
             for k in joints:
                 j = dofs[k]
                 if computed:
-                    mu = mu_all[j]
-                    tau = mu + b[j] + damping[k] * v[j]
-                    if friction[k]:
-                        tau += friction[k] * tanh(mu * inv_eps[k])
+                    tau = demanded_torque(mu_all[j], b[j], damping[k], v[j], friction[k], inv_eps[k])
                 else:
                     tau = u_list[k] + b[j]
                 a = acts[k]
