@@ -16,7 +16,7 @@ import lightning.pytorch as L
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import MLFlowLogger
 
-from mpc_clone.core.robot import ROBOT_HEADER_KEYS
+from mpc_clone.core.robot import ROBOT_ALLOW_CONTACT_KEY, ROBOT_HEADER_KEYS
 from mpc_clone.lightning_modules.checkpoint_io import CKPT_KEY
 from mpc_clone.lightning_modules.injected import class_path
 
@@ -45,7 +45,8 @@ def run_metadata(trainer: L.Trainer, pl_module: L.LightningModule | None = None)
                 meta[key] = getattr(dm, key)
         header = getattr(dm, "header", {}) or {}
         # the robot (with its assets and joint selection), the plant, and the expert of the labels
-        for key in (*ROBOT_HEADER_KEYS, "actuation", "control_period", "expert_params", "split_seed", "perturbation"):
+        keys = (*ROBOT_HEADER_KEYS, ROBOT_ALLOW_CONTACT_KEY, "actuation", "control_period", "expert_params")
+        for key in (*keys, "split_seed", "perturbation"):
             if key in header and (key != "perturbation" or header[key]):  # the data's plant, when perturbed
                 value = header[key]
                 meta[key] = value.item() if hasattr(value, "item") else value

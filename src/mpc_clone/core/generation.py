@@ -24,7 +24,7 @@ from mpc_clone.core.perturbation import NONE, PerturbationSpec
 from mpc_clone.core.plant import make_plant
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
-from mpc_clone.core.targets import REJECT_REASONS, make_sampler, rejection_summary
+from mpc_clone.core.targets import REJECT_REASONS, make_sampler, pairs_attr, read_pairs_attr, rejection_summary
 
 
 @dataclass(frozen=True)
@@ -142,6 +142,7 @@ class EpisodeMaker:
             "stop_step": -1 if traj.stop_step is None else int(traj.stop_step),
             "target_draws": spec.target.draws,
             **{f"target_rejected_{k}": int(spec.target.rejected.get(k, 0)) for k in REJECT_REASONS},
+            **pairs_attr(spec.target.rejected_pairs),
         }
         if not traj.reached and not p.keep_failed:
             return index, None, summary
@@ -305,7 +306,8 @@ def generate(
                 samples += len(rec)
                 failures += int(not rec.attrs["reached"])
             stops.append(summary["stop_reason"])
-            draws.append((summary["target_draws"], {k: summary[f"target_rejected_{k}"] for k in REJECT_REASONS}))
+            rejected = {k: summary[f"target_rejected_{k}"] for k in REJECT_REASONS}
+            draws.append((summary["target_draws"], rejected, read_pairs_attr(summary)))
             if on_progress is not None:
                 n_done = written + skipped
                 on_progress(

@@ -20,6 +20,7 @@ All are deterministic functions of the ``numpy.random.Generator`` they are given
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -36,6 +37,8 @@ DEFAULT_CLEARANCE = 0.005
 # contact-free intermediate configurations checked on the joint-space path from home
 DEFAULT_PATH_POINTS = 8
 REJECT_REASONS = ("ik", "contact", "path")
+# contact pairs named per reason in a rejection summary (the most frequent first)
+TOP_PAIRS = 3
 
 
 class UnreachableTargetError(MpcCloneError, RuntimeError):
@@ -48,6 +51,8 @@ class Target:
     ik: IKResult  # joint target from the canonical IK start
     draws: int = 1  # points drawn to find this one (kept one included)
     rejected: dict[str, int] = field(default_factory=dict)  # reason (ik, contact, path) -> draws rejected
+    # reason (contact, path) -> {"body/body" of the closest contact: draws rejected}
+    rejected_pairs: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -67,17 +72,26 @@ class TargetCheck:
 
 def check_target(ik: IKSolver, p: np.ndarray, check: TargetCheck) -> tuple[IKResult, str | None]:
     """IK for ``p`` and why it is rejected (``None``: kept)."""
+    res, why, _ = check_target_pair(ik, p, check)
+    return res, why
+
+
+def check_target_pair(ik: IKSolver, p: np.ndarray, check: TargetCheck) -> tuple[IKResult, str | None, str | None]:
+    """:func:`check_target` and the ``body/body`` of the closest contact that rejected ``p`` (or None).
+    The model's own contacts and allowed pairs are not contacts here (core/robot/contacts.py)."""
     robot = ik.robot
     res = ik.solve(p, q0=None)
     if not (res.converged and res.residual < REACH_TOL and robot.within_limits(res.q)):
-        return res, "ik"
+        return res, "ik", None
     if robot.can_collide:
-        if robot.contacts_at(res.q, check.clearance):
-            return res, "contact"
+        hits = robot.contacts_at(res.q, check.clearance)
+        if hits:
+            return res, "contact", robot.body_pair(hits[0][0], hits[0][1])
         for s in np.linspace(0.0, 1.0, check.path_points + 2)[1:-1]:
-            if robot.contacts_at(robot.home + s * (res.q - robot.home), check.path_clearance):
-                return res, "path"
-    return res, None
+            hits = robot.contacts_at(robot.home + s * (res.q - robot.home), check.path_clearance)
+            if hits:
+                return res, "path", robot.body_pair(hits[0][0], hits[0][1])
+    return res, None, None
 
 
 class _Sampler:
@@ -95,20 +109,34 @@ class _Sampler:
 
     def sample(self, rng: np.random.Generator) -> Target:
         rejected: dict[str, int] = {}
+        pairs: dict[str, dict[str, int]] = {}
         for draws in range(1, self.max_tries + 1):
             p = self._draw(rng)
-            res, why = check_target(self.ik, p, self.check)
+            res, why, pair = check_target_pair(self.ik, p, self.check)
             if why is None:
-                return Target(position=p, ik=res, draws=draws, rejected=rejected)
+                return Target(position=p, ik=res, draws=draws, rejected=rejected, rejected_pairs=pairs)
             rejected[why] = rejected.get(why, 0) + 1
-        raise UnreachableTargetError(self._failure(rejected))
+            if pair is not None:
+                pairs.setdefault(why, {})[pair] = pairs.get(why, {}).get(pair, 0) + 1
+        raise UnreachableTargetError(self._failure(rejected, pairs))
 
-    def _failure(self, rejected: dict[str, int]) -> str:
-        why = ", ".join(f"{k}: {v}" for k, v in sorted(rejected.items()))
-        return (
+    def _failure(self, rejected: dict[str, int], pairs: dict[str, dict[str, int]] | None = None) -> str:
+        why = reason_text(rejected, pairs or {}, sep=": ")
+        text = (
             f"no reachable, contact-free target in {self._describe()} after {self.max_tries} draws on"
             f" {self.ik.robot.source} (rejected by {why})"
         )
+        merged: dict[str, int] = {}
+        for by in (pairs or {}).values():
+            for k, v in by.items():
+                merged[k] = merged.get(k, 0) + v
+        if merged:
+            top = max(merged, key=lambda k: merged[k])
+            text += (
+                f": if the contact of {top} belongs to the model (they touch by design), pass"
+                f" --allow-contact {top.replace('/', ':')}"
+            )
+        return text
 
 
 class CylindricalSampler(_Sampler):
@@ -146,11 +174,11 @@ class CylindricalSampler(_Sampler):
     def _describe(self) -> str:
         return f"r={self.r_range}, z={self.z_range}"
 
-    def _failure(self, rejected: dict[str, int]) -> str:
+    def _failure(self, rejected: dict[str, int], pairs: dict[str, dict[str, int]] | None = None) -> str:
         hint = ""
         if self.r_range == (0.25, 0.45) and self.z_range == (0.20, 0.50):
             hint = ": this region fits the paper's arm; use the joint-space sampler or --region"
-        return super()._failure(rejected) + hint
+        return super()._failure(rejected, pairs) + hint
 
 
 class BoxSampler(_Sampler):
@@ -212,22 +240,60 @@ class JointSpaceSampler(_Sampler):
 Sampler = CylindricalSampler | BoxSampler | JointSpaceSampler
 
 
-def rejection_summary(targets: Iterable[tuple[int, dict[str, int]]]) -> dict:
-    """Draws, kept targets and the rejection rate (by reason) of ``(draws, rejected)`` per target."""
+def rejection_summary(targets: Iterable[tuple]) -> dict:
+    """Draws, kept targets and the rejection rate (by reason) of ``(draws, rejected)`` or
+    ``(draws, rejected, rejected_pairs)`` per target; ``by_pair`` (reason -> {pair: draws}, the
+    most frequent first) only when some contact pair was counted."""
     draws = kept = 0
     by: dict[str, int] = {}
-    for d, rejected in targets:
+    pairs: dict[str, dict[str, int]] = {}
+    for item in targets:
+        d, rejected = item[0], item[1]
         draws, kept = draws + int(d), kept + 1
         for k, v in rejected.items():
             if v:
                 by[k] = by.get(k, 0) + int(v)
-    return {
+        for reason, counts in (item[2] if len(item) > 2 else {}).items():
+            into = pairs.setdefault(reason, {})
+            for pair, v in counts.items():
+                into[pair] = into.get(pair, 0) + int(v)
+    out = {
         "draws": draws,
         "kept": kept,
         "rejected": draws - kept,
         "rejection_rate": (draws - kept) / draws if draws else 0.0,
         "by_reason": dict(sorted(by.items())),
     }
+    if pairs:
+        out["by_pair"] = {r: dict(sorted(c.items(), key=lambda kv: (-kv[1], kv[0]))) for r, c in sorted(pairs.items())}
+    return out
+
+
+PAIRS_ATTR = "target_rejected_pairs"  # an episode's attribute (JSON), only when a contact pair rejected a draw
+
+
+def pairs_attr(pairs: dict[str, dict[str, int]]) -> dict[str, str]:
+    """``{PAIRS_ATTR: JSON}`` of a target's rejected pairs, or nothing (episodes without stay unchanged)."""
+    return {PAIRS_ATTR: json.dumps(pairs, sort_keys=True)} if pairs else {}
+
+
+def read_pairs_attr(attrs) -> dict[str, dict[str, int]]:
+    """Inverse of :func:`pairs_attr` on an episode's attributes ({} when absent)."""
+    text = attrs.get(PAIRS_ATTR, "")
+    text = text.decode() if isinstance(text, bytes) else str(text)
+    return json.loads(text) if text.strip() else {}
+
+
+def reason_text(by_reason: dict[str, int], by_pair: dict[str, dict[str, int]] | None = None, sep: str = " ") -> str:
+    """``contact 184 (turret/base 180, ...), ik 16``: counts by reason, each with its most frequent
+    contact pairs (``sep`` between a name and its count)."""
+    parts = []
+    for k, v in sorted(by_reason.items()):
+        counts = sorted(((by_pair or {}).get(k) or {}).items(), key=lambda kv: (-kv[1], kv[0]))
+        names = ", ".join(f"{p}{sep}{n}" for p, n in counts[:TOP_PAIRS])
+        more = ", ..." if len(counts) > TOP_PAIRS else ""
+        parts.append(f"{k}{sep}{v}" + (f" ({names}{more})" if names else ""))
+    return ", ".join(parts)
 
 
 def parse_region(text: str) -> tuple[str, tuple[float, ...]]:

@@ -28,7 +28,7 @@ from mpc_clone.core.experts import preflight
 from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
-from mpc_clone.core.targets import parse_region
+from mpc_clone.core.targets import parse_region, reason_text
 from mpc_clone.workflows import options
 
 
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
     run_evaluate(
         console, policy, cfg, args.robot, args.site, args.out, args.actuation, args.latency_decisions,
         args.render, joints=options.joint_names(args.joints), non_arm=args.non_arm, force_robot=args.force_robot,
-        force_unchecked=args.force_unchecked, policy_uri=policy_uri, guard=guard,
+        force_unchecked=args.force_unchecked, policy_uri=policy_uri, guard=guard, allow_contact=args.allow_contact,
     )  # fmt: skip
 
 
@@ -132,6 +132,7 @@ def resolve_controller(
     non_arm: str | None = None,
     force_robot: bool = False,
     force_unchecked: bool = False,
+    allow_contact: list[str] | None = None,
 ):
     """(robot, factory, name, expert or None) for ``expert``, a checkpoint or an exported policy.
 
@@ -140,11 +141,11 @@ def resolve_controller(
     with that expert. ``actuation`` overrides its actuation mode. A ``robot_path`` whose robot is
     not the policy's is refused unless ``force_robot``; an export without its parity record unless
     ``force_unchecked``."""
-    arm = {"joints": joints, "non_arm": non_arm or DEFAULT_NON_ARM}
+    arm = (joints, non_arm or DEFAULT_NON_ARM, allow_contact)
     override = {"actuation": actuation} if actuation else {}
-    given = Robot(robot_path, site=site, **arm) if robot_path is not None else None
+    given = options.load_robot(robot_path, site, *arm) if robot_path is not None else None
     if policy == "expert":  # the caller's expert (EvalConfig.expert), with ``actuation`` if given
-        return given or Robot(None, site=site, **arm), None, "expert", None
+        return given or options.load_robot(None, site, *arm), None, "expert", None
     path = Path(policy)
     from mpc_clone.core.exported import FORMAT_OF_SUFFIX, is_exported
 
@@ -156,7 +157,7 @@ def resolve_controller(
         trained = export_robot(folder, site)
         if given is not None:
             options.refuse_other_robot(trained, manifest.get("robot_sha256"), given, str(folder), force_robot)
-        robot = given or trained or Robot(None, site=site, **arm)
+        robot = given or trained or options.load_robot(None, site, *arm)
         fmt = None if path.is_file() else "numpy"
         name = f"{manifest.get('name', folder.name)} [{'numpy' if fmt else path.suffix.lstrip('.')}]"
         load_exported(str(path), fmt, name=name)  # a corrupt file fails here, before any episode
@@ -169,7 +170,7 @@ def resolve_controller(
         trained = Robot.from_header(meta, site=site) if meta.get("robot_mjcf") else None
         if given is not None:
             options.refuse_other_robot(trained, meta.get("robot_sha256"), given, str(path), force_robot)
-        robot = given or trained or Robot(None, site=site, **arm)
+        robot = given or trained or options.load_robot(None, site, *arm)
         if "actuation" in meta and "control_period" in meta:
             spec = expert_spec_from_header(meta)
             spec = spec.with_actuation(actuation) if actuation else spec
@@ -198,13 +199,15 @@ def run_evaluate(
     force_unchecked: bool = False,
     policy_uri: str | None = None,
     guard: Any = None,
+    allow_contact: list[str] | None = None,
 ) -> tuple[EvalResult, dict[str, Any]]:
     """Evaluate ``policy`` (resolved: ``expert``, a checkpoint or an export folder or file) on ``cfg``
     beside the expert; ``policy_uri`` (the ``models:/`` URI it was resolved from) goes into the JSON;
     ``guard`` (:class:`~mpc_clone.core.evaluation.guard.GuardParams`) runs the policy under the guard."""
     robot, factory, name, spec = resolve_controller(
-        policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked
+        policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked, allow_contact
     )
+    options.report_contacts(console, robot)
     if guard is not None and factory is not None:
         factory, name = guarded(factory, spec, guard), f"guarded({name})"
     if spec is None:
@@ -289,7 +292,7 @@ def render_stops(console: Console, summary: dict[str, Any]) -> None:
         console.print(f"{who}: episodes ending >= 1 cm from their target, by reason: {text}")
     rej = summary.get("target_rejection")
     if rej and rej.get("draws"):
-        by = ", ".join(f"{k} {v}" for k, v in (rej.get("by_reason") or {}).items())
+        by = reason_text(rej.get("by_reason") or {}, rej.get("by_pair"))
         console.print(
             f"{who}: targets: {rej['draws']} draws for {rej['kept']} kept, {100 * rej['rejection_rate']:.1f} %"
             f" rejected{f' ({by})' if by else ''}"

@@ -36,7 +36,7 @@ from mpc_clone.core.generation import (
 )
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ACTUATION_MODES
-from mpc_clone.core.targets import parse_region
+from mpc_clone.core.targets import parse_region, reason_text
 from mpc_clone.workflows import options
 
 CONSTRAINTS = ("actuator", "paper")  # the MPC's constraint set: ours, or the paper's |u| <= 50 only
@@ -162,6 +162,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
             raise InputError(f"--backend ray writes a directory of shard files: --out {out} is a file name")
         options.writable_dir(out, "--out")
         robot = options.robot_from_args(args)
+        options.report_contacts(console, robot)
         run_generate_ray(
             console, robot, out=out, episodes=args.episodes, seed=args.seed, tasks=args.tasks, resume=args.resume,
             profile=profile, expert=expert, address=args.address, perturbation=perturbation,
@@ -170,6 +171,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
     hint = "" if args.resume else ": pass --resume to complete it, or choose another --out"
     out = options.writable_file(args.out, "--out", overwrite=args.resume, hint=hint)
     robot = options.robot_from_args(args)
+    options.report_contacts(console, robot)
     run_generate(
         console, robot, out=out, episodes=args.episodes, seed=args.seed, workers=args.workers, shard=shard,
         resume=args.resume, profile=profile, expert=expert, perturbation=perturbation,
@@ -258,5 +260,5 @@ def counts(by: dict[str, int]) -> str:
 
 
 def rejection(rej: dict) -> str:
-    by = counts(rej.get("by_reason") or {})
+    by = reason_text(rej.get("by_reason") or {}, rej.get("by_pair")) or "none"
     return f"{rej['draws']} draws for {rej['kept']} kept, {100 * rej['rejection_rate']:.1f} % rejected ({by})"

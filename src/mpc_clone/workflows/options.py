@@ -14,7 +14,7 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.experts.registry import EXPERT_HELP, expert_spec, parse_options
-from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot
+from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot, RobotModelError
 
 REGION_HELP = (
     "target region: auto (the paper's cylinder on its arm, joint space elsewhere), joint, cylindrical,"
@@ -37,6 +37,14 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
         default=DEFAULT_NON_ARM,
         help="actuated joints that are not the arm's (a gripper): 'hold' them where they start with their own"
         " actuator (default) or leave them 'free' (zero actuator force)",
+    )
+    p.add_argument(
+        "--allow-contact",
+        action="append",
+        default=[],
+        metavar="BODY_A:BODY_B",
+        help="a pair of bodies whose contact the target, path and stall checks ignore (repeatable; pairs touching"
+        " at home or at every sampled configuration are ignored already; recorded with the robot)",
     )
 
 
@@ -95,9 +103,45 @@ def joint_names(text: str | Sequence[str] | None) -> list[str] | None:
     return [name.strip() for name in items if name.strip()] or None
 
 
+def contact_pairs(items: Sequence[str] | None) -> list[tuple[str, str]]:
+    """``--allow-contact A:B`` (repeatable) as body name pairs; InputError naming the flag."""
+    out = []
+    for item in items or ():
+        a, sep, b = str(item).partition(":")
+        if not sep or not a.strip() or not b.strip() or ":" in b:
+            raise InputError(f"--allow-contact {item!r}: give two body names as BODY_A:BODY_B")
+        out.append((a.strip(), b.strip()))
+    return out
+
+
 def robot_from_args(args: argparse.Namespace) -> Robot:
-    """The ``--robot/--site/--joints/--non-arm`` arm (loaded and checked: a bad MJCF fails here)."""
-    return Robot(args.robot, site=args.site, joints=joint_names(args.joints), non_arm=args.non_arm)
+    """The ``--robot/--site/--joints/--non-arm/--allow-contact`` arm (loaded and checked: a bad MJCF
+    fails here, an unknown body of ``--allow-contact`` is one error naming the flag)."""
+    return load_robot(
+        args.robot, args.site, joint_names(args.joints), args.non_arm, getattr(args, "allow_contact", None)
+    )
+
+
+def load_robot(
+    path: str | None, site: str, joints: list[str] | None, non_arm: str, allow: Sequence[str] | None
+) -> Robot:
+    """:class:`Robot` of the robot flags (``allow`` the ``--allow-contact`` strings)."""
+    pairs = contact_pairs(allow)
+    try:
+        return Robot(path, site=site, joints=joints, non_arm=non_arm, allow_contact=pairs)
+    except RobotModelError as exc:
+        if pairs and str(exc).startswith("allowed contact:"):
+            raise InputError(f"--allow-contact: {str(exc).removeprefix('allowed contact: ')}") from exc
+        raise
+
+
+def report_contacts(console, robot: Robot) -> None:
+    """The one line naming the contacts the checks leave out (the model's own, the allowed pairs)."""
+    note = robot.model_contact_note()
+    if note:
+        from rich.markup import escape
+
+        console.print(escape(note), highlight=False)
 
 
 def add_guard_argument(p: argparse.ArgumentParser) -> None:

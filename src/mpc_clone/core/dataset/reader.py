@@ -29,7 +29,7 @@ from mpc_clone.core.dataset.schema import (
     describe_key,
     episode_key,
 )
-from mpc_clone.core.robot import RobotModelError, decode_assets, model_sha256
+from mpc_clone.core.robot import ROBOT_ALLOW_CONTACT_KEY, RobotModelError, decode_assets, model_sha256
 
 
 def resolve_paths(path: str | Path | Iterable[str | Path]) -> list[Path]:
@@ -217,7 +217,13 @@ def stored_robot_sha256(head: dict, where: str | Path) -> str:
         selection = json.loads(joints) if joints.strip() else None
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{where}: robot_joints is not a JSON list ({exc})") from exc
-    return model_sha256(str(head["robot_mjcf"]), assets, selection, str(head.get("robot_non_arm") or "hold"))
+    allow_text = str(head.get(ROBOT_ALLOW_CONTACT_KEY) or "")
+    try:
+        allow = [tuple(p) for p in json.loads(allow_text)] if allow_text.strip() else []
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise DatasetError(f"{where}: {ROBOT_ALLOW_CONTACT_KEY} is not a JSON list of body pairs ({exc})") from exc
+    non_arm = str(head.get("robot_non_arm") or "hold")
+    return model_sha256(str(head["robot_mjcf"]), assets, selection, non_arm, allow)
 
 
 def stop_statistics(files: Iterable[str | Path | h5py.File]) -> dict:
@@ -225,7 +231,7 @@ def stop_statistics(files: Iterable[str | Path | h5py.File]) -> dict:
     ``target_rejection`` (target draws and rejections) over the episodes of ``files``; episodes
     written before stop reasons existed count as neither."""
     from mpc_clone.core.stall import count_reasons
-    from mpc_clone.core.targets import REJECT_REASONS, rejection_summary
+    from mpc_clone.core.targets import REJECT_REASONS, read_pairs_attr, rejection_summary
 
     reasons: list[str] = []
     draws: list[tuple[int, dict[str, int]]] = []
@@ -240,7 +246,7 @@ def stop_statistics(files: Iterable[str | Path | h5py.File]) -> dict:
                     reasons.append(str(a.get("stop_reason", "")))
                     if "target_draws" in a:
                         rej = {k: int(a.get(f"target_rejected_{k}", 0)) for k in REJECT_REASONS}
-                        draws.append((int(a["target_draws"]), rej))
+                        draws.append((int(a["target_draws"]), rej, read_pairs_attr(a)))
         finally:
             if not isinstance(item, h5py.File):
                 f.close()

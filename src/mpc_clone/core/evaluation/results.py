@@ -45,6 +45,7 @@ class EpisodeResult:
     stop_step: int | None = None
     target_draws: int = 1
     target_rejected: dict[str, int] = field(default_factory=dict)
+    target_rejected_pairs: dict[str, dict[str, int]] = field(default_factory=dict)  # reason -> {body/body: n}
     # trajectories (``record_trajectories``): NaN after a failure
     states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 2n)
     ee_pos: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 3)
@@ -177,7 +178,9 @@ def summarize(
         "failure_reasons": reasons,
         # episodes ending 1 cm or more from their target, by reason (core/stall.py)
         "stop_reasons": count_reasons([r.stop_reason for r in results]),
-        "target_rejection": rejection_summary((r.target_draws, r.target_rejected) for r in results),
+        "target_rejection": rejection_summary(
+            (r.target_draws, r.target_rejected, r.target_rejected_pairs) for r in results
+        ),
         "median_cost": float(np.median(costs)) if n else math.nan,
         "mujoco_warnings": int(warnings),
         "saturated_substeps": int(sum(r.saturated for r in results)),

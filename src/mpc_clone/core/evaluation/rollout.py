@@ -134,6 +134,7 @@ def run_batch(
                 stop_step=why.step,
                 target_draws=spec.target.draws,
                 target_rejected=dict(spec.target.rejected),
+                target_rejected_pairs={k: dict(v) for k, v in spec.target.rejected_pairs.items()},
                 qpos=qpos.get(b),
                 q_target=spec.target.ik.q.copy() if traj is not None else None,
                 **({k: v[b] for k, v in traj.items()} if traj is not None else {}),

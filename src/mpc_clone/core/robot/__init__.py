@@ -8,7 +8,7 @@ Everything is looked up by name; nothing assumes a number of joints. One module 
 * :mod:`.actuators` actuator laws (force affine in the control) and their torque intervals;
 * :mod:`.discovery` which joints are the arm, which actuators are held, which bodies move;
 * :mod:`.kinematics` forward kinematics, Jacobian, joint limits;
-* :mod:`.contacts` collision queries on the arm's bodies;
+* :mod:`.contacts` collision queries on the arm's bodies, the model's own contacts, allowed pairs;
 * :mod:`.model` :class:`Robot`, which puts them together.
 
 * **The arm** is, by default, every hinge on the kinematic chain from the world to the
@@ -42,7 +42,13 @@ from mpc_clone.core.robot.common import (
     header_text,
 )
 from mpc_clone.core.robot.discovery import ArmJoint
-from mpc_clone.core.robot.identity import ROBOT_HEADER_KEYS, decode_assets, encode_assets, model_sha256
+from mpc_clone.core.robot.identity import (
+    ROBOT_ALLOW_CONTACT_KEY,
+    ROBOT_HEADER_KEYS,
+    decode_assets,
+    encode_assets,
+    model_sha256,
+)
 from mpc_clone.core.robot.mjcf import asset_path, paper_arm_path
 from mpc_clone.core.robot.model import Robot
 
@@ -52,6 +58,7 @@ __all__ = [
     "DEFAULT_SITE",
     "HOME_KEY",
     "NON_ARM_MODES",
+    "ROBOT_ALLOW_CONTACT_KEY",
     "ROBOT_HEADER_KEYS",
     "AffineActuator",
     "ArmJoint",

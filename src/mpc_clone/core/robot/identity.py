@@ -21,6 +21,8 @@ ROBOT_HEADER_KEYS = (
     "robot_joints",
     "robot_non_arm",
 )
+# written (and read) only for a robot with allowed contact pairs (``--allow-contact``)
+ROBOT_ALLOW_CONTACT_KEY = "robot_allow_contact"
 
 
 def _arm_key(joints: Sequence[str] | None, non_arm: str) -> str:
@@ -31,19 +33,27 @@ def _arm_key(joints: Sequence[str] | None, non_arm: str) -> str:
 
 
 def model_sha256(
-    xml: str, assets: Mapping[str, bytes] | None = None, joints: Sequence[str] | None = None, non_arm: str = "hold"
+    xml: str,
+    assets: Mapping[str, bytes] | None = None,
+    joints: Sequence[str] | None = None,
+    non_arm: str = "hold",
+    allow_contact: Sequence[Sequence[str]] = (),
 ) -> str:
-    """sha256 of a model: its MJCF text, every asset (name and bytes) and a non-default arm
-    selection. A plain text model with the default selection hashes as its text alone (so the
-    hash of every model made before assets existed is unchanged)."""
+    """sha256 of a model: its MJCF text, every asset (name and bytes), a non-default arm
+    selection and the allowed contact pairs (when any). A plain text model with the default
+    selection hashes as its text alone (so the hash of every model made before assets existed is
+    unchanged)."""
     arm = _arm_key(joints, non_arm)
-    if not assets and not arm:
+    allow = json.dumps([list(p) for p in allow_contact]) if allow_contact else ""
+    if not assets and not arm and not allow:
         return hashlib.sha256(xml.encode()).hexdigest()
     h = hashlib.sha256(xml.encode())
     for name in sorted(assets or {}):
         h.update(b"\0asset\0" + name.encode() + b"\0" + hashlib.sha256(assets[name]).digest())
     if arm:
         h.update(b"\0arm\0" + arm.encode())
+    if allow:
+        h.update(b"\0allow_contact\0" + allow.encode())
     return h.hexdigest()
 
 

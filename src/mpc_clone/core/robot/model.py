@@ -26,9 +26,9 @@ from mpc_clone.core.robot.common import (
     RobotModelError,
     header_text,
 )
-from mpc_clone.core.robot.contacts import ArmContacts
+from mpc_clone.core.robot.contacts import ArmContacts, resolve_body_pairs
 from mpc_clone.core.robot.discovery import arm_bodies, discover_joints, held_actuators
-from mpc_clone.core.robot.identity import decode_assets, encode_assets, model_sha256
+from mpc_clone.core.robot.identity import ROBOT_ALLOW_CONTACT_KEY, decode_assets, encode_assets, model_sha256
 from mpc_clone.core.robot.kinematics import ArmKinematics
 from mpc_clone.core.robot.mjcf import check_text_assets, compile_model, load_path, paper_arm_path
 
@@ -44,6 +44,9 @@ class Robot(ArmKinematics, ArmContacts):
         joints: names of the arm's joints (default: every actuated hinge on the site's chain).
         non_arm: ``hold`` (default: actuated joints that are not the arm's stay at their initial
             position, driven by their own actuator) or ``free`` (zero actuator force on them).
+        allow_contact: ``[(body_a, body_b), ...]`` whose contacts the target, path and stall checks
+            ignore (besides the model's own contacts, :attr:`model_contacts`); recorded in the hash
+            and the header when non-empty.
     """
 
     def __init__(
@@ -54,6 +57,7 @@ class Robot(ArmKinematics, ArmContacts):
         assets: Mapping[str, bytes] | None = None,
         joints: Sequence[str] | None = None,
         non_arm: str = DEFAULT_NON_ARM,
+        allow_contact: Sequence[Sequence[str]] | None = None,
     ):
         if non_arm not in NON_ARM_MODES:
             raise RobotModelError(f"non-arm joints must be one of {NON_ARM_MODES}, got {non_arm!r}")
@@ -96,19 +100,29 @@ class Robot(ArmKinematics, ArmContacts):
         self.held = held_actuators(model, self.joints, self.site_id, non_arm)
         self.home = self.clip_to_limits(self.qpos_home[self.qpos_idx].copy())
         self.timestep = float(model.opt.timestep)
-        self.sha256 = model_sha256(xml, self.assets, self.joint_selection, non_arm)
+        try:
+            self.allowed_bodies = resolve_body_pairs(model, allow_contact or (), f"MJCF {source}")
+        except ValueError as exc:
+            raise RobotModelError(f"allowed contact: {exc}") from exc
+        # the allowed pairs by name, each pair and the list sorted (what the hash and header record)
+        self.allow_contact = tuple(sorted((self.body_name(a), self.body_name(b)) for a, b in self.allowed_bodies))
+        self.sha256 = model_sha256(xml, self.assets, self.joint_selection, non_arm, self.allow_contact)
         self._scratch = mujoco.MjData(model)
         self.arm_bodies = arm_bodies(model, self.joints)
-        self._collide: tuple[mujoco.MjModel, mujoco.MjData, float] | None = None
+        self._collide: dict[float, tuple[mujoco.MjModel, mujoco.MjData]] = {}
         self._can_collide: bool | None = None
+        self._model_contacts: tuple[tuple[int, int], ...] | None = None
 
     def __reduce__(self):
         """Pickle as the model text and assets (workers rebuild the same model; MjModel/MjData stay local)."""
-        return (_rebuild, (self.xml, self.site_name, self.assets, self.joint_selection, self.non_arm))
+        args = (self.xml, self.site_name, self.assets, self.joint_selection, self.non_arm, self.allow_contact)
+        return (_rebuild, args)
 
     # ------------------------------------------------------------------ header
     def header_attrs(self) -> dict[str, Any]:
-        """What a dataset header (and a checkpoint) stores to rebuild this robot (:data:`ROBOT_HEADER_KEYS`)."""
+        """What a dataset header (and a checkpoint) stores to rebuild this robot (:data:`ROBOT_HEADER_KEYS`,
+        and :data:`ROBOT_ALLOW_CONTACT_KEY` only when there are allowed contact pairs)."""
+        allow = json.dumps([list(p) for p in self.allow_contact])
         return {
             "robot_mjcf": self.xml,
             "robot_sha256": self.sha256,
@@ -117,6 +131,8 @@ class Robot(ArmKinematics, ArmContacts):
             "robot_assets": encode_assets(self.assets),
             "robot_joints": json.dumps([j.name for j in self.joints]) if self.joint_selection is not None else "",
             "robot_non_arm": self.non_arm,
+            # only when there are any: the header of every robot without them is unchanged
+            **({ROBOT_ALLOW_CONTACT_KEY: allow} if self.allow_contact else {}),
         }
 
     @classmethod
@@ -129,12 +145,15 @@ class Robot(ArmKinematics, ArmContacts):
             raise RobotModelError("the header holds no robot MJCF (robot_mjcf)")
         joints_text = header_text(header.get("robot_joints"))
         joints = json.loads(joints_text) if joints_text.strip() else None
+        allow_text = header_text(header.get(ROBOT_ALLOW_CONTACT_KEY))
+        allow = json.loads(allow_text) if allow_text.strip() else None
         robot = cls(
             xml=header_text(header["robot_mjcf"]),
             site=str(header.get("site") or site or DEFAULT_SITE),
             assets=decode_assets(header.get("robot_assets")),
             joints=joints,
             non_arm=header_text(header.get("robot_non_arm")) or DEFAULT_NON_ARM,
+            allow_contact=allow,
         )
         want = header.get("robot_sha256")
         if want is not None and header_text(want) != robot.sha256:
@@ -151,5 +170,7 @@ class Robot(ArmKinematics, ArmContacts):
         return f"Robot({self.source}, n={self.n}: [{names}], site={self.site_name!r})"
 
 
-def _rebuild(xml: str, site: str, assets: dict[str, bytes], joints: list[str] | None, non_arm: str) -> Robot:
-    return Robot(xml=xml, site=site, assets=assets, joints=joints, non_arm=non_arm)
+def _rebuild(
+    xml: str, site: str, assets: dict[str, bytes], joints: list[str] | None, non_arm: str, allow=()
+) -> Robot:
+    return Robot(xml=xml, site=site, assets=assets, joints=joints, non_arm=non_arm, allow_contact=allow)
