@@ -174,3 +174,19 @@ def test_touching_arm_runs_generate_fit_evaluate(tmp_path, capsys):
     assert main(["evaluate", "--policy", str(ckpt), "--episodes", "2", "--steps", "40", "--workers", "1"]) == 0
     out = " ".join(capsys.readouterr().out.split())
     assert sum(out.count(t) for t in TOUCHING) == 1, out
+
+
+def test_allowed_pairs_travel_with_the_data_and_name_a_mismatch(tmp_path, capsys):
+    from mpc_clone.core.dataset import validate
+    from mpc_clone.core.robot_diff import describe_difference
+
+    arm, data = str(_arm(tmp_path, wall=True)), tmp_path / "w.h5"
+    gen = ["generate", "--robot", arm, "--out", str(data), "--episodes", "2", "--seed", "0", "--steps", "10"]
+    assert main([*gen, "--workers", "1", "--allow-contact", "wall:link3", "--allow-contact", "link3:wall"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "allowed (--allow-contact): link3:wall" in out
+    head = validate([data]).header  # its robot_sha256 is checked against the recomputed one
+    robot = Robot.from_header(head)
+    assert robot.allow_contact == (("link3", "wall"),) and robot.sha256 == head["robot_sha256"]
+    assert describe_difference(robot, Robot(arm)) == ["allowed contacts (--allow-contact) link3:wall vs none"]
+    assert main(["check", str(data)]) == 0

@@ -105,6 +105,11 @@ def _site_and_sim(a: Robot, b: Robot) -> list[str]:
         out.append(f"gravity {_fmt(a.model.opt.gravity)} vs {_fmt(b.model.opt.gravity)} m/s^2")
     if a.non_arm != b.non_arm:
         out.append(f"non-arm joints {a.non_arm} vs {b.non_arm}")
+    if a.allow_contact != b.allow_contact:
+        def pairs(r: Robot) -> str:
+            return ", ".join(f"{x}:{y}" for x, y in r.allow_contact) or "none"
+
+        out.append(f"allowed contacts (--allow-contact) {pairs(a)} vs {pairs(b)}")
     return out
 
 

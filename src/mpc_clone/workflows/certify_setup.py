@@ -76,7 +76,7 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
     path, uri = options.resolve_policy(args.policy, args.tracking_uri)
     robot, factory, name, spec = resolve_controller(
         path, t["robot"], t["site"], t["actuation"], options.joint_names(t["joints"]), t["non_arm"],
-        args.force_robot, args.force_unchecked,
+        args.force_robot, args.force_unchecked, t.get("allow_contact"),
     )  # fmt: skip
     if spec is None:  # the expert itself
         spec, factory = cfg.expert, expert_factory(cfg.expert)
@@ -110,6 +110,8 @@ def task_of(args: argparse.Namespace) -> dict[str, Any]:
         "region": args.region, "tolerance_m": args.tolerance, "actuation": args.actuation,
         "robot": args.robot, "site": args.site, "joints": args.joints, "non_arm": args.non_arm,
         "guard": args.guard, "perturbation": _perturbation_task(args),
+        # only when given: the task of every certificate without it is unchanged
+        **({"allow_contact": list(args.allow_contact)} if getattr(args, "allow_contact", None) else {}),
     }  # fmt: skip
 
 

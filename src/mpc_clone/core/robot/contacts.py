@@ -37,6 +37,7 @@ class ArmContacts:
     upper: np.ndarray
     arm_bodies: np.ndarray  # (nbody,) bool: bodies the arm's joints move
     allowed_bodies: tuple[tuple[int, int], ...]  # sorted body id pairs whose contacts are ignored
+    allow_contact: tuple[tuple[str, str], ...]  # the same pairs by name (each pair and the list sorted)
     _collide: dict[float, tuple[mujoco.MjModel, mujoco.MjData]]
     _can_collide: bool | None
     _model_contacts: tuple[tuple[int, int], ...] | None
@@ -156,7 +157,7 @@ class ArmContacts:
             names = "; ".join(self.contact_name(g1, g2) for g1, g2 in self.model_contacts)
             parts.append(f"geoms touching at home or at every sampled configuration (the model's own): {names}")
         if self.allowed_bodies:
-            names = ", ".join(f"{self.body_name(a)}:{self.body_name(b)}" for a, b in self.allowed_bodies)
+            names = ", ".join(f"{a}:{b}" for a, b in self.allow_contact)
             parts.append(f"allowed (--allow-contact): {names}")
         if not parts:
             return None

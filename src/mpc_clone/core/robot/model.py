@@ -105,7 +105,8 @@ class Robot(ArmKinematics, ArmContacts):
         except ValueError as exc:
             raise RobotModelError(f"allowed contact: {exc}") from exc
         # the allowed pairs by name, each pair and the list sorted (what the hash and header record)
-        self.allow_contact = tuple(sorted((self.body_name(a), self.body_name(b)) for a, b in self.allowed_bodies))
+        names = (tuple(sorted((self.body_name(a), self.body_name(b)))) for a, b in self.allowed_bodies)
+        self.allow_contact: tuple[tuple[str, str], ...] = tuple(sorted(names))  # type: ignore[arg-type]
         self.sha256 = model_sha256(xml, self.assets, self.joint_selection, non_arm, self.allow_contact)
         self._scratch = mujoco.MjData(model)
         self.arm_bodies = arm_bodies(model, self.joints)
