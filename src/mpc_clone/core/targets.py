@@ -5,7 +5,11 @@ configuration touches nothing (no contact closer than ``clearance`` between a bo
 and anything else, itself included), and (3) the straight joint-space path from the home pose
 to that configuration (what the expert's decoupled MPC follows from rest) is contact-free at
 ``path_points`` intermediate configurations. Checks (2) and (3) cost nothing on an arm whose
-geoms cannot collide (the paper's). Every sampler counts its draws and why it rejected them.
+geoms cannot collide (the paper's). Contacts that belong to the model (geoms touching at home or
+at every sampled configuration) and allowed pairs (``--allow-contact``) are not contacts here
+(core/robot/contacts.py). Every sampler counts its draws, why it rejected them and, for contact
+and path rejections, the ``body/body`` pair of the closest contact; a sampler that finds nothing
+names the pairs and the ``--allow-contact`` that would let them touch.
 
 * :class:`CylindricalSampler` - ``r, theta, z`` around a vertical axis; the paper's region
   (``r`` in [0.25, 0.45] m, ``z`` in [0.20, 0.50] m) fits only the paper's arm.
