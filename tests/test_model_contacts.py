@@ -185,8 +185,11 @@ def test_allowed_pairs_travel_with_the_data_and_name_a_mismatch(tmp_path, capsys
     assert main([*gen, "--workers", "1", "--allow-contact", "wall:link3", "--allow-contact", "link3:wall"]) == 0
     out = " ".join(capsys.readouterr().out.split())
     assert "allowed (--allow-contact): link3:wall" in out
+    named = out.split("targets:")[1]  # the generate summary names the pairs that rejected draws
+    assert "end_effector/wall" in named
     head = validate([data]).header  # its robot_sha256 is checked against the recomputed one
     robot = Robot.from_header(head)
     assert robot.allow_contact == (("link3", "wall"),) and robot.sha256 == head["robot_sha256"]
     assert describe_difference(robot, Robot(arm)) == ["allowed contacts (--allow-contact) link3:wall vs none"]
     assert main(["check", str(data)]) == 0
+    assert "end_effector/wall" in capsys.readouterr().out  # read back from the episodes' attributes
