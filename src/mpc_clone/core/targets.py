@@ -289,7 +289,7 @@ def read_pairs_attr(attrs) -> dict[str, dict[str, int]]:
 
 
 def reason_text(by_reason: dict[str, int], by_pair: dict[str, dict[str, int]] | None = None, sep: str = " ") -> str:
-    """``contact 184 (turret/base 180, ...), ik 16``: counts by reason, each with its most frequent
+    """``contact 42 (turret/base 40, ...), ik 7``: counts by reason, each with its most frequent
     contact pairs (``sep`` between a name and its count)."""
     parts = []
     for k, v in sorted(by_reason.items()):
