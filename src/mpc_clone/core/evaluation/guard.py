@@ -35,6 +35,7 @@ import numpy as np
 from mpc_clone.core.episodes import EpisodeSpec
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch
+from mpc_clone.core.stall import StallParams
 
 CHECKS = ("progress", "feasible")
 # measured on a joint-error MLP_Deep (200 DART episodes, 10 epochs), 60 episodes per case: progress
@@ -60,10 +61,11 @@ class GuardParams:
     """
 
     checks: tuple[str, ...] = DEFAULT_CHECKS
-    window: int = 20
-    tol: float = 0.01
-    min_progress_m: float = 1e-3
-    min_progress_rad: float = 5e-3
+    # the progress rule's numbers are the stall diagnosis's (core/stall.py), stated there once
+    window: int = StallParams.window
+    tol: float = StallParams.tol
+    min_progress_m: float = StallParams.min_progress_m
+    min_progress_rad: float = StallParams.min_progress_rad
     near: float = 0.05
     diverge: float = 1.5
     slack: float = 0.05
