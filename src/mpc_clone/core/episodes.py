@@ -17,6 +17,7 @@ import numpy as np
 
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import Sampler, Target
+from mpc_clone.core.task import REACH, TaskSpec
 
 INITIAL_MODES = ("zero", "random")
 # generation, evaluation, the random choices of mixture controllers (DAgger's beta), and the
@@ -53,6 +54,9 @@ def make_episode(
     init_margin: float = 0.1,
     init_velocity: float = 0.0,
     stream: int = DATA_STREAM,
+    task: TaskSpec = REACH,
+    steps: int = 150,
+    dt: float = 0.05,
 ) -> EpisodeSpec:
     """Spec of episode ``index``.
 
@@ -68,11 +72,14 @@ def make_episode(
         init_margin: fraction of each joint range kept free at both ends for random starts.
         init_velocity: bound of random initial joint velocities in rad/s.
         stream: random stream (``DATA_STREAM`` for generation, ``EVAL_STREAM`` for evaluation).
+        task: what the episode follows (:mod:`mpc_clone.core.task`); ``reach`` (the default)
+            draws one target exactly as before tasks existed. A moving task's target carries its
+            reference (``target.reference``), drawn for ``steps`` control steps of ``dt`` s.
     """
     if initial not in INITIAL_MODES:
         raise ValueError(f"initial must be one of {INITIAL_MODES}, got {initial!r}")
     rng = episode_rng(seed, index, stream)
-    target = sampler.sample(rng)
+    target = sampler.sample(rng) if task.is_reach else task.reference(sampler, rng, steps, dt)[0]
     if initial == "zero":
         q0, qd0 = robot.home.copy(), np.zeros(robot.n)
     else:
@@ -98,6 +105,9 @@ def episode_specs(
     indices: Sequence[int],
     initial: str = "zero",
     stream: int = EVAL_STREAM,
+    task: TaskSpec = REACH,
+    steps: int = 150,
+    dt: float = 0.05,
     **start: float,
 ) -> tuple[list[EpisodeSpec], float]:
     """Specs of the given episodes and the mean IK time per target in s (IK once per target).
@@ -109,8 +119,12 @@ def episode_specs(
         indices: episode numbers.
         initial: ``zero`` or ``random`` (see :func:`make_episode`).
         stream: random stream (evaluation by default).
+        task, steps, dt: the episodes' task (see :func:`make_episode`).
         **start: ``init_margin`` / ``init_velocity`` of random starts.
     """
     t0 = time.perf_counter()
-    specs = [make_episode(robot, sampler, seed, i, initial, stream=stream, **start) for i in indices]
+    specs = [
+        make_episode(robot, sampler, seed, i, initial, stream=stream, task=task, steps=steps, dt=dt, **start)
+        for i in indices
+    ]
     return specs, (time.perf_counter() - t0) / max(len(specs), 1)

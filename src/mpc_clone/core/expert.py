@@ -193,7 +193,9 @@ class JointSpaceCost:
         self.w_q, self.w_r, self.w_qn = (np.diag(m) for m in cost_weights(n, params))
 
     def _dx(self, x: np.ndarray, target: Target) -> np.ndarray:
-        return x - np.concatenate([target.ik.q, np.zeros(self.n)])
+        ref = target.reference  # a moving task's target at its step: the reference's joint velocity too
+        qd = np.zeros(self.n) if ref is None else ref.velocities[target.step]
+        return x - np.concatenate([target.ik.q, qd])
 
     def stage(self, x: np.ndarray, ee: np.ndarray, u: np.ndarray, target: Target) -> float:
         return float(self._dx(x, target) ** 2 @ self.w_q + u**2 @ self.w_r)
@@ -288,13 +290,19 @@ class Expert:
         self.mpc_params = mpc_params or MPCParams()
         self.mpc = mpc if mpc is not None else LinearMPC(robot.n, self.mpc_params)
         self.q_des: np.ndarray | None = None
+        self.reference = None  # a moving task's Reference (core/task.py): tracked with preview
 
     def reset(self, target: Target) -> None:
-        """A new episode: aim at the target's IK answer (the MPC starts cold)."""
+        """A new episode: aim at the target's IK answer (the MPC starts cold); a moving task's
+        target carries its whole reference, which the MPC then tracks over its horizon."""
+        if target.reference is not None and not isinstance(self.mpc, LinearMPC):
+            raise InputError("a moving reference (--task) needs the fast MPC (mpc: fast), not the paper-style Opti MPC")
         self.set_joint_target(target.ik.q)
+        self.reference = target.reference
 
     def set_joint_target(self, q_des: np.ndarray) -> None:
         self.q_des = np.asarray(q_des, dtype=float)
+        self.reference = None
         self.mpc.reset()
         if self.observer is not None:
             self.observer.reset()
@@ -310,10 +318,15 @@ class Expert:
         if self.q_des is None:
             raise RuntimeError("Expert.act called before reset")
         x0 = sim.state()
-        x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
+        if self.reference is None:
+            x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
+        else:  # the reference over the horizon, from the control step the simulation is at
+            x_ref = self.reference.joint_window(sim.step_index, self.mpc_params.horizon + 1)
         shift, x_start = {}, x0
+        if self.reference is not None:
+            shift["u_ref"] = self.reference.accel_window(sim.step_index, self.mpc_params.horizon)
         if self.observer is not None:
-            shift = {"u_shift": -self.observer.update(x0, sim.last_command)}
+            shift["u_shift"] = -self.observer.update(x0, sim.last_command)
             x_start = self.observer.predict(x0)  # x0 itself unless a delay is assumed
         if self.torque_constraint:
             tmap, lo, hi = sim.torque_bounds()

@@ -5,7 +5,11 @@ Model: ``q_dd = u`` per joint, forward Euler with period ``dt``::
     q_{k+1}  = q_k  + dt * qd_k
     qd_{k+1} = qd_k + dt * u_k
 
-Cost: ``sum_{k=0}^{N-1} |x_k - x_ref|_Q^2 + |u_k|_R^2 + |x_N - x_ref|_QN^2``.
+Cost: ``sum_{k=0}^{N-1} |x_k - x_ref|_Q^2 + |u_k|_R^2 + |x_N - x_ref|_QN^2``; a tracking task
+gives one reference per step instead, ``x_ref_0 .. x_ref_N`` (the reference over the horizon, its
+preview), and the same Hessian with a second gradient map; its feed-forward ``u_ref_k`` (the
+reference's acceleration) turns the control cost into ``|u_k - u_ref_k|_R^2``, so following a
+moving reference costs nothing (without it the control penalty makes the MPC lag).
 
 The states are eliminated (condensed QP in the N*n controls). CasADi writes the cost
 symbolically; its Hessian (constant) and its gradient at U = 0 (linear in ``[x0, x_ref]``) are
@@ -103,27 +107,30 @@ class LinearMPC:
         self._ax_template: np.ndarray | None = None
         self._ax_index: np.ndarray | None = None
         self._box: tuple[np.ndarray, np.ndarray] | None = None  # (lower, upper) of u in a shifted solve
+        self._seq_map: np.ndarray | None = None  # gradient map of a per-step reference, built on first use
+        self._u_ref: np.ndarray | None = None  # this solve's feed-forward (N * n,), or None
 
     @staticmethod
-    def _condense(n: int, p: MPCParams) -> tuple[np.ndarray, np.ndarray]:
-        """Hessian and gradient map of the condensed cost, written in CasADi."""
+    def _condense(n: int, p: MPCParams, per_step: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Hessian and gradient map of the condensed cost, written in CasADi; ``per_step``: the
+        gradient map of ``[x0, x_ref_0, ..., x_ref_N]`` (a reference per step) instead."""
         a_np, b_np = double_integrator(n, p.dt)
         q_np, r_np, qn_np = cost_weights(n, p)
         u = ca.SX.sym("U", n * p.horizon)
         x0 = ca.SX.sym("x0", 2 * n)
-        xref = ca.SX.sym("xref", 2 * n)
+        refs = [ca.SX.sym(f"xref{k}", 2 * n) for k in range(p.horizon + 1)] if per_step else [ca.SX.sym("xref", 2 * n)]
         a, b, qm, rm, qn = (ca.DM(m) for m in (a_np, b_np, q_np, r_np, qn_np))
         x = x0
         cost = 0
         for k in range(p.horizon):
             uk = u[k * n : (k + 1) * n]
-            dx = x - xref
+            dx = x - refs[k if per_step else 0]
             cost += ca.dot(dx, ca.mtimes(qm, dx)) + ca.dot(uk, ca.mtimes(rm, uk))
             x = ca.mtimes(a, x) + ca.mtimes(b, uk)
-        dx = x - xref
+        dx = x - refs[-1]
         cost += ca.dot(dx, ca.mtimes(qn, dx))
         hess, grad = ca.hessian(cost, u)
-        params = ca.vertcat(x0, xref)
+        params = ca.vertcat(x0, *refs)
         grad_at_zero = ca.substitute(grad, u, ca.DM.zeros(u.shape))
         grad_map = ca.jacobian(grad_at_zero, params)
         f = ca.Function("condense", [params], [hess, grad_map])
@@ -190,13 +197,15 @@ class LinearMPC:
         tau_lo: np.ndarray | None = None,
         tau_hi: np.ndarray | None = None,
         u_shift: np.ndarray | None = None,
+        u_ref: np.ndarray | None = None,
     ) -> MPCSolution:
         """Solve from state ``x0`` (2n,) towards ``x_ref`` (2n,). A Ctrl-C during the solve is
         raised when it ends (:func:`~mpc_clone.core.interrupts.deferred`), never an unsolved step.
 
         Args:
             x0: current ``[q, qd]``.
-            x_ref: reference ``[q_des, 0]``.
+            x_ref: reference ``[q_des, 0]`` (2n,), or one per step of the horizon ``(N + 1, 2n)``
+                (a tracking task's preview: ``[q_ref(t + k), qd_ref(t + k)]``).
             torque_map: n x n matrix T of the constraint ``tau_lo <= T u_k <= tau_hi``; the
                 identity when ``None``.
             tau_lo: lower bound (n,); unbounded when ``None``.
@@ -205,7 +214,10 @@ class LinearMPC:
                 ``du = u - u_s`` (cost ``|du|_R^2``, every bound on ``u`` moved by ``u_s``) and
                 ``u = du + u_s`` returned; with the disturbance estimate ``d`` of the model
                 ``qdd = u + d``, ``u_s = -d`` holds ``x_ref`` exactly (Pannocchia & Rawlings 2003).
+            u_ref: a tracking reference's feed-forward ``(N, n)``: the cost penalises
+                ``|u_k - u_ref_k|_R^2`` instead of ``|u_k|_R^2``.
         """
+        self._u_ref = None if u_ref is None else np.asarray(u_ref, dtype=float).ravel()
         with deferred():
             if u_shift is None:
                 return self._solve(x0, x_ref, torque_map, tau_lo, tau_hi)
@@ -220,6 +232,8 @@ class LinearMPC:
         hi = None if tau_hi is None else np.asarray(tau_hi, dtype=float) - offset
         box = self._u_box
         self._box = (-box - np.resize(shift, self._nu), box - np.resize(shift, self._nu))
+        if self._u_ref is not None:  # the feed-forward in du as well: |du - (u_ref - shift)|_R^2
+            self._u_ref = self._u_ref - np.resize(shift, self._nu)
         try:
             sol = self._solve(x0, x_ref, torque_map, lo, hi)
         finally:
@@ -238,7 +252,17 @@ class LinearMPC:
     ) -> MPCSolution:
         n, p = self.n, self.params
         t0 = time.perf_counter()
-        q_vec = self._grad_map @ np.concatenate([x0, x_ref])
+        x_ref = np.asarray(x_ref, dtype=float)
+        if x_ref.ndim == 1:
+            q_vec = self._grad_map @ np.concatenate([x0, x_ref])
+        else:  # one reference per step of the horizon, (N + 1, 2n)
+            if x_ref.shape != (p.horizon + 1, 2 * n):
+                raise ValueError(f"a per-step reference must be ({p.horizon + 1}, {2 * n}), got {x_ref.shape}")
+            if self._seq_map is None:
+                self._seq_map = self._condense(n, p, per_step=True)[1]
+            q_vec = self._seq_map @ np.concatenate([x0, x_ref.ravel()])
+        if self._u_ref is not None:  # |u - u_ref|_R^2 = |u|_R^2 - 2 R u_ref . u + const
+            q_vec = q_vec - 2.0 * p.r_weight * self._u_ref
         lo = np.full(n, -1e20) if tau_lo is None else np.asarray(tau_lo, dtype=float)
         hi = np.full(n, 1e20) if tau_hi is None else np.asarray(tau_hi, dtype=float)
         box_lo, box_hi = self._box if self._box is not None else (-self._u_box, self._u_box)

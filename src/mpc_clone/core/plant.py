@@ -158,6 +158,7 @@ class PerturbedSim(ArmSim):
         if not np.all(np.isfinite(u)):
             return StepInfo(torque=np.full(self.n, np.nan), saturated=0, unstable=True)
         self.last_command = np.array(u, dtype=float)  # what the controller sent (it does not see the delay)
+        self.step_index += 1
         self._fifo.append(np.array(u, dtype=float))
         command = self._fifo.popleft()
         force = np.zeros(3)

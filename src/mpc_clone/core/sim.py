@@ -132,6 +132,7 @@ class ArmSim:
         self.last_solved: bool | None = None
         # the command the last step executed (a DART step's includes its noise); None after a reset
         self.last_command: np.ndarray | None = None
+        self.step_index = 0
         # affine actuators (anything but plain motors, or held non-arm actuators): the general loop
         self._affine = not robot.plain_motors or any(h.mode != "servo" for h in robot.held)
         self._act_laws = [a.law for a in robot.actuators]
@@ -165,6 +166,7 @@ class ArmSim:
         self._step1_done = True
         self.last_solved = None
         self.last_command = None
+        self.step_index = 0  # control steps since the reset: where a moving reference is (core/task.py)
         for h in self.robot.held:  # a servo holds its initial length: force 0 there
             a = h.actuator
             if h.mode == "servo":
@@ -250,6 +252,7 @@ class ArmSim:
         if not np.all(np.isfinite(u)):
             return StepInfo(torque=np.full(self.n, np.nan), saturated=0, unstable=True)
         self.last_command = np.array(u, dtype=float)
+        self.step_index += 1
         if self._affine:
             return self._step_affine(u)
         m, d = self.model, self.data

@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -57,6 +58,10 @@ class Target:
     rejected: dict[str, int] = field(default_factory=dict)  # reason (ik, contact, path) -> draws rejected
     # reason (contact, path) -> {"body/body" of the closest contact: draws rejected}
     rejected_pairs: dict[str, dict[str, int]] = field(default_factory=dict)
+    # a moving task's whole reference (core/task.py: Reference) and the control step this target
+    # stands for; None for the reach task, whose target is the position
+    reference: Any = None
+    step: int = 0
 
 
 @dataclass(frozen=True)

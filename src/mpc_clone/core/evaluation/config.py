@@ -20,6 +20,7 @@ from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.perturbation import NONE, PerturbationSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
+from mpc_clone.core.task import REACH, TaskSpec
 
 # success tolerances in m; 0.5 cm shows what 1 cm hides once a policy is as precise as its expert
 TOLERANCES = (0.005, 0.01, 0.02, 0.03, 0.05)
@@ -55,6 +56,7 @@ class EvalConfig:
             evaluation stream, or ``CERTIFY_STREAM`` for `mpc-clone certify`'s fresh episodes.
         perturbation: how the simulated plant differs from the expert's model, drawn per episode
             (:mod:`mpc_clone.core.perturbation`); ``none``: the nominal plant.
+        task: what the episodes follow (:mod:`mpc_clone.core.task`); ``reach``: one fixed target.
     """
 
     episodes: int = 1000
@@ -70,6 +72,7 @@ class EvalConfig:
     record_trajectories: bool = False
     stream: int = EVAL_STREAM
     perturbation: PerturbationSpec = NONE
+    task: TaskSpec = REACH
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -106,4 +109,7 @@ def default_cache_dir() -> Path:
 def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:
     """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s)."""
     sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
-    return episode_specs(robot, sampler, cfg.seed, indices, cfg.initial, stream=cfg.stream)
+    return episode_specs(
+        robot, sampler, cfg.seed, indices, cfg.initial, stream=cfg.stream, task=cfg.task, steps=cfg.steps,
+        dt=cfg.control_period,
+    )  # fmt: skip

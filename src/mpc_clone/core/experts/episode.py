@@ -57,6 +57,7 @@ def run_expert_episode(
     ik: IKResult | None = None,
     executed_noise: np.ndarray | None = None,
     stall: StallParams | None = DEFAULT_STALL,
+    reference=None,
 ) -> Trajectory:
     """Run the expert from ``(q0, qd0)`` towards ``target``.
 
@@ -78,14 +79,20 @@ def run_expert_episode(
             diagnosed cause (contact, joint limit, torque saturation, IK, MPC) ends the episode
             with that reason; one without a cause (``no_progress``: e.g. DART noise holding the
             arm near its target) runs on to the horizon; ``None`` runs on whatever happens.
+        reference: a moving task's :class:`~mpc_clone.core.task.Reference` (``target`` is then
+            its first point): the expert tracks it, errors are to the reference point of each
+            step, and the episode runs to the horizon (no early stop, no stall diagnosis).
     """
     n = expert.robot.n
     target = np.asarray(target, dtype=float)
     if ik is None:
         solver = getattr(expert, "ik", None)
         ik = (solver if isinstance(solver, IKSolver) else IKSolver(expert.robot)).solve(target)
-    expert.reset(Target(position=target, ik=ik))
+    expert.reset(Target(position=target, ik=ik, reference=reference))
     sim.reset(q0, qd0)
+    if reference is not None:
+        stop_tol, stall = None, None
+    goal = (lambda t: target) if reference is None else (lambda t: reference.positions[reference.index(t)])
     states = np.zeros((steps, 2 * n))
     actions = np.zeros((steps, n))
     torques = np.zeros((steps, n))
@@ -98,7 +105,7 @@ def run_expert_episode(
     for t in range(steps):
         states[t] = sim.state()
         ee[t] = sim.ee_pos()
-        err = float(np.linalg.norm(target - ee[t]))
+        err = float(np.linalg.norm(goal(t) - ee[t]))
         reached |= err < reach_tol
         if stop_tol is not None and err < stop_tol:
             stopped = True
@@ -120,12 +127,12 @@ def run_expert_episode(
     else:
         t = steps
     final = sim.ee_pos()
-    final_error = float(np.linalg.norm(target - final))
+    final_error = float(np.linalg.norm(goal(t) - final))
     reached |= final_error < reach_tol
     why = monitor.result(0.0 if stopped else final_error, sim.data, "unstable simulation" if unstable else None)
     return Trajectory(
         states=states[:t],
-        targets=np.tile(target, (t, 1)),
+        targets=np.tile(target, (t, 1)) if reference is None else reference.positions[reference.index(np.arange(t))],
         actions=actions[:t],
         torques=torques[:t],
         ee_pos=ee[:t],
@@ -163,6 +170,7 @@ def label_states(
     solved = np.zeros(len(states), dtype=bool)
     for t, x in enumerate(np.asarray(states, dtype=float)):
         sim.reset(x[:n], x[n:])
+        sim.step_index = t  # the control step of the state (where a moving reference is)
         dec = expert.act(sim)
         actions[t], solved[t] = dec.u, dec.solved
     return actions, solved
