@@ -91,6 +91,24 @@ def perturbation_from_args(args: argparse.Namespace):
     return parse_perturbation(getattr(args, "perturb", None))
 
 
+def add_task_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--task KIND[:key=value,...]``: what the episodes follow (core/task.py), parsed in the checks."""
+    from mpc_clone.core.task import TASK_KINDS
+
+    p.add_argument(
+        "--task", default=None, metavar="TASK",
+        help=f"{what}: one of {', '.join(TASK_KINDS)} (default reach: one fixed target), parameters after a colon,"
+        " e.g. circle:radius=0.1,frequency=0.5 or spline:speed=0.5",
+    )  # fmt: skip
+
+
+def task_from_args(args: argparse.Namespace):
+    """The ``--task`` spec (an unknown kind or parameter is one error naming the flag)."""
+    from mpc_clone.core.task import TaskSpec
+
+    return TaskSpec.parse(getattr(args, "task", None))
+
+
 def add_region_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--region", default=None, help=REGION_HELP)
 
