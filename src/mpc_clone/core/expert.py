@@ -145,6 +145,7 @@ class ExpertSpec:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        d["mpc"] = self.mpc.to_dict()  # the default Euler model unrecorded: fingerprints as before
         if not self.offset_free:  # the plain expert's record (and fingerprint) as before the option
             d.pop("offset_free")
             d.pop("observer_gain")

@@ -1,9 +1,13 @@
 """Linear MPC on the double integrator (paper Eq. 6-9): CasADi builds one QP once, OSQP solves it.
 
-Model: ``q_dd = u`` per joint, forward Euler with period ``dt``::
+Model: ``q_dd = u`` per joint, forward Euler with period ``dt`` (the paper's)::
 
     q_{k+1}  = q_k  + dt * qd_k
     qd_{k+1} = qd_k + dt * u_k
+
+or, with ``discretization="zoh"``, the exact zero-order hold of the double integrator
+(``q_{k+1} = q_k + dt qd_k + dt^2/2 u_k``): what the simulation does with a held ``u``; it halves
+the error of tracking a moving reference (Euler lags by the missing ``dt^2/2 u`` every step).
 
 Cost: ``sum_{k=0}^{N-1} |x_k - x_ref|_Q^2 + |u_k|_R^2 + |x_N - x_ref|_QN^2``; a tracking task
 gives one reference per step instead, ``x_ref_0 .. x_ref_N`` (the reference over the horizon, its
@@ -35,7 +39,10 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from mpc_clone.core.errors import InputError
 from mpc_clone.core.interrupts import deferred, solver_interrupted
+
+DISCRETIZATIONS = ("euler", "zoh")
 
 
 @dataclass(frozen=True)
@@ -51,9 +58,18 @@ class MPCParams:
     eps_abs: float = 1e-7
     eps_rel: float = 1e-7
     max_iter: int = 4000
+    discretization: str = "euler"  # or "zoh" (see the module docstring)
+
+    def __post_init__(self) -> None:
+        if self.discretization not in DISCRETIZATIONS:
+            raise InputError(f"MPC discretization must be one of {DISCRETIZATIONS}, got {self.discretization!r}")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """Every field; the default Euler model is left out (records from before the option)."""
+        d = asdict(self)
+        if d["discretization"] == "euler":
+            d.pop("discretization")
+        return d
 
 
 @dataclass
@@ -66,11 +82,12 @@ class MPCSolution:
     plan: np.ndarray = field(repr=False)  # (N, n) full control sequence
 
 
-def double_integrator(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete (A, B) of the forward-Euler double integrator for n joints."""
+def double_integrator(n: int, dt: float, discretization: str = "euler") -> tuple[np.ndarray, np.ndarray]:
+    """Discrete (A, B) of the double integrator for n joints: forward Euler, or the exact ZOH."""
     eye = np.eye(n)
     a = np.block([[eye, dt * eye], [np.zeros((n, n)), eye]])
-    b = np.vstack([np.zeros((n, n)), dt * eye])
+    top = 0.5 * dt * dt * eye if discretization == "zoh" else np.zeros((n, n))
+    b = np.vstack([top, dt * eye])
     return a, b
 
 
@@ -114,7 +131,7 @@ class LinearMPC:
     def _condense(n: int, p: MPCParams, per_step: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Hessian and gradient map of the condensed cost, written in CasADi; ``per_step``: the
         gradient map of ``[x0, x_ref_0, ..., x_ref_N]`` (a reference per step) instead."""
-        a_np, b_np = double_integrator(n, p.dt)
+        a_np, b_np = double_integrator(n, p.dt, p.discretization)
         q_np, r_np, qn_np = cost_weights(n, p)
         u = ca.SX.sym("U", n * p.horizon)
         x0 = ca.SX.sym("x0", 2 * n)

@@ -43,7 +43,7 @@ class ReferenceMPC:
         self.torque_rows = settings == "strict"
         self.n = n
         self.params = p = params or MPCParams()
-        a, b = double_integrator(n, p.dt)
+        a, b = double_integrator(n, p.dt, p.discretization)
         qm, rm, qn = cost_weights(n, p)
         opti = ca.Opti("conic")
         x = opti.variable(2 * n, p.horizon + 1)
