@@ -157,6 +157,10 @@ class NMPCExpert:
 
     def reset(self, target: Target) -> None:
         """A new episode aiming at the target's Cartesian position (the next solve starts cold)."""
+        if target.reference is not None:
+            raise InputError(
+                "the NMPC expert holds one Cartesian target; a moving reference (--task) needs the linear expert"
+            )
         self.set_target(target.position)
 
     def set_target(self, p_des: np.ndarray) -> None:

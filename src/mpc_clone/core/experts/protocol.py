@@ -6,7 +6,11 @@ An **expert** is built for one arm by its spec and then, per episode,
   :class:`~mpc_clone.core.targets.Target`: the Cartesian position and the sampler's IK answer
   (``target.ik.q``). The linear expert uses the IK joint goal, the NMPC the position; whatever an
   expert keeps between decisions (warm starts, integrators) starts afresh here, so an episode's
-  decisions depend on the episode alone (any number of workers make the same data);
+  decisions depend on the episode alone (any number of workers make the same data). A moving task
+  (``--task``, :mod:`mpc_clone.core.task`) gives the whole reference in ``target.reference``
+  (Cartesian points, IK joints, velocities and accelerations per control step); the simulation's
+  ``sim.step_index`` says which step a decision is for. The linear expert tracks it over its
+  horizon; the NMPC refuses it; a user's expert may read it or refuse it;
 * ``act(sim) -> Decision``: the action at the simulation's current state, in the dataset's action
   units (the simulation's actuation mode: rad/s^2 for ``computed_torque``, N*m beyond
   ``qfrc_bias`` for ``bias``), whether it solved, and the time it took (its own timing).
