@@ -50,6 +50,7 @@ COMMANDS = (
     Command("check", "check", "validate a dataset (file, list of files or shard directory)"),
     Command("relabel", "relabel", "perturbed copies of demonstration states, labelled by the expert at that state"),
     Command("evaluate", "evaluate", "closed-loop success and latency of the expert, a checkpoint or an export"),
+    Command("robustness", "robustness", "the expert and policies on each perturbation axis alone and the presets"),
     Command("certify", "certify", "a certified failure rate and action-error bound of a policy, as a certificate"),
     Command("export", "export", "TorchScript, ONNX and NumPy files of a checkpoint, parity-checked"),
     Command("export-data", "export_data", "demonstrations in another library's dataset layout (LeRobot v3.0)"),
