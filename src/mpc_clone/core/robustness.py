@@ -123,14 +123,14 @@ def preset_cell(name: str) -> Cell:
     return Cell(name, PRESET_AXIS, name, 0.0 if name == "none" else None, PRESETS[name])
 
 
-def _names(text: str | None, known: Sequence[str], flag: str) -> list[str] | None:
+def _names(text: str | None, known: Sequence[str], flag: str, noun: str) -> list[str] | None:
     """A comma list of names from ``known`` (None when the flag was not given; '' is the empty list)."""
     if text is None:
         return None
     names = [s.strip() for s in text.split(",") if s.strip()]
     for n in names:
         if n not in known:
-            raise InputError(f"{flag}: unknown {flag.lstrip('-').rstrip('s')} {n!r} (known: {', '.join(known)})")
+            raise InputError(f"{flag}: unknown {noun} {n!r} (known: {', '.join(known)})")
     if len(set(names)) != len(names):
         raise InputError(f"{flag} {text!r}: a name is given twice")
     return names
@@ -176,7 +176,7 @@ def build_cells(axes: str | None = None, levels: Sequence[str] = (), presets: st
     """The sweep's cells from the flags: ``--axes`` (default :data:`DEFAULT_AXES`, and the axes
     ``--levels`` names), ``--levels`` (replaces an axis's default levels) and ``--presets`` (default
     :data:`DEFAULT_PRESETS`); in the order nominal, the axes, the other presets."""
-    chosen = _names(axes, list(AXES), "--axes")
+    chosen = _names(axes, list(AXES), "--axes", "axis")
     given = parse_levels(levels)
     if chosen is None:
         chosen = list(DEFAULT_AXES) + [a for a in given if a not in DEFAULT_AXES]
@@ -184,7 +184,7 @@ def build_cells(axes: str | None = None, levels: Sequence[str] = (), presets: st
         extra = [a for a in given if a not in chosen]
         if extra:
             raise InputError(f"--levels: axis {extra[0]} is not one of --axes {axes!r}")
-    names = _names(presets, list(PRESETS), "--presets")
+    names = _names(presets, list(PRESETS), "--presets", "preset")
     names = list(DEFAULT_PRESETS) if names is None else names
     cells = [preset_cell("none")] if "none" in names else []
     for axis in chosen:
@@ -214,9 +214,16 @@ class SweepController:
 
 
 def wilson_interval(successes: int, n: int, z: float = Z_95_TWO_SIDED) -> tuple[float, float]:
-    """The Wilson score interval of a rate (two-sided 95 % by default), inside [0, 1]: its upper
-    bound is one minus the lower bound of the failure rate (the interval is symmetric in p, 1 - p)."""
-    return wilson_lower(successes, n, z), 1.0 - wilson_lower(n - successes, n, z)
+    """The Wilson score interval of a rate (two-sided 95 % by default), inside [0, 1] and around the
+    rate: its upper bound is one minus the lower bound of the failure rate (the interval is symmetric
+    in p, 1 - p); at 0 or n successes the bound on that side is the rate itself, exactly (the
+    formula's rounding would put it 1e-17 beyond)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    lo = 0.0 if successes <= 0 else min(p, wilson_lower(successes, n, z))
+    hi = 1.0 if successes >= n else max(p, 1.0 - wilson_lower(n - successes, n, z))
+    return lo, hi
 
 
 def cell_result(summary: dict[str, Any]) -> dict[str, Any]:

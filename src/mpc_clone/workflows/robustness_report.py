@@ -105,8 +105,8 @@ def figure(payload: dict[str, Any]):
         for name in controllers(payload):
             rs = [c["results"][name] for c in cells]
             rate = [100 * r["success_rate"][TABLE_TOL] for r in rs]
-            lo = [rate[i] - 100 * r["success_wilson95"][TABLE_TOL][0] for i, r in enumerate(rs)]
-            hi = [100 * r["success_wilson95"][TABLE_TOL][1] - rate[i] for i, r in enumerate(rs)]
+            lo = [max(0.0, rate[i] - 100 * r["success_wilson95"][TABLE_TOL][0]) for i, r in enumerate(rs)]
+            hi = [max(0.0, 100 * r["success_wilson95"][TABLE_TOL][1] - rate[i]) for i, r in enumerate(rs)]
             top.errorbar(xs, rate, yerr=[lo, hi], marker="o", capsize=3, label=name)
             err = [finite_or_null(r["mean_final_error_m"]) for r in rs]
             bottom.plot(xs, [1000 * e if e is not None else float("nan") for e in err], marker="o", label=name)
