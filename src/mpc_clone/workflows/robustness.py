@@ -71,7 +71,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="the sweep's JSON (never written over: see --overwrite)")
     p.add_argument("--figure", default=None, help="the sweep's figure as a PNG file")
     p.add_argument("--overwrite", action="store_true", help="write --out and --figure over existing files")
-    options.add_tracking_argument(p)
+    p.add_argument(
+        "--tracking-uri",
+        default=None,
+        help="log the sweep as an MLflow run in this store (metrics per plant and controller, the JSON, the figure);"
+        " also the store of a models:/ policy (which defaults to $MLFLOW_TRACKING_URI, else sqlite:///mlruns/mlflow.db)",
+    )
     p.add_argument(
         "--experiment", default="robustness", help="MLflow experiment of the sweep's run (with --tracking-uri)"
     )

@@ -95,6 +95,8 @@ def figure(payload: dict[str, Any]):
     from mpc_clone.core.robustness import AXES
 
     plain = FuncFormatter(lambda v, _pos: f"{v:g}")
+    # over more than a decade: the minor ticks at 2 and 5 of each decade labelled, the others not
+    sparse = FuncFormatter(lambda v, _pos: f"{v:g}" if v > 0 and f"{v:.0e}"[0] in "25" else "")
 
     groups = panels(payload)
     fig, axs = plt.subplots(2, len(groups), figsize=(3.2 * len(groups) + 0.8, 5.6), squeeze=False)
@@ -114,7 +116,8 @@ def figure(payload: dict[str, Any]):
         top.set_ylim(-2, 102)
         bottom.set_yscale("log")
         bottom.yaxis.set_major_formatter(plain)
-        bottom.yaxis.set_minor_formatter(plain)
+        low, high = bottom.get_ylim()  # minor labels only where no decade is labelled
+        bottom.yaxis.set_minor_formatter(plain if high < 10 * low else sparse)
         bottom.tick_params(axis="y", which="minor", labelsize=7)
         if categorical:
             for ax in (top, bottom):
