@@ -258,3 +258,24 @@ def test_the_factory_of_a_policy_is_picklable_for_workers(policy, paper_robot):
     _robot, factory, _name, _spec = resolve_controller(policy, None, "ee_site", None)
     check_picklable(factory, "workers=2")
     assert isinstance(factory, partial)
+
+
+def test_ctrl_c_ends_the_sweep_with_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import mpc_clone.core.robustness as robustness
+
+    real, seen = robustness.evaluate_expert_cached, []
+
+    def once_then_interrupted(robot, cfg, **kwargs):  # the second cell's evaluation is interrupted
+        if seen:
+            raise KeyboardInterrupt
+        seen.append(cfg.perturbation.name)
+        return real(robot, cfg, **kwargs)
+
+    monkeypatch.setattr(robustness, "evaluate_expert_cached", once_then_interrupted)
+    out, fig = tmp_path / "s.json", tmp_path / "s.png"
+    argv = ["robustness", *TINY, "--axes", "delay_steps", "--presets", "", "--out", str(out), "--figure", str(fig)]
+    assert main(argv) == 130
+    text = " ".join(capsys.readouterr().out.split())
+    assert seen == ["delay_steps=1"]
+    assert "interrupted: robustness stopped after 3 of 6 episodes; nothing written" in text
+    assert not out.exists() and not fig.exists()
