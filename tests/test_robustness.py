@@ -220,6 +220,7 @@ def test_the_expert_alone_and_a_policy_alone(policy, tmp_path, capsys):
         (["missing.ckpt"], "not found: missing.ckpt"),
         (["--no-expert"], "nothing to sweep"),
         (["expert"], "the expert is swept by default"),
+        (["--no-expert", "x.ckpt", "--expert", "nmpc"], "--no-expert leaves the expert out"),
         (["--episodes", "0"], "episodes must be >= 1"),
         (["--seed", "-1"], "--seed must be >= 0"),
         (["--figure", "f.jpg"], "--figure f.jpg: a .png file"),

@@ -100,6 +100,8 @@ def resolve_controllers(args: argparse.Namespace, cfg: Any) -> tuple[Any, list[A
 
     if not args.policy and args.no_expert:
         raise InputError("nothing to sweep: give a policy, or leave out --no-expert")
+    if args.no_expert and (args.expert or args.expert_options or args.expert_option):
+        raise InputError("--no-expert leaves the expert out: --expert and its options would choose it")
     if "expert" in args.policy:
         raise InputError("the expert is swept by default (the --expert one): give policies only (--no-expert: skip it)")
     arm = (args.site, args.actuation, options.joint_names(args.joints), args.non_arm)
