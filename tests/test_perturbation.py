@@ -70,7 +70,7 @@ def test_none_keeps_the_expert_cache_key_and_the_numbers(paper_robot):
 
     cfg = EvalConfig(episodes=2, steps=15, seed=4, workers=1)
     old = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "batch_per_worker", "record_qpos", "expert")}
-    for k in ("record_trajectories", "perturbation", "stream"):  # fields newer than the key
+    for k in ("record_trajectories", "perturbation", "stream", "task"):  # fields newer than the key
         old.pop(k)
     old.update(robot=paper_robot.sha256, expert=cfg.expert.to_dict(), version=__version__, format=CACHE_FORMAT)
     old_key = hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest()[:20]

@@ -30,6 +30,9 @@ from mpc_clone.core.robot import DEFAULT_NON_ARM, Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION
 from mpc_clone.core.targets import parse_region, reason_text
 from mpc_clone.workflows import options
+from mpc_clone.workflows.tracking_view import render_tracking, tracking_figure
+
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,6 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     options.add_tracking_argument(p)
     options.add_expert_arguments(p)  # --policy expert: which expert (a policy's comes from its data)
     options.add_perturb_argument(p, "the plant every controller runs on (the same draw per episode)")
+    options.add_task_argument(p, "what the end effector follows in every episode (the same reference per episode)")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
@@ -53,6 +57,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--actuation", choices=ACTUATION_MODES, default=None, help="default: the policy's data")
     p.add_argument("--latency-decisions", type=int, default=2000, help="batch-1 decisions timed (0: skip)")
     p.add_argument("--render", type=int, default=0, help="save a GIF of the first N episodes")
+    p.add_argument(
+        "--figure", default=None, metavar="PATH",
+        help="save a figure (.png/.pdf/.svg) of the first --figure-episodes episodes: reference and end-effector"
+        " path in 3-D, error over time",
+    )  # fmt: skip
+    p.add_argument("--figure-episodes", type=int, default=3, help="episodes in --figure (default 3)")
     options.add_region_argument(p)
     options.add_guard_argument(p)
     p.add_argument(
@@ -69,6 +79,8 @@ def run(args: argparse.Namespace, console: Console) -> None:
     options.seed(args.seed)
     options.at_least(args.latency_decisions, 0, "--latency-decisions")
     options.at_least(args.render, 0, "--render")
+    options.at_least(args.figure_episodes, 1, "--figure-episodes")
+    task = options.task_from_args(args)
     if args.region:
         parse_region(args.region)
     guard = options.guard_params(args.guard)
@@ -82,6 +94,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
         workers=args.workers,
         sampler=args.region or "auto",
         perturbation=options.perturbation_from_args(args),
+        task=task,
     )  # checks the counts; the plant (actuation, control period) comes from the policy in run_evaluate
     if args.policy == "expert":
         cfg = replace(cfg, expert=options.expert_from_args(args, actuation=args.actuation))
@@ -96,11 +109,17 @@ def run(args: argparse.Namespace, console: Console) -> None:
             gif = Path(args.out).with_suffix(".gif")
             options.writable_file(gif, "--out (its --render GIF)", overwrite=args.overwrite,
                                   hint=": pass --overwrite to replace it")  # fmt: skip
+    if args.figure:
+        if Path(args.figure).suffix.lower() not in FIGURE_SUFFIXES:
+            raise InputError(f"--figure {args.figure}: the file must end in one of {', '.join(FIGURE_SUFFIXES)}")
+        options.writable_file(args.figure, "--figure", overwrite=args.overwrite,
+                              hint=": pass --overwrite to replace it")  # fmt: skip
     policy, policy_uri = options.resolve_policy(args.policy, args.tracking_uri)
     run_evaluate(
         console, policy, cfg, args.robot, args.site, args.out, args.actuation, args.latency_decisions,
         args.render, joints=options.joint_names(args.joints), non_arm=args.non_arm, force_robot=args.force_robot,
         force_unchecked=args.force_unchecked, policy_uri=policy_uri, guard=guard, allow_contact=args.allow_contact,
+        figure=args.figure, figure_episodes=args.figure_episodes,
     )  # fmt: skip
 
 
@@ -200,10 +219,13 @@ def run_evaluate(
     policy_uri: str | None = None,
     guard: Any = None,
     allow_contact: list[str] | None = None,
+    figure: str | None = None,
+    figure_episodes: int = 3,
 ) -> tuple[EvalResult, dict[str, Any]]:
     """Evaluate ``policy`` (resolved: ``expert``, a checkpoint or an export folder or file) on ``cfg``
     beside the expert; ``policy_uri`` (the ``models:/`` URI it was resolved from) goes into the JSON;
-    ``guard`` (:class:`~mpc_clone.core.evaluation.guard.GuardParams`) runs the policy under the guard."""
+    ``guard`` (:class:`~mpc_clone.core.evaluation.guard.GuardParams`) runs the policy under the guard;
+    ``figure``: a figure of the first ``figure_episodes`` episodes (their trajectories are recorded)."""
     robot, factory, name, spec = resolve_controller(
         policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked, allow_contact
     )
@@ -212,7 +234,7 @@ def run_evaluate(
         factory, name = guarded(factory, spec, guard), f"guarded({name})"
     if spec is None:
         spec = cfg.expert.with_actuation(actuation) if actuation else cfg.expert
-    cfg = replace(cfg, expert=spec, record_qpos=render)
+    cfg = replace(cfg, expert=spec, record_qpos=render, record_trajectories=cfg.record_trajectories or bool(figure))
     if factory is None:  # the expert, on the plant being evaluated
         factory = expert_factory(cfg.expert)
     # the expert (evaluated, or the reference) decides once here first: a user's controller that
@@ -247,6 +269,7 @@ def run_evaluate(
     except KeyboardInterrupt as exc:
         raise Interrupted(f"evaluate stopped after {done} of {cfg.episodes} episodes; nothing written") from exc
     render_table(console, result.summary, expert)
+    render_tracking(console, result.summary, expert)
     render_stops(console, result.summary)
     if name != "expert":
         render_stops(console, expert)
@@ -258,6 +281,8 @@ def run_evaluate(
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(payload, indent=2))
         console.print(f"wrote {escape(str(out))}")
+    if figure:
+        console.print(f"wrote {escape(str(tracking_figure(result.episodes[:figure_episodes], figure)))}")
     if render:
         import numpy as np
 
@@ -287,7 +312,10 @@ def render_stops(console: Console, summary: dict[str, Any]) -> None:
             f" ({100 * summary['fallback_steps'] / steps:.2f} %) in {summary['fallback_episodes']} episodes"
         )
     reasons = summary.get("stop_reasons")
-    if reasons is not None:
+    if (summary.get("task") or {}).get("kind", "reach") != "reach":
+        broken = ", ".join(f"{k} {v}" for k, v in (reasons or {}).items()) or "none"
+        console.print(f"{who}: moving reference: no stall diagnosis (broken episodes: {broken})")
+    elif reasons is not None:
         text = ", ".join(f"{k} {v}" for k, v in reasons.items()) if reasons else "none"
         console.print(f"{who}: episodes ending >= 1 cm from their target, by reason: {text}")
     rej = summary.get("target_rejection")
@@ -305,6 +333,12 @@ def plant_note(summary: dict[str, Any]) -> str:
     return f", plant perturbed ({pert.get('name', 'custom')})" if summary.get("perturbation_fingerprint") else ""
 
 
+def task_note(summary: dict[str, Any]) -> str:
+    """``, task KIND (errors to the reference point of each step)`` for a moving task, else nothing."""
+    kind = (summary.get("task") or {}).get("kind", "reach")
+    return "" if kind == "reach" else f", task {escape(kind)} (errors to the reference point of each step)"
+
+
 def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any]) -> None:
     """Our rows (final-error success with its 95 % lower bound, first passage, cost ratio) beside
     the expert on the same episodes and the paper's rows under the paper's own definition."""
@@ -312,7 +346,7 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
     passage = [t for t in ("0.02", "0.03", "0.05") if t in policy["first_passage_rate"]]
     table = Table(
         title=f"closed loop: {policy['episodes']} episodes x {policy['steps']} steps, {policy['protocol']} protocol,"
-        f" seed {policy['seed']}, {policy['actuation']} actuation{plant_note(policy)}",
+        f" seed {policy['seed']}, {policy['actuation']} actuation{plant_note(policy)}{task_note(policy)}",
         caption="success at ε: error after the last step < ε (with its one-sided 95 % Wilson bound); first passage:"
         " error < ε at some step. The paper's rows are its own definition (2 cm: first passage with early stop;"
         " 3/5 cm: the error when the episode stopped), so they sit under first passage. Cost ratio: the episode's"

@@ -19,6 +19,7 @@ from mpc_clone.core.evaluation.rollout import evaluate
 from mpc_clone.core.robot import Robot
 
 # bumped whenever what a cached result holds changes within one package version
+# (a moving task's results carry tracking metrics: their keys are new, so reach's format stays 3)
 CACHE_FORMAT = 3  # 2: per-episode costs, stop reasons and target rejections; 3: paper_success_rate
 
 
@@ -33,6 +34,9 @@ def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:
     key.pop("perturbation", None)
     if not cfg.perturbation.is_none:  # a perturbed plant; the nominal key stays as it was
         key["perturbation"] = cfg.perturbation.to_dict()
+    key.pop("task", None)
+    if not cfg.task.is_reach:  # a moving task; reach keys stay what they were before tasks existed
+        key["task"] = cfg.task.fingerprint()
     key.update(robot=robot.sha256, expert=cfg.expert.to_dict(), version=__version__, format=CACHE_FORMAT)
     if cfg.expert.kind != "linear":  # the NMPC's also names the CasADi build; the linear key stays as it was
         key["expert_fingerprint"] = cfg.expert.fingerprint()

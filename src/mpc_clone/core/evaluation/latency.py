@@ -74,6 +74,8 @@ def _states_key(robot: Robot, cfg: EvalConfig) -> str:
 
     key = {"robot": robot.sha256, "expert": cfg.expert.to_dict(), "fingerprint": cfg.expert.fingerprint()}
     key.update(seed=cfg.seed, protocol=cfg.protocol, steps=cfg.steps, sampler=cfg.sampler, version=__version__)
+    if not cfg.task.is_reach:  # reach keys stay what they were before tasks existed
+        key["task"] = cfg.task.fingerprint()
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -121,8 +123,9 @@ def measure_latency(
         cpu = wall = 0.0
         for spec, states, ee in expert_states(robot, cfg, decisions + warmup):
             controller.reset([spec])
-            for x, p in zip(states, ee, strict=True):
+            for t, (x, p) in enumerate(zip(states, ee, strict=True)):
                 replay.reset(x[: robot.n], x[robot.n :])
+                replay.step_index = t  # where a moving reference is (reach: not read)
                 step = StepBatch(x[None], p[None], [replay], active)
                 c0, w0 = time.process_time(), time.perf_counter()
                 controller.act(step)

@@ -12,6 +12,7 @@ import numpy as np
 
 from mpc_clone.core.evaluation.config import PAPER_STOP_M, PAPER_TIERS, SETTLE_STEPS, EvalConfig
 from mpc_clone.core.evaluation.latency import LATENCY_KEYS
+from mpc_clone.core.evaluation.tracking import EPISODE_FIELDS, summarize_tracking
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
 from mpc_clone.core.targets import rejection_summary
@@ -53,9 +54,20 @@ class EpisodeResult:
     torques: np.ndarray | None = field(default=None, repr=False)  # (steps, n) mean applied joint torque
     saturated_steps: np.ndarray | None = field(default=None, repr=False)  # (steps,) clamped substeps
     q_target: np.ndarray | None = field(default=None, repr=False)  # (n,)
+    reference_positions: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 3) a moving task's
+    # tracking metrics of a moving task (core/evaluation/tracking.py); None for reach
+    transient_steps: int | None = None  # steps left out at the start (the reference's lead-in)
+    tracking_rmse_m: float | None = None  # after the transient; inf when failed
+    tracking_max_error_m: float | None = None
+    time_within: dict[str, float] | None = None  # per tolerance: fraction of steps after the transient
+    torque_limit_steps: int | None = None  # control steps after the transient with the actuators clamped
+    segment_starts: list[int] | None = None  # jump/waypoints: the held segments' first steps
+    settling_steps: dict[str, list[int | None]] | None = None  # per tolerance, per segment: steps to settle
 
 
-_NOT_IN_JSON = ("qpos", "states", "ee_pos", "actions", "torques", "saturated_steps", "q_target")
+_NOT_IN_JSON = ("qpos", "states", "ee_pos", "actions", "torques", "saturated_steps", "q_target", "reference_positions")
+# a reach episode's JSON keeps the keys it had before tasks existed
+_TRACKING_ONLY = ("reference_positions", *EPISODE_FIELDS)
 
 
 @dataclass
@@ -68,8 +80,9 @@ class EvalResult:
         payload = dict(self.summary)
         if with_episodes:
             payload["per_episode"] = [
-                {k: v for k, v in asdict(e).items() if k not in _NOT_IN_JSON} for e in self.episodes
-            ]
+                {k: v for k, v in asdict(e).items() if k not in _NOT_IN_JSON
+                 and not (k in _TRACKING_ONLY and e.transient_steps is None)} for e in self.episodes
+            ]  # fmt: skip
         text = json.dumps(finite_or_null(payload), indent=2, allow_nan=False)
         if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -142,7 +155,7 @@ def summarize(
             reasons[key] = reasons.get(key, 0) + 1
     successes = {k: int(np.sum(finals < float(k))) for k in tol_keys}
     costs = np.array([r.cost for r in results])
-    return {
+    summary = {
         "controller": name,
         "observation": observation,
         "protocol": cfg.protocol,
@@ -196,7 +209,18 @@ def summarize(
         # process was descheduled); the paper's "CPU %" had no stated definition
         "cpu_percent": latency.get("cpu_percent") if latency else None,
         "wall_time_s": wall_time_s,
+        # what the episodes follow (core/task.py); reach: {"kind": "reach"} and nothing else
+        "task": cfg.task.to_dict(),
     }
+    if not cfg.task.is_reach:
+        summary["task_fingerprint"] = cfg.task.fingerprint()
+        tracking = summarize_tracking(results, cfg.tolerances, cfg.steps)
+        if tracking is not None and "settled_segments" in tracking:
+            tracking["settle_lower95"] = {
+                k: wilson_lower(v, tracking["segments"]) for k, v in tracking["settled_segments"].items()
+            }
+        summary["tracking"] = tracking
+    return summary
 
 
 def cost_ratio(episodes: list[EpisodeResult], expert: dict[str, Any]) -> dict[str, float] | None:

@@ -19,11 +19,12 @@ from mpc_clone.core.evaluation.config import EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch, as_controller
 from mpc_clone.core.evaluation.latency import measure_latency
 from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, summarize
+from mpc_clone.core.evaluation.tracking import episode_tracking
 from mpc_clone.core.experts import ClosedLoopCost
 from mpc_clone.core.parallel import check_picklable, make_pool
 from mpc_clone.core.plant import make_plant
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.stall import EpisodeMonitor
+from mpc_clone.core.stall import EpisodeMonitor, StopReason
 
 ControllerFactory = Callable[[Robot], Any]
 
@@ -46,11 +47,18 @@ def run_batch(
     for sim, spec in zip(sims, specs, strict=True):
         sim.reset(spec.q0, spec.qd0)
     targets = np.array([s.target.position for s in specs])
+    # a moving task's reference per episode (None: reach, whose code path below is as it was)
+    refs = [s.target.reference for s in specs]
+    moving = [b for b, r in enumerate(refs) if r is not None]
     cost_model = cost_model if cost_model is not None else cfg.expert.closed_loop_cost(robot)
     controller.reset(specs)
-    # why an episode stops short (stall diagnosis); rollouts run on, reasons go to the results
-    monitors = [EpisodeMonitor(robot, s.target.ik.q, s.target.ik.converged, s.target.ik.residual,
+    # why an episode stops short (stall diagnosis); rollouts run on, reasons go to the results.
+    # A moving reference has no stall diagnosis: the diagnosis reads "no progress towards one joint
+    # target", which a tracking episode does not have (its stop_reason stays '', unless it failed)
+    monitors = [None if s.target.reference is not None else
+                EpisodeMonitor(robot, s.target.ik.q, s.target.ik.converged, s.target.ik.residual,
                                substeps=sim.substeps) for s, sim in zip(specs, sims, strict=True)]  # fmt: skip
+    sat_steps = np.zeros((batch, steps), dtype=np.int64)  # clamped substeps per control step (tracking metrics)
     errors = np.full((batch, steps + 1), np.nan)
     cost = np.zeros(batch)
     failed: list[str | None] = [None] * batch
@@ -72,6 +80,9 @@ def run_batch(
     for t in range(steps + 1):
         states = np.array([sim.state() for sim in sims])
         ee = np.array([sim.ee_pos() for sim in sims])
+        if moving:  # the error of step t is to the reference's point of step t
+            for b in moving:
+                targets[b] = refs[b].positions[refs[b].index(t)]
         errors[active, t] = np.linalg.norm(targets - ee, axis=1)[active]
         if traj is not None:
             traj["states"][active, t] = states[active]
@@ -81,7 +92,7 @@ def run_batch(
                 qpos[b].append(sims[b].data.qpos.tolist())
         if t == steps or not active.any():
             for b in np.flatnonzero(active):
-                cost[b] += cost_model.terminal(states[b], ee[b], specs[b].target)
+                cost[b] += cost_model.terminal(states[b], ee[b], _target(specs[b], refs[b], t))
             break
         seen = ee if cfg.perturbation.is_none else np.array([sim.observed_ee_pos() for sim in sims])
         actions = controller.act(StepBatch(states, seen, sims, active.copy()))
@@ -94,15 +105,16 @@ def run_batch(
             if not np.all(np.isfinite(actions[b])):
                 failed[b], active[b] = f"non-finite action at step {t}", False
                 continue
-            cost[b] += cost_model.stage(states[b], ee[b], actions[b], specs[b].target)
+            cost[b] += cost_model.stage(states[b], ee[b], actions[b], _target(specs[b], refs[b], t))
             info = sim.step(actions[b])
             saturated[b] += info.saturated
+            sat_steps[b, t] = info.saturated
             if traj is not None:
                 traj["actions"][b, t], traj["torques"][b, t] = actions[b], info.torque
                 traj["saturated_steps"][b, t] = info.saturated
             if info.unstable:
                 failed[b], active[b] = f"unstable simulation at step {t}", False
-            else:
+            elif monitors[b] is not None:
                 monitors[b].update(t, errors[b, t], sim.data, info, sim.last_solved)
     warnings = sum(int(w.number) for sim in sims for w in sim.data.warning)
     fallbacks = getattr(controller, "fallback_steps", None)  # a guard's: steps its expert decided, per episode
@@ -114,7 +126,12 @@ def run_batch(
             inside = np.nonzero(e < tol)[0]
             first[str(tol)] = int(inside[0]) if len(inside) else None
         ok = failed[b] is None
-        why = monitors[b].result(float(e[-1]) if ok else math.inf, sims[b].data, failed[b])
+        if monitors[b] is not None:
+            why = monitors[b].result(float(e[-1]) if ok else math.inf, sims[b].data, failed[b])
+        else:  # a moving reference: no stall diagnosis; a broken episode still says why
+            why = StopReason("" if ok else "non_finite_action" if failed[b].startswith("non-finite") else "unstable",
+                             failed[b] or "")  # fmt: skip
+        track = {} if refs[b] is None else episode_tracking(e, sat_steps[b], refs[b], cfg.tolerances, not ok)
         results.append(
             EpisodeResult(
                 index=spec.index,
@@ -137,10 +154,20 @@ def run_batch(
                 target_rejected_pairs={k: dict(v) for k, v in spec.target.rejected_pairs.items()},
                 qpos=qpos.get(b),
                 q_target=spec.target.ik.q.copy() if traj is not None else None,
+                reference_positions=(
+                    refs[b].positions[refs[b].index(np.arange(steps + 1))] if traj is not None and refs[b] is not None
+                    else None
+                ),  # fmt: skip
+                **track,
                 **({k: v[b] for k, v in traj.items()} if traj is not None else {}),
             )
         )
     return results, warnings
+
+
+def _target(spec: EpisodeSpec, ref, t: int):
+    """What the cost model reads at step ``t``: the fixed target, or the reference's point of step ``t``."""
+    return spec.target if ref is None else ref.target_at(t)
 
 
 def rollout(robot: Robot, controller: Controller, cfg: EvalConfig, indices: Sequence[int]):
