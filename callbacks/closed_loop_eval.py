@@ -40,6 +40,7 @@ from mpc_clone.core.evaluation.cache import evaluate_expert_cached
 from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
+from mpc_clone.core.task import REACH, TaskSpec
 from mpc_clone.lightning_modules.module_policy import ModulePolicy, load_checkpoint_policy
 
 PERIODIC_PREFIX = "val/"
@@ -60,9 +61,45 @@ def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, fl
     out[f"{prefix}mean_tracking_error_m"] = summary["mean_tracking_error_m"]
     out[f"{prefix}failed_episodes"] = float(summary["failed_episodes"])
     out[f"{prefix}episodes"] = float(summary["episodes"])  # what the rates are counted on
+    out.update(tracking_metrics(summary, prefix))
     for k, v in (summary.get("latency_us") or {}).items():
         out[f"{prefix}latency_us_{k}"] = v
     return {k: float(v) for k, v in out.items() if v is not None}
+
+
+def tracking_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, float]:
+    """A moving task's tracking metrics (the summary's ``tracking`` block; none for reach):
+    ``eval/tracking_rmse_m`` (mean over episodes), ``eval/tracking_max_error_m`` (mean) and
+    ``..._worst``, ``eval/time_within@<eps>``, ``eval/torque_limit_steps``, ``eval/transient_steps``
+    and, for jump/waypoints, ``eval/settle@<eps>`` (fraction of held segments settled)."""
+    track = summary.get("tracking")
+    if not track:
+        return {}
+    out = {
+        f"{prefix}tracking_rmse_m": track["rmse_m"]["mean"],
+        f"{prefix}tracking_rmse_p95_m": track["rmse_m"]["p95"],
+        f"{prefix}tracking_max_error_m": track["max_error_m"]["mean"],
+        f"{prefix}tracking_max_error_worst_m": track["max_error_m"]["max"],
+        f"{prefix}torque_limit_steps": track["torque_limit_steps"],
+    }
+    if isinstance(track["transient_steps"], int):
+        out[f"{prefix}transient_steps"] = track["transient_steps"]
+    out.update({f"{prefix}time_within@{k}": v for k, v in track["time_within"].items()})
+    out.update({f"{prefix}settle@{k}": v for k, v in (track.get("settle_rate") or {}).items()})
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def task_from_header(header: dict[str, Any]) -> TaskSpec:
+    """The task a dataset was generated with (its header's ``task`` JSON attribute; absent or ""
+    for reach), so the closed-loop evaluation follows the references the policy was trained on."""
+    raw = header.get("task")
+    if raw is None or (isinstance(raw, str) and not raw.strip()):
+        return REACH
+    try:
+        record = json.loads(raw) if isinstance(raw, (str, bytes)) else dict(raw)
+    except (json.JSONDecodeError, TypeError, ValueError) as exc:
+        raise InputError(f"the dataset header's task is not a task record ({exc}): {raw!r}") from exc
+    return TaskSpec.from_dict(record)
 
 
 class ClosedLoopEvalCallback(Callback):
@@ -136,6 +173,7 @@ class ClosedLoopEvalCallback(Callback):
             tolerances=tuple(self.tolerances),
             workers=self.workers,
             record_qpos=self.render,
+            task=task_from_header(header),
         )
         return robot, cfg
 

@@ -67,6 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force-unchecked", action="store_true", help="certify an export without its parity record")
     options.add_guard_argument(p)
     options.add_perturb_argument(p, "the plant of the episodes (the same draw per episode for policy and expert)")
+    options.add_task_argument(p, "what the episodes follow (success: the error to the reference's last point)")
     options.add_expert_arguments(p)  # `certify expert`: which expert (a policy's comes from its data)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="worker processes or Ray actors")
@@ -91,6 +92,7 @@ def check_flags(args: argparse.Namespace) -> tuple[float, float, int, str]:
     options.at_least(args.workers, 1, "--workers")
     warm_start(args.warm_start)
     options.guard_params(args.guard)
+    options.task_from_args(args)
     if args.region:
         from mpc_clone.core.targets import parse_region
 
@@ -151,6 +153,8 @@ def certify(
             "median_final_error_m", "failed_episodes", "failure_reasons", "stop_reasons", "saturated_substeps",
             "action_bound_steps", "mujoco_warnings", "target_rejection", "fallback_steps",
             "fallback_episodes")  # fmt: skip
+    if not cfg.task.is_reach:  # a moving task's record and tracking metrics; a reach certificate is as it was
+        keep += ("task", "task_fingerprint", "tracking")
     units = "rad/s^2" if cfg.actuation == "computed_torque" else "N*m"
     return build_certificate(
         policy=setup.policy, fingerprints=fingerprints(setup), task=setup.task | {"expert": cfg.expert.label},

@@ -26,7 +26,8 @@ def render_certificate(console: Console, cert: dict[str, Any]) -> None:
     table = Table(
         title=f"certificate: {escape(cert['policy']['name'])}, {n:,} fresh {cert['task']['protocol']}-protocol"
         f" episodes x {cert['task']['steps']} steps, tolerance {100 * cert['tolerance_m']:g} cm, perturbation"
-        f" {_plant(cert['perturbation'])}",
+        f" {_plant(cert['perturbation'])}"
+        + (f", task {escape(str(cert['task']['task'].get('kind')))}" if cert["task"].get("task") else ""),
         caption="failure: end-effector error after the last step at or above the tolerance. Bound: exact one-sided"
         " Clopper-Pearson at the confidence. Action error: one on-policy state per episode (uniform step), the expert"
         " labelling it; eta = the order statistic that bounds the (1 - eps) quantile at the confidence.",

@@ -61,6 +61,7 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
     from mpc_clone.core.evaluation.controllers import as_controller
     from mpc_clone.core.experts import preflight
     from mpc_clone.core.perturbation import perturbation_from_record
+    from mpc_clone.core.task import REACH, TaskSpec
     from mpc_clone.workflows.evaluate import resolve_controller
 
     t = task or task_of(args)
@@ -68,6 +69,7 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
         episodes=episodes, steps=t["steps"], seed=t["seed"], protocol=t["protocol"], workers=args.workers,
         sampler=t["region"] or "auto", tolerances=(t["tolerance_m"],),
         perturbation=perturbation_from_record(t.get("perturbation")),
+        task=TaskSpec.from_dict(t["task"]) if t.get("task") else REACH,
     )  # fmt: skip
     if args.policy == "expert":
         cfg = replace(cfg, expert=options.expert_from_args(args, actuation=t["actuation"]))
@@ -112,6 +114,7 @@ def task_of(args: argparse.Namespace) -> dict[str, Any]:
         "guard": args.guard, "perturbation": _perturbation_task(args),
         # only when given: the task of every certificate without it is unchanged
         **({"allow_contact": list(args.allow_contact)} if getattr(args, "allow_contact", None) else {}),
+        **({"task": task.to_dict()} if not (task := options.task_from_args(args)).is_reach else {}),
     }  # fmt: skip
 
 
