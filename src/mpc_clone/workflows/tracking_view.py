@@ -109,7 +109,13 @@ def tracking_figure(episodes: list[Any], path: str | Path, tolerances: tuple[flo
             else np.tile(np.asarray(e.target, dtype=float), (len(ee), 1))
         )
         ax = fig.add_subplot(2, k, i + 1, projection="3d")
-        ax.plot(*ref.T, color="tab:gray", lw=2, label="reference")
+        if e.segment_starts:  # held targets (jump/waypoints): the points, numbered, not a path between them
+            held = ref[e.segment_starts]
+            ax.scatter(*held.T, color="tab:gray", s=30, marker="x", label="reference (held targets)")
+            for k, p in enumerate(held):
+                ax.text(*p, f" {k + 1}", fontsize=7, color="tab:gray")
+        else:
+            ax.plot(*ref.T, color="tab:gray", lw=2, label="reference")
         ax.plot(*ee.T, color="tab:blue", lw=1, label="end effector")
         ax.scatter(*ee[0], color="tab:blue", s=12)
         finite = np.concatenate([ref, ee[np.all(np.isfinite(ee), axis=1)]])
