@@ -98,7 +98,7 @@ def test_jump_and_waypoints_are_held_segments(sampler):
     before = STEPS // 2 - 3
     np.testing.assert_array_equal(jump.joint_window(before, 5), np.repeat(jump.joint_window(before, 1), 5, 0))
     _, wp = draw(sampler, "waypoints:waypoints=4")
-    assert wp.segments == (0, 20, 40, 60) and wp.preview
+    assert wp.segments == (0, 20, 40, 60) and not wp.preview
     assert len({tuple(np.round(wp.positions[s], 6)) for s in wp.segments}) == 4
 
 

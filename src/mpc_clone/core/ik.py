@@ -82,6 +82,13 @@ class IKSolver:
         err = float(np.linalg.norm(p_des - robot.fk(q)))
         return q, err, p.max_iters
 
+    def follow(self, p_des: np.ndarray, q_prev: np.ndarray) -> IKResult:
+        """One descent from ``q_prev`` (no restarts): the next point of a path, on the branch of the
+        previous one; a failure means the path leaves the reachable set there (or would switch branch)."""
+        start = self.robot.clip_to_limits(np.asarray(q_prev, dtype=float))
+        q, err, its = self._descend(np.asarray(p_des, dtype=float), start)
+        return IKResult(q=q, converged=err < self.params.tol, residual=err, iterations=its)
+
     def solve(self, p_des: np.ndarray, q0: np.ndarray | None = None) -> IKResult:
         """Solve for ``p_des`` (3,) starting at ``q0`` (the robot's home pose when ``None``: q = 0
         unless the model has a ``home`` keyframe)."""

@@ -2,8 +2,8 @@
 
 A :class:`TaskSpec` is a frozen, serialisable description of a *kind* of reference and its
 parameters; per episode it is drawn (:meth:`TaskSpec.reference`) into a :class:`Reference`: the
-Cartesian reference point at every control step, the joint reference from IK along it (each point
-warm-started from the previous one) and its joint velocity. Kinds:
+Cartesian reference point at every control step, the joint reference from IK along it (one damped
+least-squares descent from the previous point's answer, so the path stays on one branch) and its joint velocity. Kinds:
 
 * ``reach`` (the default, the paper's task): one fixed target from the target sampler; no
   :class:`Reference` is built at all, so every number of the reach task is what it was;
@@ -62,8 +62,9 @@ class Reference:
             first is 0); empty for the moving kinds.
         lead_in: control steps before a moving reference starts (0 for held kinds); tracking
             metrics start there.
-        preview: whether a controller may see ahead (``jump``: no, the jump is a surprise; a
-            window then repeats the current point).
+        preview: whether a controller may see ahead (the held kinds, ``jump`` and ``waypoints``:
+            no, each target is to be reached and held until the next one appears; a window then
+            repeats the current point; with a preview the MPC leaves each waypoint 15-20 steps early).
     """
 
     positions: np.ndarray
@@ -133,7 +134,7 @@ class TaskSpec:
     accel_limit: float = 25.0
     torque_fraction: float = 0.85
     max_joint_step: float = 0.3
-    max_draws: int = 200
+    max_draws: int = 1000
 
     def __post_init__(self) -> None:
         if self.kind not in TASK_KINDS:
@@ -318,7 +319,7 @@ def _spline(points: np.ndarray, tau: np.ndarray, speed: float, accel: float) -> 
 
 
 def _joint_reference(sampler: Sampler, positions, anchors, segments, lead, dt, task: TaskSpec):
-    """IK along ``positions`` (warm-started), checked; ``(Reference, None)`` or ``(None, reason)``."""
+    """IK along ``positions`` (each point from the last one), checked; ``(Reference, None)`` or ``(None, reason)``."""
     ik, robot = sampler.ik, sampler.ik.robot
     clearance = sampler.check.clearance
     n, length = robot.n, len(positions)
@@ -328,10 +329,11 @@ def _joint_reference(sampler: Sampler, positions, anchors, segments, lead, dt, t
         for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
             joints[a:b] = anchors[k].ik.q
         zero = np.zeros((length, n))
-        return Reference(positions, joints, zero, zero, tuple(segments), 0, preview=task.kind != "jump"), None
+        # a held target is held: no controller sees the next one coming (it would leave early)
+        return Reference(positions, joints, zero, zero, tuple(segments), 0, preview=False), None
     q = anchors[0].ik.q
     for p in positions[lead::COARSE]:  # a coarse pass first: most draws leave the reachable set early
-        res = ik.solve(p, q0=q)
+        res = ik.follow(p, q)
         if not (res.converged and res.residual < REACH_TOL and robot.within_limits(res.q)):
             return None, "ik"
         q = res.q
@@ -342,7 +344,7 @@ def _joint_reference(sampler: Sampler, positions, anchors, segments, lead, dt, t
         if key in cache:  # the held lead-in
             joints[t] = cache[key]
             continue
-        res = ik.solve(positions[t], q0=q)
+        res = ik.follow(positions[t], q)
         if not (res.converged and res.residual < REACH_TOL and robot.within_limits(res.q)):
             return None, "ik"
         if np.max(np.abs(res.q - q)) > task.max_joint_step and t > 0:
