@@ -140,12 +140,39 @@ def test_evaluate_and_certify_with_the_guard(fitted_checkpoint, tmp_path, capsys
     assert main(["certify", "--verify", str(cert), ckpt, "--workers", "1", "--rerun", "2"]) == 0
 
 
+def test_the_fallback_expert_can_be_another_than_the_policys(fitted_checkpoint, tmp_path, paper_robot):
+    """--guard-expert-option: a policy taken over on a plant it never saw is handed to an expert made
+    for it (here the offset-free one, which holds a payload the plain expert does not); a guard over a
+    policy that does nothing hands every episode to that expert and gets exactly its result."""
+    import json
+
+    from mpc_clone.core.perturbation import parse_perturbation
+    from mpc_clone.workflows.cli import main
+
+    ckpt = fitted_checkpoint("mlp_small", "joint_error").last
+    out = tmp_path / "e.json"
+    argv = ["evaluate", "--policy", ckpt, "--episodes", "2", "--steps", "40", "--workers", "1", "--guard", "default",
+            "--guard-expert-option", "offset_free=true", "--latency-decisions", "0", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "fallback linear MPC (fast, offset-free)" in json.loads(out.read_text())["controller"]
+    # the same fallback under the guard, on the core API: a do-nothing policy is the fallback's result
+    cfg = replace(CFG, episodes=2, steps=80, perturbation=parse_perturbation("payload_rel=0.2"))
+    offset_free = replace(cfg.expert, offset_free=True)
+    make = partial(guarded_factory, partial(Constant, u=[0.0, 0.0, 0.0]), offset_free, GuardParams(window=1))
+    guarded = evaluate(paper_robot, make, cfg, "guarded", latency_decisions=0)
+    alone = evaluate(paper_robot, expert_factory(offset_free), cfg, "offset-free", latency_decisions=0)
+    plain = evaluate(paper_robot, expert_factory(cfg.expert), cfg, "plain", latency_decisions=0)
+    assert guarded.summary["success_rate"]["0.01"] == alone.summary["success_rate"]["0.01"] == 1.0
+    assert plain.summary["mean_final_error_m"] > 5 * alone.summary["mean_final_error_m"]
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
         (["evaluate", "--policy", "expert", "--guard", "default"], "--policy expert has nothing to guard"),
         (["evaluate", "--policy", "expert", "--guard", "oracle"], "--guard: guard checks must be among"),
         (["certify", "expert", "--guard", "oracle"], "--guard: guard checks must be among"),
+        (["evaluate", "--policy", "expert", "--guard-expert-option", "offset_free=true"], "it needs --guard"),
     ],
 )
 def test_bad_guard_flags_are_one_line(argv, message, tmp_path, capsys):

@@ -84,6 +84,8 @@ def run(args: argparse.Namespace, console: Console) -> None:
     if args.region:
         parse_region(args.region)
     guard = options.guard_params(args.guard)
+    if args.guard_expert_option and guard is None:
+        raise InputError("--guard-expert-option sets the guard's fallback expert: it needs --guard")
     if guard is not None and args.policy == "expert":
         raise InputError("--guard guards a policy with its expert: --policy expert has nothing to guard")
     cfg = EvalConfig(
@@ -119,6 +121,7 @@ def run(args: argparse.Namespace, console: Console) -> None:
         console, policy, cfg, args.robot, args.site, args.out, args.actuation, args.latency_decisions,
         args.render, joints=options.joint_names(args.joints), non_arm=args.non_arm, force_robot=args.force_robot,
         force_unchecked=args.force_unchecked, policy_uri=policy_uri, guard=guard, allow_contact=args.allow_contact,
+        guard_expert=args.guard_expert_option,
         figure=args.figure, figure_episodes=args.figure_episodes,
     )  # fmt: skip
 
@@ -221,17 +224,21 @@ def run_evaluate(
     allow_contact: list[str] | None = None,
     figure: str | None = None,
     figure_episodes: int = 3,
+    guard_expert: list[str] | None = None,
 ) -> tuple[EvalResult, dict[str, Any]]:
     """Evaluate ``policy`` (resolved: ``expert``, a checkpoint or an export folder or file) on ``cfg``
     beside the expert; ``policy_uri`` (the ``models:/`` URI it was resolved from) goes into the JSON;
-    ``guard`` (:class:`~mpc_clone.core.evaluation.guard.GuardParams`) runs the policy under the guard;
+    ``guard`` (:class:`~mpc_clone.core.evaluation.guard.GuardParams`) runs the policy under the guard,
+    whose fallback is the policy's expert with the ``guard_expert`` settings (``KEY=VALUE``) on top;
     ``figure``: a figure of the first ``figure_episodes`` episodes (their trajectories are recorded)."""
     robot, factory, name, spec = resolve_controller(
         policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked, allow_contact
     )
     options.report_contacts(console, robot)
     if guard is not None and factory is not None:
-        factory, name = guarded(factory, spec, guard), f"guarded({name})"
+        fallback = options.guard_fallback(spec, guard_expert, guard)
+        label = "" if fallback is spec else f", fallback {fallback.label}"
+        factory, name = guarded(factory, fallback, guard), f"guarded({name}{label})"
     if spec is None:
         spec = cfg.expert.with_actuation(actuation) if actuation else cfg.expert
     cfg = replace(cfg, expert=spec, record_qpos=render, record_trajectories=cfg.record_trajectories or bool(figure))

@@ -9,6 +9,7 @@ import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
@@ -170,6 +171,33 @@ def add_guard_argument(p: argparse.ArgumentParser) -> None:
         help="run the policy under the runtime guard (core/evaluation/guard.py): the expert takes over an episode"
         " where a check fails; CHECKS a comma list of progress,feasible ('default': progress)",
     )
+    p.add_argument(
+        "--guard-expert-option", action="append", default=[], metavar="KEY=VALUE",
+        help="a setting of the guard's fallback expert on top of the policy's own (repeatable; a linear expert's"
+        " fields, e.g. offset_free=true): the expert that takes over need not be the one that labelled the data",
+    )  # fmt: skip
+
+
+def guard_fallback(spec, pairs: Sequence[str] | None, guard) -> Any:
+    """The guard's fallback expert: ``spec`` (the policy's own expert) with ``--guard-expert-option``
+    settings on top. Refused without ``--guard``, for a kind other than ``linear``, or when the
+    settings would change the plant (actuation, control period) the policy runs on."""
+    if not pairs:
+        return spec
+    if guard is None:
+        raise InputError("--guard-expert-option sets the guard's fallback expert: it needs --guard")
+    from mpc_clone.core.experts.registry import expert_spec, parse_options
+
+    if getattr(spec, "kind", None) != "linear":
+        raise InputError(
+            f"--guard-expert-option: the policy's expert is {spec.label}; only a linear expert takes options"
+        )
+    fallback = expert_spec("linear", parse_options(None, list(pairs)), linear=spec)
+    if (fallback.actuation, fallback.control_period) != (spec.actuation, spec.control_period):
+        raise InputError(
+            "--guard-expert-option: the fallback expert must run the policy's plant (actuation, control period)"
+        )
+    return fallback
 
 
 def guard_params(text: str | None):
