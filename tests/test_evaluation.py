@@ -207,7 +207,10 @@ def test_closed_loop_observations_equal_the_training_views(paper_robot):
             return np.zeros((len(obs), n))
 
     cfg = EvalConfig(episodes=2, steps=6, record_trajectories=True)
-    for mode, window in (("joint_error", 1), ("cartesian_error", 1), ("joint_target", 4), ("cartesian", 3)):
+    modes = (("joint_error", 1), ("cartesian_error", 1), ("joint_target", 4), ("cartesian", 3))
+    # the track modes on reach episodes: the constant target (tests/test_tracking_data.py: a moving one)
+    modes += (("joint_track", 1), ("cartesian_track", 2))
+    for mode, window in modes:
         rec = Recorder(mode, window)
         res = evaluate(paper_robot, lambda _r, rec=rec: rec, cfg, latency_decisions=0)
         for b, ep in enumerate(res.episodes):

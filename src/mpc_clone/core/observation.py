@@ -6,6 +6,15 @@ Modes (SPEC section 6), for an arm of n joints:
 * ``cartesian_error`` ``[q, qd, p_des, p_des - p_ee(q)]``     (2n + 6)
 * ``joint_target``    ``[q, qd, q_des]``, q_des from IK once per target (3n)
 * ``joint_error``     ``[q, qd, q_des - q]``, the joint-space error form of ``joint_target`` (3n)
+* ``joint_track``     ``[q, qd, q_ref(t) - q, qd_ref(t), q_ref(t+o) - q for o in PREVIEW_OFFSETS]``
+  (2n + n(2 + K)): a moving reference (core/task.py) and a preview of K future points
+* ``cartesian_track`` ``[q, qd, p_ref(t) - p_ee, p_ref(t+o) - p_ee for o in PREVIEW_OFFSETS]``
+  (2n + 3(1 + K))
+
+The track modes read the episode's reference at the control step ``t`` through the same rule as
+the expert (``Reference.window``: clipped at its end; a reference without preview, ``jump``,
+repeats the current point). On an episode without a reference (the reach task) they are defined
+with the constant target: ``q_ref`` = the IK joint goal, ``p_ref`` = the target, ``qd_ref`` = 0.
 
 The window form stacks the last ``W`` states oldest first and appends the goal part once:
 ``[s_{t-W+1}, ..., s_t, goal_t]``; at an episode start the first state is repeated.
@@ -19,9 +28,13 @@ from __future__ import annotations
 
 import numpy as np
 
-OBS_MODES = ("cartesian", "cartesian_error", "joint_target", "joint_error")
+OBS_MODES = ("cartesian", "cartesian_error", "joint_target", "joint_error", "joint_track", "cartesian_track")
 # modes whose goal part needs the IK joint target of the episode (IK once per target at run time)
 JOINT_GOAL_MODES = ("joint_target", "joint_error")
+# modes that read the episode's reference (and its preview) at the current control step
+TRACK_MODES = ("joint_track", "cartesian_track")
+# control steps ahead of the current one that the track modes show (the MPC's horizon is 20 steps)
+PREVIEW_OFFSETS = (5, 10, 15, 20)
 
 
 def check_mode(mode: str) -> None:
@@ -31,7 +44,9 @@ def check_mode(mode: str) -> None:
 
 def goal_dim(mode: str, n: int) -> int:
     check_mode(mode)
-    return {"cartesian": 3, "cartesian_error": 6, "joint_target": n, "joint_error": n}[mode]
+    k = len(PREVIEW_OFFSETS)
+    dims = {"cartesian": 3, "cartesian_error": 6, "joint_target": n, "joint_error": n}
+    return dims.get(mode) or {"joint_track": n * (2 + k), "cartesian_track": 3 * (1 + k)}[mode]
 
 
 def obs_dim(mode: str, n: int, window: int = 1) -> int:
@@ -45,6 +60,8 @@ def goal_features(
     """Goal part ``(T, g)`` of the current states ``(T, 2n)``, targets ``(T, 3)``, end-effector
     positions ``(T, 3)`` and joint targets ``q_target`` (``(n,)`` per episode or ``(T, n)``)."""
     check_mode(mode)
+    if mode in TRACK_MODES:
+        raise ValueError(f"{mode} reads a reference: use track_features")
     if mode == "cartesian":
         return targets
     if mode == "cartesian_error":
@@ -56,6 +73,61 @@ def goal_features(
     if mode == "joint_target":
         return q_target
     return q_target - states[..., :n]
+
+
+class Tracks:
+    """The references of a batch of episodes, stacked for gathering by (episode, control step).
+
+    Episode ``b`` is its :class:`~mpc_clone.core.task.Reference` (``positions``, ``joints``,
+    ``velocities``, ``preview``), or, for an episode without one (``None``: the reach task), the
+    constant reference of one point: ``targets[b]``, ``q_targets[b]``, zero velocity.
+
+    Args:
+        references: one per episode, ``None`` where the episode has no reference.
+        targets: ``(B, 3)`` Cartesian targets (read where the reference is ``None``).
+        q_targets: ``(B, n)`` IK joint targets (likewise).
+    """
+
+    def __init__(self, references, targets: np.ndarray, q_targets: np.ndarray):
+        targets, q_targets = np.asarray(targets, dtype=float), np.asarray(q_targets, dtype=float)
+        refs = list(references)
+        b, n = len(refs), q_targets.shape[-1]
+        self.lengths = np.array([1 if r is None else len(r) for r in refs], dtype=np.int64)
+        self.preview = np.array([True if r is None else bool(r.preview) for r in refs])
+        length = int(self.lengths.max()) if b else 1
+        self.positions = np.zeros((b, length, 3))
+        self.joints = np.zeros((b, length, n))
+        self.velocities = np.zeros((b, length, n))
+        for i, r in enumerate(refs):
+            if r is None:
+                self.positions[i, 0], self.joints[i, 0] = targets[i], q_targets[i]
+            else:
+                m = len(r)
+                self.positions[i, :m], self.joints[i, :m], self.velocities[i, :m] = r.positions, r.joints, r.velocities
+
+    def index(self, rows: np.ndarray, steps: np.ndarray, offsets) -> np.ndarray:
+        """``(R, k)`` reference steps of ``steps + offsets`` (``Reference.window``'s rule per row)."""
+        ahead = steps[:, None] + np.where(self.preview[rows][:, None], np.asarray(offsets)[None, :], 0)
+        return np.clip(ahead, 0, self.lengths[rows][:, None] - 1)
+
+
+def track_features(
+    mode: str, states: np.ndarray, ee_pos: np.ndarray, tracks: Tracks, rows: np.ndarray, steps: np.ndarray
+) -> np.ndarray:
+    """Goal part ``(R, g)`` of a track mode for states ``(R, 2n)`` of episodes ``rows`` of
+    ``tracks`` at control steps ``steps`` (both ``(R,)``)."""
+    rows, steps = np.asarray(rows, dtype=np.int64), np.asarray(steps, dtype=np.int64)
+    idx = tracks.index(rows, steps, (0, *PREVIEW_OFFSETS))
+    r = rows[:, None]
+    if mode == "joint_track":
+        n = tracks.joints.shape[-1]
+        q = states[:, None, :n]
+        ahead = tracks.joints[r, idx] - q  # (R, 1 + K, n)
+        parts = [ahead[:, 0], tracks.velocities[rows, idx[:, 0]], ahead[:, 1:].reshape(len(rows), -1)]
+        return np.concatenate(parts, axis=1)
+    if mode == "cartesian_track":
+        return (tracks.positions[r, idx] - ee_pos[:, None, :]).reshape(len(rows), -1)
+    raise ValueError(f"{mode!r} is not a track mode ({TRACK_MODES})")
 
 
 def stack_window(states: np.ndarray, window: int) -> np.ndarray:
@@ -72,9 +144,25 @@ def build_observations(
     ee_pos: np.ndarray,
     q_target: np.ndarray,
     window: int = 1,
+    reference=None,
+    steps: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Observations ``(T, d)`` of one episode (or of a batch of single steps with ``window=1``)."""
-    goal = goal_features(mode, states, targets, ee_pos, q_target)
+    """Observations ``(T, d)`` of one episode (or of a batch of single steps with ``window=1``).
+
+    The track modes read ``reference`` (the episode's :class:`~mpc_clone.core.task.Reference`;
+    ``None``: the constant target of each row, ``targets`` and ``q_target``) at the control steps
+    ``steps`` (default ``0 .. T-1``: row ``t`` is step ``t`` of the episode)."""
+    if mode in TRACK_MODES:
+        t = len(states)
+        steps = np.arange(t) if steps is None else np.asarray(steps)
+        if reference is None:  # one constant reference per row
+            q = np.broadcast_to(np.asarray(q_target, dtype=float), (t, np.shape(q_target)[-1]))
+            tracks, rows, steps = Tracks([None] * t, np.asarray(targets), q), np.arange(t), np.zeros(t, np.int64)
+        else:
+            tracks, rows = Tracks([reference], np.zeros((1, 3)), np.zeros((1, reference.joints.shape[1]))), np.zeros(t)
+        goal = track_features(mode, np.asarray(states), np.asarray(ee_pos), tracks, rows, steps)
+    else:
+        goal = goal_features(mode, states, targets, ee_pos, q_target)
     s = stack_window(states, window) if window > 1 else states
     return np.concatenate([s, goal], axis=-1)
 
@@ -84,7 +172,9 @@ class ObservationBuilder:
 
     Holds the state history of the window form: call :meth:`reset` at the start of a batch of
     episodes, then :meth:`__call__` once per control step with the current states. Step ``t`` of
-    an episode gives exactly row ``t`` of :func:`build_observations` on that episode.
+    an episode gives exactly row ``t`` of :func:`build_observations` on that episode. The track
+    modes read each episode's reference at the control step given per call (the simulations'
+    ``step_index``), else at the builder's own count of calls since :meth:`reset`.
 
     Args:
         mode: observation mode.
@@ -98,15 +188,28 @@ class ObservationBuilder:
         self.mode, self.window = mode, int(window)
         self._history: np.ndarray | None = None
         self._targets = self._q_targets = np.zeros((0, 3))
+        self._tracks: Tracks | None = None
+        self._count = 0
 
-    def reset(self, targets: np.ndarray, q_targets: np.ndarray) -> None:
-        """New batch of episodes with Cartesian ``targets (B, 3)`` and IK joint targets ``(B, n)``."""
+    def reset(self, targets: np.ndarray, q_targets: np.ndarray, references=None) -> None:
+        """New batch of episodes with Cartesian ``targets (B, 3)``, IK joint targets ``(B, n)`` and
+        (track modes) their references (one per episode, ``None`` for a reach episode; all
+        ``None`` when not given)."""
         self._targets = np.asarray(targets, dtype=float)
         self._q_targets = np.asarray(q_targets, dtype=float)
         self._history = None
+        self._count = 0
+        if self.mode in TRACK_MODES:
+            refs = [None] * len(self._targets) if references is None else list(references)
+            if len(refs) != len(self._targets):
+                raise ValueError(f"{len(refs)} references for {len(self._targets)} episodes")
+            self._tracks = Tracks(refs, self._targets, self._q_targets)
 
-    def __call__(self, states: np.ndarray, ee_pos: np.ndarray) -> np.ndarray:
-        """Observations ``(B, d)`` for the current ``states (B, 2n)`` and ``ee_pos (B, 3)``."""
+    def __call__(self, states: np.ndarray, ee_pos: np.ndarray, steps: np.ndarray | None = None) -> np.ndarray:
+        """Observations ``(B, d)`` for the current ``states (B, 2n)`` and ``ee_pos (B, 3)`` at the
+        control steps ``steps (B,)`` of the episodes (default: the calls since :meth:`reset`)."""
+        t = np.full(len(states), self._count, dtype=np.int64) if steps is None else np.asarray(steps, np.int64)
+        self._count += 1
         if self.window > 1:
             if self._history is None:
                 self._history = np.repeat(states[:, None], self.window, axis=1)
@@ -115,5 +218,10 @@ class ObservationBuilder:
             state_part = self._history.reshape(len(states), -1)
         else:
             state_part = states
-        goal = goal_features(self.mode, states, self._targets, ee_pos, self._q_targets)
+        if self.mode in TRACK_MODES:
+            if self._tracks is None:
+                raise ValueError("reset the builder with the episodes before the first step")
+            goal = track_features(self.mode, states, ee_pos, self._tracks, np.arange(len(states)), t)
+        else:
+            goal = goal_features(self.mode, states, self._targets, ee_pos, self._q_targets)
         return np.concatenate([state_part, goal], axis=1)

@@ -114,14 +114,18 @@ class PolicyController:
 
     def reset(self, episodes: Sequence[EpisodeSpec]) -> None:
         self._builder.reset(
-            np.array([s.target.position for s in episodes]), np.array([s.target.ik.q for s in episodes])
+            np.array([s.target.position for s in episodes]),
+            np.array([s.target.ik.q for s in episodes]),
+            [s.target.reference for s in episodes],  # a moving task's (the track modes read it)
         )
         if callable(self._reset):
             self._reset(len(episodes))
 
     def observe(self, step: StepBatch) -> np.ndarray:
-        """The observation batch ``(B, d)`` the policy gets at this step."""
-        return self._builder(step.states, step.ee_pos)
+        """The observation batch ``(B, d)`` the policy gets at this step (the track modes read each
+        episode's reference at its simulation's control step, as the expert does)."""
+        steps = np.array([getattr(sim, "step_index", 0) for sim in step.sims], dtype=np.int64)
+        return self._builder(step.states, step.ee_pos, steps if len(steps) == len(step.states) else None)
 
     def act(self, step: StepBatch) -> np.ndarray:
         obs = self.observe(step)
