@@ -25,6 +25,7 @@ from mpc_clone.core.plant import make_plant
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
 from mpc_clone.core.targets import REJECT_REASONS, make_sampler, pairs_attr, read_pairs_attr, rejection_summary
+from mpc_clone.core.task import REACH, TaskSpec
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,10 @@ class Profile:
         dart_noise: DART: standard deviation of Gaussian noise added to the *executed* action
             (in the action's units: rad/s^2 for ``computed_torque``, N*m for ``bias``); the label
             stays the expert's clean action at the visited state. 0: plain expert rollouts.
+        task: what the episodes follow (:mod:`mpc_clone.core.task`): ``reach`` (one fixed target,
+            the default) or a moving reference drawn per episode for ``steps`` control steps,
+            tracked by the expert and stored with the episode; recorded in the header's ``task``
+            attribute, not in ``profile_params`` (a reach file's header is what it was).
     """
 
     name: str
@@ -56,13 +61,14 @@ class Profile:
     init_velocity: float = 0.5
     sampler: str = "auto"
     dart_noise: float = 0.0
+    task: TaskSpec = REACH
 
     @property
     def origin(self) -> str:
         return "dart" if self.dart_noise > 0 else "expert"
 
     def to_json(self) -> str:
-        return header_json(asdict(self))
+        return header_json({k: v for k, v in asdict(self).items() if k != "task"})
 
 
 PROFILES = {
@@ -105,7 +111,10 @@ class EpisodeMaker:
 
     def episode(self, index: int):
         p = self.profile
-        return make_episode(self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity)
+        return make_episode(
+            self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity,
+            task=p.task, steps=p.steps, dt=self.spec.control_period,
+        )  # fmt: skip
 
     def preflight(self, index: int) -> None:
         """Episode ``index``'s target (a region this arm cannot reach fails here) and the expert's
@@ -134,6 +143,7 @@ class EpisodeMaker:
             p.stop_tol,
             ik=spec.target.ik,
             executed_noise=noise,
+            reference=spec.target.reference,
         )
         summary = {
             "final_error": traj.final_error,
@@ -157,6 +167,7 @@ class EpisodeMaker:
             solve_time=traj.solve_time_s,
             saturated=traj.saturated,
             q_target=traj.ik.q,
+            reference=spec.target.reference,
             attrs={
                 "seed": self.seed,
                 "ik_residual": traj.ik.residual,
@@ -235,7 +246,19 @@ def run_header(
         episodes_planned=episodes,
         shard=f"{shard[0]}/{shard[1]}",
         perturbation=perturbation,
+        task=prof.task,
     )
+
+
+def check_task_expert(task: TaskSpec, spec: ExpertSpecProtocol) -> None:
+    """A moving task needs an expert that tracks a reference: the linear expert's fast MPC (its
+    Opti variants refuse one when reset) or a user's controller (it gets ``target.reference`` and
+    ``sim.step_index``); the NMPC aims at one fixed target and is refused here, before any work."""
+    if not task.is_reach and spec.to_dict().get("kind") == "nmpc":
+        raise InputError(
+            f"--task {task.label}: the NMPC expert does not track a moving reference; use the linear expert"
+            " (--expert linear, --mpc fast)"
+        )
 
 
 def generate(
@@ -278,6 +301,7 @@ def generate(
         raise InputError(f"--workers must be >= 1, got {workers}")
     if not prof.dart_noise >= 0:
         raise InputError(f"--dart-noise must be >= 0, got {prof.dart_noise}")
+    check_task_expert(prof.task, spec)
     indices = shard_range(episodes, shard)
     probe = EpisodeMaker(robot, seed, prof, spec, perturbation)
     if len(indices):  # pre-flight: the region and the expert's first decision, before any file exists

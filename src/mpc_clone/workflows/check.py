@@ -8,7 +8,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from mpc_clone.core.dataset import DatasetInfo, validate
+from mpc_clone.core.dataset import DatasetInfo, task_label, validate
 from mpc_clone.core.experts.registry import record_label
 from mpc_clone.workflows.generate import counts, rejection
 
@@ -47,6 +47,7 @@ def render_check(info: DatasetInfo, console: Console) -> None:
         ("expert", escape(record_label(h))),
         ("actuation", f"{h['actuation']}, control period {h['control_period']} s"),
         ("plant", escape(plant_label(h.get("perturbation")))),
+        ("task", escape(task_label(h.get("task") or "")) + (" (a reference per episode)" if h.get("task") else "")),
         ("seed / planned", f"{h['seed']} / {h['episodes_planned']} episodes, shard {h['shard']}"),
         (
             "complete",

@@ -60,6 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     options.add_expert_arguments(p)
     options.add_perturb_argument(p, "domain randomisation: each episode's plant (recorded in the header)")
+    options.add_task_argument(p, "what each episode follows (its reference stored with it, the task in the header)")
     p.add_argument(
         "--actuation",
         choices=ACTUATION_MODES,
@@ -118,6 +119,9 @@ def profile_from_args(args: argparse.Namespace) -> Profile:
         )
         if v is not None
     }
+    task = options.task_from_args(args)
+    if not task.is_reach:
+        overrides["task"] = task
     prof = replace(PROFILES[args.profile], **overrides)
     options.at_least(prof.steps, 1, "--steps")
     if not 0 <= prof.init_margin < 0.5:

@@ -8,7 +8,8 @@ Schema (version 1), documented in ``docs/dataset.md``::
                                   created_at, complete; optional: robot_joints (JSON list, an
                                   explicit joint selection), robot_non_arm, stop_reasons (JSON),
                                   target_rejection (JSON), perturbation (JSON of the plant's
-                                  PerturbationSpec, domain-randomised data only)
+                                  PerturbationSpec, domain-randomised data only), task (JSON of
+                                  the episodes' TaskSpec, moving tasks only: absent for reach)
     /robot_assets          uint8: JSON {name: {sha256, data (base64)}} of the model's mesh,
                            texture, height-field and skin files (absent when it uses none)
     /episodes/000042       one group per kept episode (6-digit zero-padded index)
@@ -21,6 +22,9 @@ Schema (version 1), documented in ``docs/dataset.md``::
         solve_time (T,)  float32   MPC wall time per step, s
         saturated  (T,)  int32     clamped (joint, substep) pairs in the period
         q_target (n,)    float64   the IK joint target of the episode
+        reference/       a moving task's reference (core/task.py; only in files with a task):
+            positions (L, 3), joints (L, n), velocities (L, n), accelerations (L, n) float64
+            per control step, L = T + 32 (read ahead by previews); attrs segments, lead_in, preview
         attrs: index, seed, ik_residual, ik_converged, reached, final_error, unstable, q0, qd0,
                stop_reason, stop_detail, stop_step, target_draws, target_rejected_{ik,contact,path}
     /skipped/000043        an episode the profile dropped (the paper keeps only reached ones):
@@ -38,9 +42,11 @@ from mpc_clone.core.dataset.reader import (
     AGREE_ACROSS_FILES,
     DatasetInfo,
     iter_episodes,
+    read_reference,
     resolve_paths,
     stop_statistics,
     stored_robot_sha256,
+    task_label,
     validate,
 )
 from mpc_clone.core.dataset.schema import (
@@ -50,6 +56,7 @@ from mpc_clone.core.dataset.schema import (
     OPTIONAL_FILE_ATTRS,
     ORIGINS,
     PARTIAL,
+    REFERENCE,
     SCHEMA_VERSION,
     SKIPPED,
     STEP_FIELDS,
@@ -71,6 +78,7 @@ __all__ = [
     "OPTIONAL_FILE_ATTRS",
     "ORIGINS",
     "PARTIAL",
+    "REFERENCE",
     "RESUME_KEYS",
     "SCHEMA_VERSION",
     "SKIPPED",
@@ -86,9 +94,11 @@ __all__ = [
     "episode_name",
     "header_json",
     "iter_episodes",
+    "read_reference",
     "resolve_paths",
     "resume_mismatch",
     "stop_statistics",
     "stored_robot_sha256",
+    "task_label",
     "validate",
 ]

@@ -20,6 +20,8 @@ from mpc_clone.core.dataset.schema import (
     FILE_ATTRS,
     OPTIONAL_FILE_ATTRS,
     ORIGINS,
+    REFERENCE,
+    REFERENCE_FIELDS,
     SCHEMA_VERSION,
     SKIPPED,
     STEP_FIELDS,
@@ -111,11 +113,15 @@ class DatasetInfo:
             h.update(str(self.header.get(key)).encode())
         if self.header.get("perturbation"):  # domain-randomised data; nominal data keep their fingerprint
             h.update(str(self.header["perturbation"]).encode())
+        if self.header.get("task"):  # a moving task; reach data keep their fingerprint
+            h.update(str(self.header["task"]).encode())
         h.update(f"{self.episodes}:{self.samples}:{self.keys_digest}".encode())
         return h.hexdigest()[:16]
 
 
-def _check_episode(g: h5py.Group, n: int, where: str) -> int:
+def _check_episode(g: h5py.Group, n: int, where: str, moving: bool = False) -> int:
+    """The steps of episode ``g`` after checking its datasets (and its reference: required when the
+    file's task is a moving one, ``moving``)."""
     t = None
     for key, (dtype, tail) in STEP_FIELDS.items():
         if key not in g:
@@ -141,11 +147,48 @@ def _check_episode(g: h5py.Group, n: int, where: str) -> int:
         raise DatasetError(f"{where}: missing or misshapen q_target (expected ({n},))")
     if not np.all(np.isfinite(g["q_target"][()])):
         raise DatasetError(f"{where}/q_target: NaN/inf values")
+    if REFERENCE in g:
+        _check_reference(g[REFERENCE], n, int(t), f"{where}/{REFERENCE}")
+    elif moving:
+        raise DatasetError(f"{where}: the file's task is a moving one but the episode has no /{REFERENCE} group")
     return int(t)
 
 
-# files read together must agree on these: one arm, one plant, labels from one expert
-AGREE_ACROSS_FILES = ("robot_sha256", "site", "n_joints", "actuation", "control_period", "expert_params")
+def _check_reference(r: h5py.Group, n: int, t: int, where: str) -> None:
+    length = None
+    for key, tail in REFERENCE_FIELDS.items():
+        if key not in r:
+            raise DatasetError(f"{where}: missing dataset {key!r}")
+        ds, want = r[key], tail(n)
+        if ds.ndim != 1 + len(want) or tuple(ds.shape[1:]) != want:
+            raise DatasetError(f"{where}/{key}: shape {ds.shape}, expected (L, {', '.join(map(str, want))})")
+        length = ds.shape[0] if length is None else length
+        if ds.shape[0] != length or length < t:
+            raise DatasetError(f"{where}/{key}: {ds.shape[0]} steps; the reference needs {max(length, t)} or more")
+        if not np.all(np.isfinite(ds[()])):
+            raise DatasetError(f"{where}/{key}: NaN/inf values")
+
+
+def task_label(text: str) -> str:
+    """The label of a header's ``task`` attribute (``reach`` when it is empty)."""
+    from mpc_clone.core.task import TaskSpec
+
+    return TaskSpec.from_dict(json.loads(text)).label if str(text).strip() else "reach"
+
+
+def read_reference(g: h5py.Group):
+    """The :class:`~mpc_clone.core.task.Reference` an episode group stores (None: it has none)."""
+    from mpc_clone.core.task import Reference
+
+    if REFERENCE not in g:
+        return None
+    r = g[REFERENCE]
+    attrs = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.attrs.items()}
+    return Reference.from_arrays({k: r[k][()] for k in REFERENCE_FIELDS}, attrs)
+
+
+# files read together must agree on these: one arm, one plant, labels from one expert, one task
+AGREE_ACROSS_FILES = ("robot_sha256", "site", "n_joints", "actuation", "control_period", "expert_params", "task")
 
 
 def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
@@ -172,6 +215,11 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
                 first = head
             else:
                 for key in AGREE_ACROSS_FILES:
+                    if key == "task" and str(head[key]) != str(first[key]):
+                        raise DatasetError(
+                            f"{p}: its episodes follow the task {task_label(head[key])}, those of {paths[0]}"
+                            f" {task_label(first[key])}: files of different tasks are not read together"
+                        )
                     if str(head[key]) != str(first[key]):
                         raise DatasetError(
                             f"{p}: {key} {str(head[key])[:80]!r} differs from {paths[0]}'s {str(first[key])[:80]!r}"
@@ -181,7 +229,7 @@ def validate(path: str | Path | Iterable[str | Path]) -> DatasetInfo:
                 where = f"{p}:/{EPISODES}/{name}"
                 if not isinstance(g, h5py.Group):
                     raise DatasetError(f"{where}: not a group")
-                t = _check_episode(g, n, where)
+                t = _check_episode(g, n, where, bool(head["task"]))
                 key = episode_key(head, g)
                 if key in seen:
                     raise DatasetError(f"{where}: {describe_key(key)} also in {seen[key]}")
@@ -267,8 +315,9 @@ def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -
             for name in sorted(f[EPISODES]):
                 g = f[EPISODES][name]
                 if check:
-                    _check_episode(g, n, f"{p}:/{EPISODES}/{name}")
+                    _check_episode(g, n, f"{p}:/{EPISODES}/{name}", bool(head["task"]))
                 data = {key: g[key][()] for key in STEP_FIELDS}
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
                 attrs["origin"], attrs["round"], attrs["seed"], _ = episode_key(head, g)
-                yield EpisodeRecord(index=int(attrs["index"]), q_target=g["q_target"][()], attrs=attrs, **data)
+                index, q_target = int(attrs["index"]), g["q_target"][()]
+                yield EpisodeRecord(index=index, q_target=q_target, attrs=attrs, reference=read_reference(g), **data)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from typing import Any
 
 import h5py
 import numpy as np
@@ -21,6 +22,14 @@ EPISODES, SKIPPED, PARTIAL = "episodes", "skipped", "_partial"
 ORIGINS = ("expert", "dart", "relabel", "dagger")
 OPTIONAL_FILE_ATTRS = {"origin": "expert", "round": 0, "robot_assets": "", "robot_joints": "", "robot_non_arm": "hold"}
 OPTIONAL_FILE_ATTRS["perturbation"] = ""  # JSON of the plant's PerturbationSpec; "": the nominal plant
+OPTIONAL_FILE_ATTRS["task"] = ""  # JSON of the episodes' TaskSpec (core/task.py); "": reach (no reference)
+REFERENCE = "reference"  # an episode's group of its moving reference (core/task.py: Reference.to_arrays)
+REFERENCE_FIELDS = {  # name -> trailing shape as a function of n; float64, (L, ...) with L >= T
+    "positions": lambda n: (3,),
+    "joints": lambda n: (n,),
+    "velocities": lambda n: (n,),
+    "accelerations": lambda n: (n,),
+}
 ASSETS = "robot_assets"  # dataset holding the model's asset files (JSON, utf-8 bytes)
 STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
     "states": ("float32", lambda n: (2 * n,)),
@@ -82,6 +91,8 @@ class EpisodeRecord:
     saturated: np.ndarray
     q_target: np.ndarray
     attrs: dict = field(default_factory=dict)
+    # a moving task's per-episode Reference (core/task.py); None for the reach task
+    reference: Any = None
 
     def __len__(self) -> int:
         return len(self.states)

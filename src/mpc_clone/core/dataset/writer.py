@@ -22,6 +22,7 @@ from mpc_clone.core.dataset.schema import (
     EPISODES,
     OPTIONAL_FILE_ATTRS,
     PARTIAL,
+    REFERENCE,
     SCHEMA_VERSION,
     SKIPPED,
     STEP_FIELDS,
@@ -38,6 +39,7 @@ if TYPE_CHECKING:  # an annotation only: the header reads the expert's plant and
 # what a file must share with the run that resumes it
 RESUME_KEYS = ("schema_version", "robot_sha256", "seed", "origin", "round", "profile", "profile_params")
 RESUME_KEYS += ("actuation", "shard", "episodes_planned", "expert_params", "control_period", "site", "perturbation")
+RESUME_KEYS += ("task",)
 
 
 def resume_mismatch(attrs, header: dict) -> str | None:
@@ -62,6 +64,7 @@ def dataset_header(
     round: int = 0,
     shard: str = "0/1",
     perturbation: Any = None,
+    task: Any = None,
 ) -> dict[str, Any]:
     """The root attributes of a dataset file (the schema above), for every writer (generation,
     relabelling, DAgger rounds): the robot, the plant and expert, and what made the file.
@@ -80,8 +83,12 @@ def dataset_header(
         shard: ``"i/N"``.
         perturbation: the plant's :class:`~mpc_clone.core.perturbation.PerturbationSpec` (domain
             randomisation), recorded as the ``perturbation`` attribute (JSON) unless it is none.
+        task: the episodes' :class:`~mpc_clone.core.task.TaskSpec`, recorded as the ``task``
+            attribute (JSON) unless it is reach (a reach file's header is what it was).
     """
     extra = {} if perturbation is None or perturbation.is_none else {"perturbation": perturbation.to_json()}
+    if task is not None and not task.is_reach:
+        extra["task"] = task.to_json()
     return {
         "schema_version": SCHEMA_VERSION,
         **robot.header_attrs(),
@@ -160,6 +167,12 @@ class DatasetWriter:
             # barely compresses; small contiguous datasets are the fastest to read back
             g.create_dataset(key, data=np.asarray(getattr(rec, key)).astype(dtype))
         g.create_dataset("q_target", data=np.asarray(rec.q_target, dtype="float64"))
+        if rec.reference is not None:  # a moving task's reference, the whole padded length
+            r = g.create_group(REFERENCE)
+            for key, value in rec.reference.to_arrays().items():
+                r.create_dataset(key, data=np.asarray(value, dtype="float64"))
+            for key, value in rec.reference.attrs().items():
+                r.attrs[key] = np.asarray(value, dtype=np.int64) if key == "segments" else value
         g.attrs["index"] = rec.index
         for key, value in rec.attrs.items():
             g.attrs[key] = value
