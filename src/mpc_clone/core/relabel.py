@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,7 @@ from mpc_clone.core.dataset import (
     EpisodeRecord,
     dataset_header,
     header_json,
+    header_task,
     iter_episodes,
     validate,
 )
@@ -80,9 +81,12 @@ def perturb(robot: Robot, states: np.ndarray, cfg: RelabelConfig, src_seed: int,
 
 
 def record_target(rec: EpisodeRecord):
-    """The target of a dataset episode: its Cartesian position and the IK answer it recorded."""
+    """The target of a dataset episode: its Cartesian position and the IK answer it recorded, and
+    a moving task's reference (the states of step ``t`` are labelled at the reference's step ``t``)."""
     a = rec.attrs
-    return target_of(rec.targets[0], rec.q_target, bool(a.get("ik_converged", True)), float(a.get("ik_residual", 0.0)))
+    converged, residual = bool(a.get("ik_converged", True)), float(a.get("ik_residual", 0.0))
+    target = target_of(rec.targets[0], rec.q_target, converged, residual)
+    return target if rec.reference is None else replace(target, reference=rec.reference, step=0)
 
 
 def relabel_episode(
@@ -108,6 +112,7 @@ def relabel_episode(
         solve_time=np.full(steps, per_step),
         saturated=np.zeros(steps, dtype=np.int32),
         q_target=rec.q_target,
+        reference=rec.reference,
         attrs={
             "seed": seed,
             "origin": "relabel",
@@ -176,6 +181,7 @@ def relabel(
         profile="relabel",
         profile_params=header_json(params | {"source_fingerprint": info.fingerprint}),
         episodes_planned=len(recs) * cfg.copies,
+        task=header_task(head),  # the copies follow their sources' references
     )
     jobs = [(r, k) for k in range(1, cfg.copies + 1) for r in recs]
     t0 = time.perf_counter()

@@ -30,7 +30,7 @@ from rich.console import Console
 from rich.table import Table
 
 from mpc_clone.core.dagger import CollectConfig, collect_round
-from mpc_clone.core.dataset import validate
+from mpc_clone.core.dataset import task_label, validate
 from mpc_clone.core.episodes import PROTOCOLS
 from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, evaluate
@@ -209,6 +209,11 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
     meta = checkpoint_meta(s.checkpoint)
     info = validate(s.data)
     head = info.header
+    if head.get("task"):  # its rollouts, labels and validation episodes are the reach task's
+        raise InputError(
+            f"--data {s.data}: its episodes follow the task {task_label(head['task'])}; dagger runs reach episodes"
+            " only (its rollouts do not follow a moving reference): use plain or DART data of that task"
+        )
     robot = Robot.from_header(head)
     if meta.get("robot_sha256") and meta["robot_sha256"] != head["robot_sha256"]:
         from mpc_clone.core.robot_diff import describe_difference, summary

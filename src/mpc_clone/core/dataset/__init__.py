@@ -41,6 +41,7 @@ header, crash-safe writing, resume checks), :mod:`.reader` (validation, reading)
 from mpc_clone.core.dataset.reader import (
     AGREE_ACROSS_FILES,
     DatasetInfo,
+    header_task,
     iter_episodes,
     read_reference,
     resolve_paths,
@@ -93,6 +94,7 @@ __all__ = [
     "episode_key",
     "episode_name",
     "header_json",
+    "header_task",
     "iter_episodes",
     "read_reference",
     "resolve_paths",

@@ -171,9 +171,15 @@ def _check_reference(r: h5py.Group, n: int, t: int, where: str) -> None:
 
 def task_label(text: str) -> str:
     """The label of a header's ``task`` attribute (``reach`` when it is empty)."""
-    from mpc_clone.core.task import TaskSpec
+    return header_task({"task": text}).label
 
-    return TaskSpec.from_dict(json.loads(text)).label if str(text).strip() else "reach"
+
+def header_task(head: dict):
+    """The :class:`~mpc_clone.core.task.TaskSpec` a header records (reach when it records none)."""
+    from mpc_clone.core.task import REACH, TaskSpec
+
+    text = str(head.get("task") or "")
+    return TaskSpec.from_dict(json.loads(text)) if text.strip() else REACH
 
 
 def read_reference(g: h5py.Group):
