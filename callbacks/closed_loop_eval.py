@@ -27,6 +27,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
+from mpc_clone.core.dataset import header_task
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import (
     TOLERANCES,
@@ -133,6 +134,7 @@ class ClosedLoopEvalCallback(Callback):
             seed=seed,
             protocol=self.protocol,
             expert=expert_spec_from_header(header),
+            task=header_task(header),  # the data's task: a tracking policy is scored on its references
             tolerances=tuple(self.tolerances),
             workers=self.workers,
             record_qpos=self.render,

@@ -46,8 +46,9 @@ def run_metadata(trainer: L.Trainer, pl_module: L.LightningModule | None = None)
         header = getattr(dm, "header", {}) or {}
         # the robot (with its assets and joint selection), the plant, and the expert of the labels
         keys = (*ROBOT_HEADER_KEYS, ROBOT_ALLOW_CONTACT_KEY, "actuation", "control_period", "expert_params")
-        for key in (*keys, "split_seed", "perturbation"):
-            if key in header and (key != "perturbation" or header[key]):  # the data's plant, when perturbed
+        for key in (*keys, "split_seed", "perturbation", "task"):
+            # the data's plant, when perturbed, and its task, when a moving one
+            if key in header and (key not in ("perturbation", "task") or header[key]):
                 value = header[key]
                 meta[key] = value.item() if hasattr(value, "item") else value
     return meta

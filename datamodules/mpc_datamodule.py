@@ -114,7 +114,8 @@ class MPCDataModule(L.LightningDataModule):
         window: states per window-view sample (paper: 5); the other views have one state per
             sample, so ``self.window`` (what the CLI links to the model) is 1 for them.
         observation: goal part of the input, one of ``core.observation.OBS_MODES``: ``cartesian``
-            (paper), ``cartesian_error``, ``joint_target``, ...
+            (paper), ``cartesian_error``, ``joint_target``, ..., ``joint_track`` and
+            ``cartesian_track`` (a moving task's reference and its preview, from the stored reference)
         batch_size: samples (flat/window) or episodes (sequence) per batch.
         val_fraction: fraction of episodes held out for validation.
         test_fraction: fraction of episodes held out for testing.
@@ -217,7 +218,10 @@ class MPCDataModule(L.LightningDataModule):
         return sorted(chosen)
 
     def _episode_obs(self, rec: EpisodeRecord) -> np.ndarray:
-        return build_observations(self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, self.window)
+        # the track modes read the episode's stored reference (reach episodes: the constant target)
+        return build_observations(
+            self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, self.window, reference=rec.reference
+        )
 
     def _tensors(self, recs: list[EpisodeRecord]) -> dict[str, torch.Tensor]:
         d, n = self.obs_dim, self.act_dim

@@ -39,7 +39,7 @@ from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported
-from mpc_clone.core.observation import JOINT_GOAL_MODES, goal_dim
+from mpc_clone.core.observation import JOINT_GOAL_MODES, PREVIEW_OFFSETS, TRACK_MODES, goal_dim
 from mpc_clone.core.robot import Robot
 from mpc_clone.export_writers import write_formats
 from mpc_clone.lightning_modules import BCPolicy
@@ -124,6 +124,9 @@ def input_layout(observation: str, joints: list[str], window: int) -> list[str]:
         "cartesian_error": ["p_des.x", "p_des.y", "p_des.z", "e.x", "e.y", "e.z"],
         "joint_target": [f"q_des[{j}]" for j in joints],
         "joint_error": [f"(q_des-q)[{j}]" for j in joints],
+        "joint_track": [f"(q_ref(t)-q)[{j}]" for j in joints] + [f"qd_ref(t)[{j}]" for j in joints]
+        + [f"(q_ref(t+{o})-q)[{j}]" for o in PREVIEW_OFFSETS for j in joints],
+        "cartesian_track": [f"(p_ref(t{f'+{o}' if o else ''})-p_ee).{c}" for o in (0, *PREVIEW_OFFSETS) for c in "xyz"],
     }[observation]
     assert len(goal) == goal_dim(observation, len(joints))
     return names + goal
@@ -191,6 +194,10 @@ def base_manifest(
         if spec.actuation == "computed_torque"
         else "N*m (beyond qfrc_bias)",
         "needs_ik_target": observation in JOINT_GOAL_MODES,
+        # the track modes: the episode's reference (core/task.py: Reference) at the current control
+        # step and these steps ahead (held at its end; a reference without preview repeats step t)
+        **({"needs_reference": True, "preview_offsets": list(PREVIEW_OFFSETS)} if observation in TRACK_MODES else {}),
+        **({"task": json.loads(meta["task"])} if meta.get("task") else {}),  # the training data's task
         "normalisation": "folded into the first and last layers: inputs raw SI, outputs raw action units",
         # JSON has no infinity: an unbounded output is null
         "action_bounds": {
