@@ -182,3 +182,27 @@ def test_fit_evaluate_and_export_a_track_mode_policy(circle_data, tmp_path, pape
         np.testing.assert_allclose(
             [e.errors for e in exp.episodes], [e.errors for e in res.episodes], atol=1e-4
         )
+
+
+def test_an_episode_whose_reference_is_refused_is_skipped_with_its_reason(tmp_path, monkeypatch, paper_robot):
+    """One infeasible reference mid-run is one skipped episode naming why, not the end of the run."""
+    from mpc_clone.core import generation
+    from mpc_clone.core.targets import UnreachableTargetError
+
+    real = generation.EpisodeMaker.episode
+
+    def episode(self, index):
+        if index == 1:
+            raise UnreachableTargetError("task circle: no feasible reference after 200 draws (refused by ik: 200)")
+        return real(self, index)
+
+    monkeypatch.setattr(generation.EpisodeMaker, "episode", episode)
+    prof = generation.Profile("coverage", steps=12, task=TaskSpec.parse(TASK))
+    res = generation.generate(tmp_path / "x.h5", 3, 0, paper_robot, profile=prof)
+    assert (res.written, res.skipped) == (2, 1)
+    # a refused episode is not an expert failure: failures count the kept episodes that missed 2 cm
+    assert res.failures == sum(not r.attrs["reached"] for r in iter_episodes(tmp_path / "x.h5"))
+    assert res.reasons.get("reference_refused") == 1 and res.target_rejection["kept"] == 2
+    with h5py.File(tmp_path / "x.h5") as f:
+        assert list(f["skipped"]) == ["000001"] and "no feasible reference" in f["skipped/000001"].attrs["reason"]
+    assert validate(tmp_path / "x.h5").skipped == 1

@@ -24,7 +24,14 @@ from mpc_clone.core.perturbation import NONE, PerturbationSpec
 from mpc_clone.core.plant import make_plant
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
-from mpc_clone.core.targets import REJECT_REASONS, make_sampler, pairs_attr, read_pairs_attr, rejection_summary
+from mpc_clone.core.targets import (
+    REJECT_REASONS,
+    UnreachableTargetError,
+    make_sampler,
+    pairs_attr,
+    read_pairs_attr,
+    rejection_summary,
+)
 from mpc_clone.core.task import REACH, TaskSpec
 
 
@@ -126,7 +133,12 @@ class EpisodeMaker:
         """Episode ``index``: its record (``None`` when the profile drops it) and a summary
         (final error, stop reason and detail, target draws and rejections by reason)."""
         p = self.profile
-        spec = self.episode(index)
+        try:
+            spec = self.episode(index)
+        except UnreachableTargetError as exc:
+            if p.task.is_reach:
+                raise  # the sampler's region: as it always was
+            return index, None, refused_summary(exc)  # this episode's reference: skipped with the reason
         noise = None
         if p.dart_noise > 0:
             noise = episode_rng(self.seed, index, DART_STREAM).normal(0.0, p.dart_noise, (p.steps, self.robot.n))
@@ -183,6 +195,20 @@ class EpisodeMaker:
         return index, rec, summary
 
 
+def refused_summary(exc: Exception) -> dict:
+    """The summary of an episode whose moving reference was refused (no feasible draw): skipped,
+    with the refusal as its reason (the run goes on; the preflight still fails on the first one)."""
+    return {
+        "final_error": float("nan"),
+        "stop_reason": REFUSED,
+        "stop_detail": str(exc),
+        "stop_step": -1,
+        "refused": True,
+    }
+
+
+# the stop reason of an episode whose moving reference had no feasible draw (core/task.py)
+REFUSED = "reference_refused"
 _WORKER: EpisodeMaker | None = None
 
 
@@ -317,21 +343,24 @@ def generate(
 
         def consume(index: int, rec: EpisodeRecord | None, summary: dict) -> None:
             nonlocal written, skipped, samples, failures
+            refused = summary.get("refused", False)
             if rec is None:
                 why = summary["stop_reason"] or "timeout"
                 detail = f": {summary['stop_detail']}" if summary["stop_detail"] else ""
-                extra = {k: v for k, v in summary.items() if k != "final_error"}
-                writer.write_skipped(index, summary["final_error"], f"did not reach 2 cm ({why}{detail})", extra)
+                extra = {k: v for k, v in summary.items() if k not in ("final_error", "refused")}
+                text = summary["stop_detail"] if refused else f"did not reach 2 cm ({why}{detail})"
+                writer.write_skipped(index, summary["final_error"], text, extra)
                 skipped += 1
-                failures += 1
+                failures += int(not refused)
             else:
                 writer.write_episode(rec)
                 written += 1
                 samples += len(rec)
                 failures += int(not rec.attrs["reached"])
             stops.append(summary["stop_reason"])
-            rejected = {k: summary[f"target_rejected_{k}"] for k in REJECT_REASONS}
-            draws.append((summary["target_draws"], rejected, read_pairs_attr(summary)))
+            if not refused:  # a refused reference's draws are in its reason, not in the target statistics
+                rejected = {k: summary[f"target_rejected_{k}"] for k in REJECT_REASONS}
+                draws.append((summary["target_draws"], rejected, read_pairs_attr(summary)))
             if on_progress is not None:
                 n_done = written + skipped
                 on_progress(
