@@ -24,7 +24,15 @@ from mpc_clone.core.perturbation import NONE, PerturbationSpec
 from mpc_clone.core.plant import make_plant
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.stall import count_reasons
-from mpc_clone.core.targets import REJECT_REASONS, make_sampler, pairs_attr, read_pairs_attr, rejection_summary
+from mpc_clone.core.targets import (
+    REJECT_REASONS,
+    UnreachableTargetError,
+    make_sampler,
+    pairs_attr,
+    read_pairs_attr,
+    rejection_summary,
+)
+from mpc_clone.core.task import REACH, TaskSpec
 
 
 @dataclass(frozen=True)
@@ -45,6 +53,10 @@ class Profile:
         dart_noise: DART: standard deviation of Gaussian noise added to the *executed* action
             (in the action's units: rad/s^2 for ``computed_torque``, N*m for ``bias``); the label
             stays the expert's clean action at the visited state. 0: plain expert rollouts.
+        task: what the episodes follow (:mod:`mpc_clone.core.task`): ``reach`` (one fixed target,
+            the default) or a moving reference drawn per episode for ``steps`` control steps,
+            tracked by the expert and stored with the episode; recorded in the header's ``task``
+            attribute, not in ``profile_params`` (a reach file's header is what it was).
     """
 
     name: str
@@ -56,13 +68,14 @@ class Profile:
     init_velocity: float = 0.5
     sampler: str = "auto"
     dart_noise: float = 0.0
+    task: TaskSpec = REACH
 
     @property
     def origin(self) -> str:
         return "dart" if self.dart_noise > 0 else "expert"
 
     def to_json(self) -> str:
-        return header_json(asdict(self))
+        return header_json({k: v for k, v in asdict(self).items() if k != "task"})
 
 
 PROFILES = {
@@ -105,7 +118,10 @@ class EpisodeMaker:
 
     def episode(self, index: int):
         p = self.profile
-        return make_episode(self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity)
+        return make_episode(
+            self.robot, self.sampler, self.seed, index, p.initial, p.init_margin, p.init_velocity,
+            task=p.task, steps=p.steps, dt=self.spec.control_period,
+        )  # fmt: skip
 
     def preflight(self, index: int) -> None:
         """Episode ``index``'s target (a region this arm cannot reach fails here) and the expert's
@@ -117,7 +133,12 @@ class EpisodeMaker:
         """Episode ``index``: its record (``None`` when the profile drops it) and a summary
         (final error, stop reason and detail, target draws and rejections by reason)."""
         p = self.profile
-        spec = self.episode(index)
+        try:
+            spec = self.episode(index)
+        except UnreachableTargetError as exc:
+            if p.task.is_reach:
+                raise  # the sampler's region: as it always was
+            return index, None, refused_summary(exc)  # this episode's reference: skipped with the reason
         noise = None
         if p.dart_noise > 0:
             noise = episode_rng(self.seed, index, DART_STREAM).normal(0.0, p.dart_noise, (p.steps, self.robot.n))
@@ -134,6 +155,7 @@ class EpisodeMaker:
             p.stop_tol,
             ik=spec.target.ik,
             executed_noise=noise,
+            reference=spec.target.reference,
         )
         summary = {
             "final_error": traj.final_error,
@@ -157,6 +179,7 @@ class EpisodeMaker:
             solve_time=traj.solve_time_s,
             saturated=traj.saturated,
             q_target=traj.ik.q,
+            reference=spec.target.reference,
             attrs={
                 "seed": self.seed,
                 "ik_residual": traj.ik.residual,
@@ -172,6 +195,20 @@ class EpisodeMaker:
         return index, rec, summary
 
 
+def refused_summary(exc: Exception) -> dict:
+    """The summary of an episode whose moving reference was refused (no feasible draw): skipped,
+    with the refusal as its reason (the run goes on; the preflight still fails on the first one)."""
+    return {
+        "final_error": float("nan"),
+        "stop_reason": REFUSED,
+        "stop_detail": str(exc),
+        "stop_step": -1,
+        "refused": True,
+    }
+
+
+# the stop reason of an episode whose moving reference had no feasible draw (core/task.py)
+REFUSED = "reference_refused"
 _WORKER: EpisodeMaker | None = None
 
 
@@ -235,7 +272,19 @@ def run_header(
         episodes_planned=episodes,
         shard=f"{shard[0]}/{shard[1]}",
         perturbation=perturbation,
+        task=prof.task,
     )
+
+
+def check_task_expert(task: TaskSpec, spec: ExpertSpecProtocol) -> None:
+    """A moving task needs an expert that tracks a reference: the linear expert's fast MPC (its
+    Opti variants refuse one when reset) or a user's controller (it gets ``target.reference`` and
+    ``sim.step_index``); the NMPC aims at one fixed target and is refused here, before any work."""
+    if not task.is_reach and spec.to_dict().get("kind") == "nmpc":
+        raise InputError(
+            f"--task {task.label}: the NMPC expert does not track a moving reference; use the linear expert"
+            " (--expert linear, --mpc fast)"
+        )
 
 
 def generate(
@@ -278,6 +327,7 @@ def generate(
         raise InputError(f"--workers must be >= 1, got {workers}")
     if not prof.dart_noise >= 0:
         raise InputError(f"--dart-noise must be >= 0, got {prof.dart_noise}")
+    check_task_expert(prof.task, spec)
     indices = shard_range(episodes, shard)
     probe = EpisodeMaker(robot, seed, prof, spec, perturbation)
     if len(indices):  # pre-flight: the region and the expert's first decision, before any file exists
@@ -293,21 +343,24 @@ def generate(
 
         def consume(index: int, rec: EpisodeRecord | None, summary: dict) -> None:
             nonlocal written, skipped, samples, failures
+            refused = summary.get("refused", False)
             if rec is None:
                 why = summary["stop_reason"] or "timeout"
                 detail = f": {summary['stop_detail']}" if summary["stop_detail"] else ""
-                extra = {k: v for k, v in summary.items() if k != "final_error"}
-                writer.write_skipped(index, summary["final_error"], f"did not reach 2 cm ({why}{detail})", extra)
+                extra = {k: v for k, v in summary.items() if k not in ("final_error", "refused")}
+                text = summary["stop_detail"] if refused else f"did not reach 2 cm ({why}{detail})"
+                writer.write_skipped(index, summary["final_error"], text, extra)
                 skipped += 1
-                failures += 1
+                failures += int(not refused)
             else:
                 writer.write_episode(rec)
                 written += 1
                 samples += len(rec)
                 failures += int(not rec.attrs["reached"])
             stops.append(summary["stop_reason"])
-            rejected = {k: summary[f"target_rejected_{k}"] for k in REJECT_REASONS}
-            draws.append((summary["target_draws"], rejected, read_pairs_attr(summary)))
+            if not refused:  # a refused reference's draws are in its reason, not in the target statistics
+                rejected = {k: summary[f"target_rejected_{k}"] for k in REJECT_REASONS}
+                draws.append((summary["target_draws"], rejected, read_pairs_attr(summary)))
             if on_progress is not None:
                 n_done = written + skipped
                 on_progress(
