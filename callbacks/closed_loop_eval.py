@@ -41,7 +41,6 @@ from mpc_clone.core.evaluation.cache import evaluate_expert_cached
 from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
-from mpc_clone.core.task import REACH, TaskSpec
 from mpc_clone.lightning_modules.module_policy import ModulePolicy, load_checkpoint_policy
 
 PERIODIC_PREFIX = "val/"
@@ -88,19 +87,6 @@ def tracking_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str
     out.update({f"{prefix}time_within@{k}": v for k, v in track["time_within"].items()})
     out.update({f"{prefix}settle@{k}": v for k, v in (track.get("settle_rate") or {}).items()})
     return {k: v for k, v in out.items() if v is not None}
-
-
-def task_from_header(header: dict[str, Any]) -> TaskSpec:
-    """The task a dataset was generated with (its header's ``task`` JSON attribute; absent or ""
-    for reach), so the closed-loop evaluation follows the references the policy was trained on."""
-    raw = header.get("task")
-    if raw is None or (isinstance(raw, str) and not raw.strip()):
-        return REACH
-    try:
-        record = json.loads(raw) if isinstance(raw, (str, bytes)) else dict(raw)
-    except (json.JSONDecodeError, TypeError, ValueError) as exc:
-        raise InputError(f"the dataset header's task is not a task record ({exc}): {raw!r}") from exc
-    return TaskSpec.from_dict(record)
 
 
 class ClosedLoopEvalCallback(Callback):
@@ -175,7 +161,6 @@ class ClosedLoopEvalCallback(Callback):
             tolerances=tuple(self.tolerances),
             workers=self.workers,
             record_qpos=self.render,
-            task=task_from_header(header),
         )
         return robot, cfg
 

@@ -178,7 +178,8 @@ def test_evaluate_refuses_a_bad_task_or_figure_in_one_line(tmp_path, monkeypatch
 
 
 def test_the_callback_metrics_and_the_task_of_a_header(circle_run):
-    from mpc_clone.callbacks.closed_loop_eval import eval_metrics, task_from_header
+    from mpc_clone.callbacks.closed_loop_eval import eval_metrics
+    from mpc_clone.core.dataset import header_task as task_from_header
     from mpc_clone.core.errors import InputError
 
     _, res = circle_run

@@ -178,8 +178,14 @@ def header_task(head: dict):
     """The :class:`~mpc_clone.core.task.TaskSpec` a header records (reach when it records none)."""
     from mpc_clone.core.task import REACH, TaskSpec
 
-    text = str(head.get("task") or "")
-    return TaskSpec.from_dict(json.loads(text)) if text.strip() else REACH
+    raw = head.get("task")
+    if raw is None or (isinstance(raw, (str, bytes)) and not str(raw).strip()):
+        return REACH
+    try:
+        record = json.loads(raw) if isinstance(raw, (str, bytes)) else dict(raw)
+    except (json.JSONDecodeError, TypeError, ValueError) as exc:
+        raise DatasetError(f"the dataset header's task is not a task record ({exc}): {raw!r}") from exc
+    return TaskSpec.from_dict(record)
 
 
 def read_reference(g: h5py.Group):
