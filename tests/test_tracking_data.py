@@ -182,6 +182,16 @@ def test_fit_evaluate_and_export_a_track_mode_policy(circle_data, tmp_path, pape
         np.testing.assert_allclose(
             [e.errors for e in exp.episodes], [e.errors for e in res.episodes], atol=1e-4
         )
+        # `evaluate` without --task scores a policy on the task it was trained for (checkpoint and export)
+        import json
+
+        from mpc_clone.workflows.cli import main
+
+        for i, policy in enumerate((ckpt, str(tmp_path / "x"))):
+            out = tmp_path / f"e{i}.json"
+            argv = ["evaluate", "--policy", policy, "--episodes", "1", "--steps", str(STEPS), "--workers", "1"]
+            assert main([*argv, "--latency-decisions", "0", "--out", str(out)]) == 0
+            assert json.loads(out.read_text())["task"] == TaskSpec.parse(TASK).to_dict()
 
 
 def test_an_episode_whose_reference_is_refused_is_skipped_with_its_reason(tmp_path, monkeypatch, paper_robot):

@@ -45,7 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     options.add_tracking_argument(p)
     options.add_expert_arguments(p)  # --policy expert: which expert (a policy's comes from its data)
     options.add_perturb_argument(p, "the plant every controller runs on (the same draw per episode)")
-    options.add_task_argument(p, "what the end effector follows in every episode (the same reference per episode)")
+    options.add_task_argument(
+        p, "what the end effector follows in every episode (the same reference per episode; default: the task the"
+        " policy was trained on, reach for --policy expert)",
+    )
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--seed", type=int, default=0)
@@ -100,7 +103,9 @@ def run(args: argparse.Namespace, console: Console) -> None:
     )  # checks the counts; the plant (actuation, control period) comes from the policy in run_evaluate
     if args.policy == "expert":
         cfg = replace(cfg, expert=options.expert_from_args(args, actuation=args.actuation))
-    elif args.expert or args.expert_options or args.expert_option:
+    elif args.task is None:  # a policy is scored on the task it was trained for, unless --task says otherwise
+        cfg = replace(cfg, task=policy_task(args.policy))
+    if args.policy != "expert" and (args.expert or args.expert_options or args.expert_option):
         raise InputError(
             "--expert chooses the expert of --policy expert; a checkpoint's or an export's expert is the one its"
             " data was labelled by (recorded in it)"
@@ -203,6 +208,29 @@ def resolve_controller(
         f"--policy must be 'expert', a checkpoint (.ckpt) or an exported policy (a directory written by"
         f" `mpc-clone export`, or its .npz/.onnx/.pt); not found: {policy}"
     )
+
+
+def policy_task(policy: str):
+    """The task of a policy's training data (a checkpoint's copy of its header, an export's manifest);
+    reach when it records none, or when ``policy`` is not a file this command reads (it refuses it later)."""
+    from mpc_clone.core.task import REACH, TaskSpec
+
+    path = Path(policy)
+    record: Any = None
+    if path.suffix == ".ckpt" and path.is_file():
+        from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
+
+        record = checkpoint_meta(path).get("task")
+    elif path.exists():
+        from mpc_clone.core.exported import read_manifest
+
+        try:
+            record = read_manifest(path)[0].get("task")
+        except InputError:
+            return REACH
+    if not record:
+        return REACH
+    return TaskSpec.from_dict(json.loads(record) if isinstance(record, str) else record)
 
 
 def run_evaluate(
