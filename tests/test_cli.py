@@ -2,6 +2,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from mpc_clone.workflows.benchmark.expert import FAST_BOX_ROW, FAST_ROW, PAPER_ROW, STRICT_ROW, bench_expert
 from mpc_clone.workflows.cli import main
 
@@ -34,6 +36,24 @@ def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "paper: MPC expert" in out and "MLP (joint_error)" in out and "expert (same episodes)" in out
     assert (tmp_path / "demo.h5").is_file() and list((tmp_path / "checkpoints").glob("*/best*.ckpt"))
+
+
+@pytest.mark.slow
+def test_the_tracking_demo_runs_the_whole_pipeline_on_a_moving_task(tmp_path, monkeypatch, capsys):
+    """`demo --task`: the tracking expert's data, a joint_track policy, the tracking table."""
+    from mpc_clone.core.dataset import header_task, validate
+
+    monkeypatch.chdir(tmp_path)
+    task = "circle:radius=0.04,frequency=0.5,lead_in=0.5,ramp=0.25"
+    args = ["demo", "--task", task, "--episodes", "6", "--max-epochs", "1", "--eval-episodes", "2"]
+    args += ["--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db", "--workers", "1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "MLP (joint_track)" in out and "tracking: task circle" in out
+    head = validate(tmp_path / "data" / "demo-circle.h5").header
+    assert header_task(head).radius == 0.04 and '"discretization": "zoh"' in head["expert_params"]
+    assert main(["demo", "--task", "square"]) == 2 and "--task: kind must be one of" in capsys.readouterr().out
+    assert not (tmp_path / "data" / "demo.h5").exists()
 
 
 def test_bad_robot_is_one_clear_error(tmp_path, capsys):

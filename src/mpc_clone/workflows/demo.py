@@ -1,6 +1,7 @@
 """`mpc-clone demo`: the whole pipeline on an embedded default, in minutes, with no server.
 
-1. generate a modest coverage dataset of expert demonstrations with DART noise (resumed/reused if present);
+1. generate a modest coverage dataset of expert demonstrations with DART noise (resumed/reused if present),
+   on the paper's reach task or, with ``--task``, on moving references (a tracking policy end to end);
 2. fit MLP_Deep with LightningCLI (the packaged configs/mlp_deep.yaml), logged to MLflow;
 3. the ClosedLoopEvalCallback evaluates the best checkpoint in closed loop beside the expert;
 4. print the summary table against the paper's numbers.
@@ -8,6 +9,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -18,6 +20,7 @@ from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.generation import PROFILES
 from mpc_clone.core.observation import OBS_MODES
 from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot
+from mpc_clone.core.task import TaskSpec
 from mpc_clone.workflows import options
 from mpc_clone.workflows.generate import run_generate
 
@@ -43,8 +46,14 @@ class DemoSettings:
             core meanwhile; with that core busy, 3 epochs took 18-23 s on 1 thread and 57-63 s on
             2 on the 2-core machine the recipe was measured on).
         eval_episodes: closed-loop episodes of the final evaluation (report seed 0).
-        observation: the policy's input; joint_error ([q, qd, q_des - q], IK once per target) is
-            the recipe measured best in closed loop (README "Fidelity"), cartesian the paper's.
+        observation: the policy's input; ``auto``: joint_error ([q, qd, q_des - q], IK once per
+            target; the recipe measured best in closed loop, README "Fidelity") on reach, joint_track
+            (the reference and its preview) on a moving task; cartesian is the paper's.
+        task: what the arm follows (``reach``, the paper's task, or a moving one: ``circle``,
+            ``spline``, ``jump``, ``waypoints``, ``figure8`` with parameters, see ``--task``).
+        expert_options: JSON settings of the linear expert; on a moving task the tracking expert
+            (TRACKING_EXPERT: the exact-hold model and stiffer weights, README "Moving references")
+            unless given.
         experiment: MLflow experiment.
         tracking_uri: MLflow store (default sqlite:///mlruns/mlflow.db).
         robot: MJCF arm (default: the paper's 3-DOF arm).
@@ -63,7 +72,9 @@ class DemoSettings:
     lr: float = 0.003
     fit_threads: int = 1
     eval_episodes: int = 200
-    observation: str = "joint_error"
+    observation: str = "auto"
+    task: str | None = None
+    expert_options: str | None = None
     experiment: str = "demo"
     tracking_uri: str | None = None
     robot: str | None = None
@@ -79,12 +90,45 @@ class DemoSettings:
         options.non_negative(self.dart_noise, "--dart-noise")
         if not self.lr > 0:
             raise InputError(f"--lr must be > 0, got {self.lr}")
-        if self.observation not in OBS_MODES:
-            raise InputError(f"--observation must be one of {', '.join(OBS_MODES)}, got {self.observation!r}")
+        if self.observation not in ("auto", *OBS_MODES):
+            raise InputError(f"--observation must be auto or one of {', '.join(OBS_MODES)}, got {self.observation!r}")
+        self.expert_spec()  # a bad --task or --expert-options: one line, before any work
         if self.non_arm not in NON_ARM_MODES:
             raise InputError(f"--non-arm must be one of {', '.join(NON_ARM_MODES)}, got {self.non_arm!r}")
-        options.writable_file(self.data, "--data", overwrite=True)  # there already: resumed
+        options.writable_file(self.data_path, "--data", overwrite=True)  # there already: resumed
         return Robot(self.robot, site=self.site, joints=options.joint_names(self.joints), non_arm=self.non_arm)
+
+
+    @property
+    def task_spec(self) -> TaskSpec:
+        return TaskSpec.parse(self.task)
+
+    @property
+    def obs_mode(self) -> str:
+        if self.observation != "auto":
+            return self.observation
+        return "joint_error" if self.task_spec.is_reach else "joint_track"
+
+    @property
+    def data_path(self) -> str:
+        """``--data``; the default file is per task (``data/demo-circle.h5``): tasks do not mix in a file."""
+        if self.data == DemoSettings.data and not self.task_spec.is_reach:
+            return f"data/demo-{self.task_spec.kind}.h5"
+        return self.data
+
+    def expert_spec(self):
+        """The linear expert of the data (the default one on reach, the tracking expert on a moving task)."""
+        from mpc_clone.core.experts.registry import expert_spec, parse_options
+
+        text = self.expert_options
+        if text is None and not self.task_spec.is_reach:
+            text = json.dumps(TRACKING_EXPERT)
+        return expert_spec("linear", parse_options(text, []))
+
+
+# the linear expert of a tracking demo: the exact-hold double integrator (Euler lags a moving
+# reference) and 10x the position weights (README "Moving references" measures both)
+TRACKING_EXPERT = {"discretization": "zoh", "q_weight": [2000.0, 20.0], "qn_weight": [10000.0, 100.0]}
 
 
 def main(argv: list[str], console: Console) -> None:
@@ -103,17 +147,19 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
     from mpc_clone.tracking import default_tracking_uri
     from mpc_clone.workflows.evaluate import render_table
     from mpc_clone.workflows.fit_command import fit_command
+    from mpc_clone.workflows.tracking_view import render_tracking
     from mpc_clone.workflows.train import cli_main, config_path
 
     robot = s.check()
     t0 = time.perf_counter()
-    console.rule("[bold]1/3 expert demonstrations")
-    path = Path(s.data)
-    profile = replace(PROFILES["coverage"], dart_noise=s.dart_noise)
+    task = s.task_spec
+    console.rule(f"[bold]1/3 expert demonstrations{'' if task.is_reach else f' ({task.label})'}")
+    path = Path(s.data_path)
+    profile = replace(PROFILES["coverage"], dart_noise=s.dart_noise, task=task)
     try:
         run_generate(
             console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers, resume=path.exists(),
-            profile=profile,
+            profile=profile, expert=s.expert_spec(),
         )  # fmt: skip
     except Interrupted as exc:
         raise Interrupted(f"{exc} (the demo resumes its data when run again)") from exc
@@ -123,9 +169,9 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
     # the last epoch's weights (no periodic evaluation to select on); the final evaluation's expert
     # computed in the background while the model trains (the fit uses one CPU)
     args = fit_command(
-        [config_path("mlp_deep")], str(path), observation=s.observation, max_epochs=s.max_epochs,
+        [config_path("mlp_deep")], str(path), observation=s.obs_mode, max_epochs=s.max_epochs,
         batch_size=s.batch_size, eval_episodes=s.eval_episodes, every_n_epochs=0, experiment=s.experiment,
-        run_name=f"demo_mlp_deep_{s.observation}", tracking_uri=s.tracking_uri,
+        run_name=f"demo_mlp_deep_{s.obs_mode}{'' if task.is_reach else '_' + task.kind}", tracking_uri=s.tracking_uri,
         extra=["--model.init_args.optimizer.init_args.lr", str(s.lr), "--checkpoint.monitor", "null",
                "--trainer.callbacks.expert_ahead", "true"],
     )  # fmt: skip
@@ -145,6 +191,7 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
     callback = next(c for c in cli.trainer.callbacks if isinstance(c, ClosedLoopEvalCallback))
     assert callback.result is not None and callback.expert is not None
     render_table(console, callback.result.summary, callback.expert)
+    render_tracking(console, callback.result.summary, callback.expert)  # a moving task's (nothing on reach)
     total = time.perf_counter() - t0
     run_id = cli.trainer.logger.run_id
     exp_id = cli.trainer.logger.experiment_id
