@@ -110,6 +110,15 @@ def test_latency_benchmark_has_every_row(checkpoints):
     assert "paper_mpc" not in batched["rows"] and batched["rows"]["onnx"]["decisions_per_s"] > 0
 
 
+def test_latency_benchmark_times_the_guard_beside_the_bare_policy(checkpoints):
+    """--guard: the NumPy policy plus the guard's checks, on the same states; the overhead is the
+    difference of the two rows, and the guarded row really ran the checks (a guard per episode)."""
+    result = bench_latency(checkpoints["mlp_small"], decisions=40, warmup=5, block=10, guard=("progress", "feasible"))
+    rows = result["rows"]
+    assert {"numpy", "guarded"} <= set(rows) and "progress,feasible" in rows["guarded"]["label"]
+    assert result["guard_overhead_us"]["p50"] == pytest.approx(rows["guarded"]["p50"] - rows["numpy"]["p50"])
+
+
 def test_evaluation_uses_the_expert_the_policy_was_trained_against(checkpoints, tmp_path):
     """The plant and the comparison expert come from the checkpoint's header or the manifest,
     every field of it (not only the actuation), and ``--actuation`` overrides just that."""

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from rich.markup import escape
 
+from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import LATENCY_KEYS, expert_observations, expert_states, percentiles
 from mpc_clone.core.expert import ExpertSpec
@@ -48,6 +49,7 @@ ROWS = {
     "torchscript": "policy: TorchScript (traced, frozen)",
     "onnx": "policy: ONNX Runtime (1 thread, sequential, all optimisations)",
     "numpy": "policy: NumPy (policy.npz)",
+    "guarded": "policy: NumPy + the runtime guard's checks (no fallback)",
 }
 
 
@@ -71,6 +73,39 @@ class _ExpertDecisions:
         return self.expert.act(self.sim)
 
 
+class _GuardedDecisions:
+    """The NumPy policy's decision at state ``i`` followed by the runtime guard's checks of it
+    (core/evaluation/guard.py, ``checks``) at batch 1: what the guard adds to a bare exported
+    policy when it does not fall back. :meth:`prepare` (untimed) resets the guard at an episode's
+    first state and builds the step the guard sees (state, end effector, simulation)."""
+
+    def __init__(self, robot: Robot, spec: ExpertSpecProtocol, states, runtime, obs, checks: tuple[str, ...]):
+        from mpc_clone.core.evaluation.controllers import StepBatch
+        from mpc_clone.core.evaluation.guard import GuardedController, GuardParams
+
+        class _Idle:  # the guard's policy and expert parts are not called here: the runtime is timed directly
+            observation, name = None, "idle"
+
+            def reset(self, episodes):
+                pass
+
+        self.guard = GuardedController(_Idle(), _Idle(), GuardParams(checks=checks))
+        self.sim, self.n, self.runtime, self.obs = spec.make_sim(robot), robot.n, runtime, obs
+        self.rows = [(k, ep, x, p) for k, (ep, xs, ps) in enumerate(states) for x, p in zip(xs, ps, strict=True)]
+        self._batch, self._episode, self._step = StepBatch, -1, None
+
+    def prepare(self, i: int) -> None:
+        k, ep, x, p = self.rows[i]
+        if k != self._episode:
+            self.guard.reset([ep])
+            self._episode = k
+        self.sim.reset(x[: self.n], x[self.n :])
+        self._step = self._batch(x[None, :], p[None, :], [self.sim], np.ones(1, dtype=bool))
+
+    def __call__(self, i: int):
+        return self.guard.check(self._step, self.runtime(self.obs[i]))
+
+
 def _problems(robot: Robot, spec: ExpertSpecProtocol, states: list[tuple[Any, np.ndarray, np.ndarray]]):
     """The QP (x0, x_ref, torque map, lo, hi) the expert meets at each state."""
     sim = spec.make_sim(robot)
@@ -92,21 +127,24 @@ def bench_latency(
     batch: int = 1,
     block: int = 1000,
     samples: bool = False,
+    guard: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """Latencies (µs) and ratios; ``policy`` is a checkpoint or an exported directory (or None).
-    ``samples`` also keeps every decision's time (``samples_us``) and the standard deviation."""
+    ``samples`` also keeps every decision's time (``samples_us``) and the standard deviation;
+    ``guard`` (checks) adds the NumPy policy under the runtime guard's checks, at batch 1."""
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _bench(policy, robot, decisions, warmup, batch, block, samples)
+        return _bench(policy, robot, decisions, warmup, batch, block, samples, guard)
     finally:
         torch.set_num_threads(threads)
 
 
 def _bench(
-    policy: str | None, robot: Robot | None, decisions: int, warmup: int, batch: int, block: int, samples: bool
+    policy: str | None, robot: Robot | None, decisions: int, warmup: int, batch: int, block: int, samples: bool,
+    guard: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     export_dir: Path | None = None
     eager = None
@@ -156,7 +194,12 @@ def _bench(
         for fmt in ("torchscript", "onnx", "numpy"):
             if (export_dir / manifest["files"].get(fmt, "-")).is_file():
                 impls[fmt] = load_exported(export_dir, fmt)
-        for name in [k for k in impls if k not in ("paper_mpc", "fast_mpc", "expert")]:
+        if guard is not None and batch == 1 and "numpy" in impls:
+            guarded = load_exported(export_dir, "numpy")
+            guarded.reset(1)
+            impls["guarded"] = _GuardedDecisions(robot, spec, states, guarded, obs, guard)
+            labels["guarded"] = f"policy: NumPy + the runtime guard's checks ({','.join(guard)}; no fallback)"
+        for name in [k for k in impls if k not in ("paper_mpc", "fast_mpc", "expert", "guarded")]:
             runtime = impls[name]
             runtime.reset(batch)
             impls[name] = (lambda r: lambda i: r(obs[i]))(runtime)
@@ -210,6 +253,9 @@ def _bench(
             row["fast_mpc_over_this_p50"] = base[1]["p50"] / row["p50"]
         if base[2]:
             row["expert_over_this_p50"] = base[2]["p50"] / row["p50"]
+    bare, checked = result["rows"].get("numpy"), result["rows"].get("guarded")
+    if bare and checked:  # what the guard adds to the bare exported policy, per decision
+        result["guard_overhead_us"] = {k: checked[k] - bare[k] for k in ("p50", "p95", "p99", "mean")}
     policy_rows = {k: v for k, v in result["rows"].items() if k in ("torchscript", "onnx", "numpy")}
     if policy_rows:
         result["fastest_export"] = min(policy_rows, key=lambda k: policy_rows[k]["p50"])
@@ -232,6 +278,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--block", type=int, default=1000, help="consecutive decisions per implementation in the rotation (1: cold)"
     )
     p.add_argument("--out", default=None, help="write the result as JSON")
+    p.add_argument(
+        "--guard", default=None, metavar="CHECKS",
+        help="also time the NumPy policy under the runtime guard's checks (progress,feasible; 'default': progress)",
+    )  # fmt: skip
     p.add_argument("--log-to-run", action="store_true", help="log the result to the checkpoint's MLflow run")
     options.add_robot_arguments(p)
     p.add_argument(
@@ -255,7 +305,13 @@ def run(args: argparse.Namespace, console) -> None:
             options.refuse_other_robot(trained, sha, robot, args.policy, args.force_robot)
     elif args.policy is not None:
         policy_robot(args.policy, args.site)  # a missing or unreadable policy fails before the MPC rows
-    result = bench_latency(args.policy, robot=robot, decisions=args.decisions, batch=args.batch, block=args.block)
+    guard = options.guard_params(args.guard)
+    if guard is not None and (args.policy is None or args.batch > 1):
+        raise InputError("--guard times a policy under the guard at batch 1: give a policy, and no --batch")
+    result = bench_latency(
+        args.policy, robot=robot, decisions=args.decisions, batch=args.batch, block=args.block,
+        guard=guard.checks if guard is not None else None,
+    )  # fmt: skip
     if policy_uri is not None:
         result["policy_uri"] = policy_uri
     render_latency(console, result)
@@ -302,6 +358,12 @@ def render_latency(console, result: dict[str, Any]) -> None:
             cells += [f"{row['expert_over_this_p50']:.1f}x"] if versus_expert else []
         table.add_row(*cells)
     console.print(table)
+    over = result.get("guard_overhead_us")
+    if over:
+        console.print(
+            f"the guard's checks over the bare NumPy policy: p50 {over['p50']:+.1f} µs, p99 {over['p99']:+.1f} µs"
+            " per decision (no fallback; a fallback costs the expert's decision)"
+        )
 
 
 def log_latency(policy: str | None, result: dict[str, Any], tracking_uri: str | None = None) -> str:
