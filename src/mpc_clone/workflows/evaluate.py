@@ -382,19 +382,20 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
     table = Table(
         title=f"closed loop: {policy['episodes']} episodes x {policy['steps']} steps, {policy['protocol']} protocol,"
         f" seed {policy['seed']}, {policy['actuation']} actuation{plant_note(policy)}{task_note(policy)}",
-        caption="success at ε: error after the last step < ε (with its one-sided 95 % Wilson bound); first passage:"
+        caption="success at ε (%): error after the last step < ε (with its one-sided 95 % Wilson bound); first passage:"
         " error < ε at some step. The paper's rows are its own definition (2 cm: first passage with early stop;"
         " 3/5 cm: the error when the episode stopped), so they sit under first passage. Cost ratio: the episode's"
         " cost on the expert's own objective over the expert's, median. Mean final error over the episodes that"
         " did not fail.",
     )
     table.add_column("controller", no_wrap=True)
-    for t in tols:
-        table.add_column(f"{float(t) * 100:g} cm %", justify="right", no_wrap=True)
+    for t in tols:  # compact headers: seven tiers and the paper's columns fit a 160-column terminal
+        m = float(t)
+        table.add_column(f"{m * 1000:g} mm" if m < 0.01 else f"{m * 100:g} cm", justify="right", no_wrap=True)
     table.add_column(
-        "first passage " + " / ".join(f"{float(t) * 100:g}" for t in passage) + " cm %", justify="right", no_wrap=True
+        "first passage " + "/".join(f"{float(t) * 100:g}" for t in passage) + " cm", justify="right", no_wrap=True
     )
-    for col in ("mean final error", "failed", "cost ratio", "latency p50 / p99 µs"):
+    for col in ("mean final", "failed", "cost ratio", "p50/p99 µs"):
         table.add_column(col, justify="right", no_wrap=True)
 
     def cm(v: float | None) -> str:
@@ -409,11 +410,11 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
         table.add_row(
             label,
             *(pct(s["success_rate"].get(t)) for t in tols),
-            " / ".join(pct(s["first_passage_rate"].get(t)) for t in passage),
+            "/".join(pct(s["first_passage_rate"].get(t)) for t in passage),
             cm(s["mean_final_error_m"]),
             str(s.get("failed_episodes", 0)),
             f"{ratio['median']:.3f}" if ratio else "—",
-            f"{lat['p50']:.0f} / {lat['p99']:.0f}" if lat else "—",
+            f"{lat['p50']:.0f}/{lat['p99']:.0f}" if lat else "—",
         )
         lower = s.get("success_lower95")
         if lower:
@@ -427,7 +428,7 @@ def render_table(console: Console, policy: dict[str, Any], expert: dict[str, Any
         table.add_row(
             f"[dim]{ref.label}[/dim]",
             *("—" for _ in tols),
-            " / ".join(pct(ref.success.get(t)) for t in passage),
+            "/".join(pct(ref.success.get(t)) for t in passage),
             cm(ref.mean_final_error_m),
             "—",
             "—",

@@ -22,8 +22,9 @@ from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
 from mpc_clone.core.task import REACH, TaskSpec
 
-# success tolerances in m; 0.5 cm shows what 1 cm hides once a policy is as precise as its expert
-TOLERANCES = (0.005, 0.01, 0.02, 0.03, 0.05)
+# success tolerances in m; 0.5 cm shows what 1 cm hides once a policy is as precise as its expert,
+# and 1 mm / 2.5 mm what 0.5 cm hides once the expert is sub-millimetre (offset-free, the 7-DOF arm)
+TOLERANCES = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.03, 0.05)
 SETTLE_STEPS = 10  # "settled at eps": inside eps for the last SETTLE_STEPS steps
 # success under the paper's own definition (SPEC section 5.9): its episodes stopped at the first
 # entry into PAPER_STOP_M, so an episode counts at every tier once it entered PAPER_STOP_M, and
