@@ -21,6 +21,7 @@ from mpc_clone.core.experts.episode import DEFAULT_STALL, Trajectory, label_stat
 from mpc_clone.core.experts.protocol import Decision, Target
 from mpc_clone.core.ik import IKParams, IKResult, IKSolver
 from mpc_clone.core.mpc import LinearMPC, MPCParams, cost_weights
+from mpc_clone.core.observer import DisturbanceObserver, ObserverParams
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ACTUATION_MODES, DEFAULT_ACTUATION, ArmSim
 
@@ -28,6 +29,7 @@ __all__ = [
     "DEFAULT_STALL",
     "MPC_KINDS",
     "Decision",
+    "DisturbanceObserver",
     "Expert",
     "ExpertSpec",
     "JointSpaceCost",
@@ -138,10 +140,16 @@ class ExpertSpec:
             from mpc_clone.core.mpc_reference import ReferenceMPC
 
             mpc = ReferenceMPC(robot.n, self.mpc, settings="strict" if self.mpc_impl == "reference" else "paper")
-        observer = None
-        if self.offset_free:
-            observer = DisturbanceObserver(robot.n, self.control_period, self.observer_gain, self.assumed_delay)
+        params = self.observer_params()
+        observer = None if params is None else params.make(robot.n)
         return Expert(robot, self.ik, self.mpc, mpc=mpc, torque_constraint=self.torque_constraint, observer=observer)
+
+    def observer_params(self) -> ObserverParams | None:
+        """The offset-free expert's observer (gain, assumed delay, control period); None for the
+        plain expert. A policy in the ``joint_error_observer`` mode runs the same one."""
+        if not self.offset_free:
+            return None
+        return ObserverParams(gain=self.observer_gain, delay=self.assumed_delay, dt=self.control_period)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -203,60 +211,6 @@ class JointSpaceCost:
 
     def terminal(self, x: np.ndarray, ee: np.ndarray, target: Target) -> float:
         return float(self._dx(x, target) ** 2 @ self.w_qn)
-
-
-class DisturbanceObserver:
-    """A Luenberger observer of one integrating acceleration disturbance per joint.
-
-    The MPC's model is ``qd+ = qd + dt (u + d)`` with ``d`` constant: at each decision the
-    residual of the last period, ``r = (qd_k - qd_{k-1}) / dt - u_{k-1} - d``, corrects the
-    estimate ``d += gain * r`` (the observer of the augmented model's velocity channel; with a
-    full state measurement its error decays as ``(1 - gain)^k``). ``u_{k-1}`` is the command the
-    simulation executed (``sim.last_command``: DART's noise included, so the estimate is not
-    corrupted by it); after a reset (no period elapsed, as when :func:`label_states` labels
-    states one by one) the estimate is held. With an assumed ``delay`` of D periods, the command
-    that acted is the one sent D periods earlier (zeros before the first), and :meth:`predict`
-    carries the measured state through the D commands still in flight.
-
-    Args:
-        n: joints.
-        dt: control period, s.
-        gain: correction per step in (0, 1].
-        delay: assumed actuation delay in control periods.
-    """
-
-    def __init__(self, n: int, dt: float, gain: float, delay: int = 0):
-        self.n, self.dt, self.gain, self.delay = n, float(dt), float(gain), int(delay)
-        self.reset()
-
-    def reset(self) -> None:
-        self.d = np.zeros(self.n)
-        self._last: np.ndarray | None = None
-        self._sent: list[np.ndarray] = [np.zeros(self.n) for _ in range(self.delay)]
-
-    def update(self, x: np.ndarray, executed: np.ndarray | None) -> np.ndarray:
-        """The estimate at the measured state ``x = [q, qd]`` (before this step's decision), after
-        the period in which ``executed`` was sent from the last recorded state (None: no period)."""
-        if self._last is not None and executed is not None:
-            self._sent[-1] = np.asarray(executed, dtype=float)  # what was sent, DART's noise included
-            residual = (x[self.n :] - self._last) / self.dt - self._sent[-1 - self.delay] - self.d
-            self.d = self.d + self.gain * residual
-        return self.d
-
-    def predict(self, x: np.ndarray) -> np.ndarray:
-        """``x`` carried through the commands sent but not executed yet (``x`` itself without delay)."""
-        if not self.delay:
-            return x
-        q, qd = np.array(x[: self.n], dtype=float), np.array(x[self.n :], dtype=float)
-        for u in self._sent[-self.delay :]:
-            q, qd = q + self.dt * qd, qd + self.dt * (u + self.d)
-        return np.concatenate([q, qd])
-
-    def record(self, x: np.ndarray, u: np.ndarray) -> None:
-        """The decision ``u`` taken at ``x`` (the next residual starts from ``x``)."""
-        self._last = np.array(x[self.n :], dtype=float)
-        sent = np.array(u, dtype=float)
-        self._sent = [*self._sent[-self.delay :], sent] if self.delay else [sent]
 
 
 class Expert:
@@ -335,7 +289,9 @@ class Expert:
         else:
             sol = self.mpc.solve(x_start, x_ref, **shift)
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
+        disturbance = None
         if self.observer is not None:
+            disturbance = self.observer.d.copy()  # the estimate this decision used (the data record it)
             self.observer.record(x0, u)
         sim.last_solved = bool(sol.solved)  # what a stall diagnosis reads (mpc_infeasible)
-        return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s)
+        return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s, disturbance=disturbance)

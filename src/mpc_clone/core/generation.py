@@ -180,6 +180,7 @@ class EpisodeMaker:
             saturated=traj.saturated,
             q_target=traj.ik.q,
             reference=spec.target.reference,
+            disturbance=traj.disturbance,  # the offset-free expert's estimates; None otherwise
             attrs={
                 "seed": self.seed,
                 "ik_residual": traj.ik.residual,

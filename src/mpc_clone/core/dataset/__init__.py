@@ -22,6 +22,8 @@ Schema (version 1), documented in ``docs/dataset.md``::
         solve_time (T,)  float32   MPC wall time per step, s
         saturated  (T,)  int32     clamped (joint, substep) pairs in the period
         q_target (n,)    float64   the IK joint target of the episode
+        disturbance (T, n) float64 optional: the offset-free expert's disturbance estimate that
+                           each decision used (its observer's d); absent for every other expert
         reference/       a moving task's reference (core/task.py; only in files with a task):
             positions (L, 3), joints (L, n), velocities (L, n), accelerations (L, n) float64
             per control step, L = T + 32 (read ahead by previews); attrs segments, lead_in, preview
@@ -55,6 +57,7 @@ from mpc_clone.core.dataset.schema import (
     EPISODES,
     FILE_ATTRS,
     OPTIONAL_FILE_ATTRS,
+    OPTIONAL_STEP_FIELDS,
     ORIGINS,
     PARTIAL,
     REFERENCE,
@@ -77,6 +80,7 @@ __all__ = [
     "EPISODES",
     "FILE_ATTRS",
     "OPTIONAL_FILE_ATTRS",
+    "OPTIONAL_STEP_FIELDS",
     "ORIGINS",
     "PARTIAL",
     "REFERENCE",

@@ -19,6 +19,7 @@ from mpc_clone.core.dataset.schema import (
     EPISODES,
     FILE_ATTRS,
     OPTIONAL_FILE_ATTRS,
+    OPTIONAL_STEP_FIELDS,
     ORIGINS,
     REFERENCE,
     REFERENCE_FIELDS,
@@ -123,7 +124,8 @@ def _check_episode(g: h5py.Group, n: int, where: str, moving: bool = False) -> i
     """The steps of episode ``g`` after checking its datasets (and its reference: required when the
     file's task is a moving one, ``moving``)."""
     t = None
-    for key, (dtype, tail) in STEP_FIELDS.items():
+    fields = {**STEP_FIELDS, **{k: v for k, v in OPTIONAL_STEP_FIELDS.items() if k in g}}
+    for key, (dtype, tail) in fields.items():
         if key not in g:
             raise DatasetError(f"{where}: missing dataset {key!r}")
         ds = g[key]
@@ -329,6 +331,7 @@ def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -
                 if check:
                     _check_episode(g, n, f"{p}:/{EPISODES}/{name}", bool(head["task"]))
                 data = {key: g[key][()] for key in STEP_FIELDS}
+                data.update({key: g[key][()] for key in OPTIONAL_STEP_FIELDS if key in g})
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
                 attrs["origin"], attrs["round"], attrs["seed"], _ = episode_key(head, g)
                 index, q_target = int(attrs["index"]), g["q_target"][()]

@@ -41,6 +41,11 @@ STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
     "solve_time": ("float32", lambda n: ()),
     "saturated": ("int32", lambda n: ()),
 }
+# per-step fields an episode holds only when its expert gives them (name -> dtype, trailing shape)
+OPTIONAL_STEP_FIELDS = {
+    # the offset-free expert's disturbance estimate at each decision (float64: the exact numbers)
+    "disturbance": ("float64", lambda n: (n,)),
+}
 FILE_ATTRS = (
     "schema_version",
     "robot_mjcf",
@@ -93,6 +98,8 @@ class EpisodeRecord:
     attrs: dict = field(default_factory=dict)
     # a moving task's per-episode Reference (core/task.py); None for the reach task
     reference: Any = None
+    # (T, n) the offset-free expert's disturbance estimate per step; None for every other expert
+    disturbance: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.states)

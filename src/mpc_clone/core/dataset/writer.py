@@ -21,6 +21,7 @@ from mpc_clone.core.dataset.schema import (
     ASSETS,
     EPISODES,
     OPTIONAL_FILE_ATTRS,
+    OPTIONAL_STEP_FIELDS,
     PARTIAL,
     REFERENCE,
     SCHEMA_VERSION,
@@ -166,6 +167,10 @@ class DatasetWriter:
             # contiguous (no chunking, no compression): episodes are read whole, and float noise
             # barely compresses; small contiguous datasets are the fastest to read back
             g.create_dataset(key, data=np.asarray(getattr(rec, key)).astype(dtype))
+        for key, (dtype, _) in OPTIONAL_STEP_FIELDS.items():
+            value = getattr(rec, key, None)
+            if value is not None:  # only an expert that gives it (the plain expert's files: as before)
+                g.create_dataset(key, data=np.asarray(value).astype(dtype))
         g.create_dataset("q_target", data=np.asarray(rec.q_target, dtype="float64"))
         if rec.reference is not None:  # a moving task's reference, the whole padded length
             r = g.create_group(REFERENCE)

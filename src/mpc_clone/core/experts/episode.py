@@ -40,6 +40,8 @@ class Trajectory:
     stop_reason: str = ""
     stop_detail: str = ""
     stop_step: int | None = None  # control step of the stall that ended the episode
+    # (T, n) the disturbance estimate each decision used (an expert with an observer); None otherwise
+    disturbance: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.states)
@@ -100,6 +102,7 @@ def run_expert_episode(
     solved = np.zeros(steps, dtype=bool)
     solve_time = np.zeros(steps)
     saturated = np.zeros(steps, dtype=np.int32)
+    disturbance: np.ndarray | None = None
     reached, unstable, stopped, t = False, False, False, 0
     monitor = EpisodeMonitor(expert.robot, ik.q, ik.converged, ik.residual, stall or StallParams(), sim.substeps)
     for t in range(steps):
@@ -112,6 +115,11 @@ def run_expert_episode(
             break
         dec = expert.act(sim)
         actions[t], solved[t], solve_time[t] = dec.u, dec.solved, dec.solve_time_s
+        d_hat = getattr(dec, "disturbance", None)
+        if d_hat is not None:
+            if disturbance is None:
+                disturbance = np.zeros((steps, n))
+            disturbance[t] = d_hat
         info = sim.step(dec.u if executed_noise is None else dec.u + executed_noise[t])
         torques[t], saturated[t] = info.torque, info.saturated
         if info.unstable:
@@ -147,6 +155,7 @@ def run_expert_episode(
         stop_reason=why.reason,
         stop_detail=why.detail,
         stop_step=why.step,
+        disturbance=None if disturbance is None else disturbance[:t],
     )
 
 

@@ -61,11 +61,14 @@ class ExpertError(InputError):
 @dataclass
 class Decision:
     """One decision: the action ``u`` (n,) in the dataset's units, whether the expert solved its
-    problem (an unsolved step is a label the data marks invalid) and its wall time in s."""
+    problem (an unsolved step is a label the data marks invalid) and its wall time in s; an
+    expert with a disturbance observer (the offset-free linear expert) also gives the estimate
+    ``disturbance`` (n,) this decision used (the data store it per step), others None."""
 
     u: np.ndarray
     solved: bool
     solve_time_s: float
+    disturbance: np.ndarray | None = None
 
 
 @runtime_checkable
