@@ -26,9 +26,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from mpc_clone.core.dataset import EpisodeRecord, iter_episodes, resolve_paths, validate
+from mpc_clone.core.dataset import EpisodeRecord, episodes_without, iter_episodes, resolve_paths, validate
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.observation import OBS_MODES, build_observations, obs_dim
+from mpc_clone.core.experts.registry import header_observer
+from mpc_clone.core.observation import OBS_MODES, OBSERVER_MODES, build_observations, obs_dim
 
 VIEWS = ("flat", "sequence", "window")
 
@@ -115,7 +116,9 @@ class MPCDataModule(L.LightningDataModule):
             sample, so ``self.window`` (what the CLI links to the model) is 1 for them.
         observation: goal part of the input, one of ``core.observation.OBS_MODES``: ``cartesian``
             (paper), ``cartesian_error``, ``joint_target``, ..., ``joint_track`` and
-            ``cartesian_track`` (a moving task's reference and its preview, from the stored reference)
+            ``cartesian_track`` (a moving task's reference and its preview, from the stored reference),
+            ``joint_error_observer`` (``joint_error`` and the offset-free expert's stored
+            disturbance estimate: data of that expert only; ``observer_params`` is its observer)
         batch_size: samples (flat/window) or episodes (sequence) per batch.
         val_fraction: fraction of episodes held out for validation.
         test_fraction: fraction of episodes held out for testing.
@@ -182,6 +185,19 @@ class MPCDataModule(L.LightningDataModule):
         self.state_dim = 2 * self.n_joints * window
         self.splits: dict[str, list[tuple[int, int]]] | None = None  # split -> groups (seed, index)
         self.fingerprint: str = self.info.fingerprint
+        # the observer mode: the expert's observer, which the policy (checkpoint, export) must run
+        self.observer_params: dict | None = None
+        if observation in OBSERVER_MODES:
+            what = f"--data.observation {observation}"
+            self.observer_params = header_observer(header, what).to_dict()
+            lacking, total = episodes_without(path, "disturbance")
+            if lacking:
+                raise InputError(
+                    f"{what}: {len(lacking)} of {total} episodes store no disturbance estimates (first:"
+                    f" {lacking[0]}; relabelled and DAgger files, and offset-free data written before the"
+                    " estimates were recorded, have none): regenerate with `mpc-clone generate --expert-option"
+                    " offset_free=true`"
+                )
         self._data: dict[str, dict[str, torch.Tensor]] = {}
         self._stats: dict[str, torch.Tensor] | None = None
 
@@ -220,8 +236,9 @@ class MPCDataModule(L.LightningDataModule):
     def _episode_obs(self, rec: EpisodeRecord) -> np.ndarray:
         # the track modes read the episode's stored reference (reach episodes: the constant target)
         return build_observations(
-            self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, self.window, reference=rec.reference
-        )
+            self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, self.window,
+            reference=rec.reference, disturbance=rec.disturbance,
+        )  # fmt: skip
 
     def _tensors(self, recs: list[EpisodeRecord]) -> dict[str, torch.Tensor]:
         d, n = self.obs_dim, self.act_dim

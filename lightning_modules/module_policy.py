@@ -31,6 +31,7 @@ class ModulePolicy:
         self.observation = str(module.hparams.observation)
         self.window = int(module.window)
         self.input_dim = int(module.input_dim)
+        self.observer = module.hparams.get("observer")  # the observer mode's {gain, delay, dt}
         self.name = name or module.arch
         bounds = module.action_bounds
         self.action_bounds = None if bounds is None else tuple(b.detach().cpu().numpy() for b in bounds)

@@ -31,7 +31,8 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.observation import OBS_MODES
+from mpc_clone.core.observation import OBS_MODES, OBSERVER_MODES
+from mpc_clone.core.observer import ObserverParams
 
 from .injected import describe
 from .metrics import EpochAccumulator, make_metrics
@@ -65,6 +66,9 @@ class BCPolicy(L.LightningModule):
             none; the CLI links it from the data (``data.window`` in the window view, 1 otherwise).
             Named apart from ``data.window``, which stays 5 in the other views: Lightning refuses
             to start when module and datamodule hparams share a key with different values.
+        observer: The ``joint_error_observer`` mode's disturbance observer ``{gain, delay, dt}``
+            (the offset-free expert's, which every runner of the policy must run); the CLI links
+            it from ``data.observer_params``; None for every other mode.
     """
 
     def __init__(
@@ -76,6 +80,7 @@ class BCPolicy(L.LightningModule):
         loss: str = "mse",
         observation: str = "cartesian",
         input_window: int = 1,
+        observer: dict | None = None,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
@@ -84,6 +89,13 @@ class BCPolicy(L.LightningModule):
             raise InputError(f"--model.observation must be one of {', '.join(OBS_MODES)}, got {observation!r}")
         if input_window < 1:
             raise InputError(f"input_window must be >= 1, got {input_window}")
+        if (observation in OBSERVER_MODES) != (observer is not None):
+            raise InputError(
+                f"--model.observer: the {OBSERVER_MODES[0]} observation needs the observer's {{gain, delay, dt}}"
+                f" and no other takes one (observation {observation!r}, observer {observer!r})"
+            )
+        if observer is not None:
+            observer = ObserverParams.from_dict(dict(observer), "--model.observer").to_dict()
         try:
             self.input_dim, self.output_dim = int(net.input_dim), int(net.output_dim)
         except AttributeError as exc:
@@ -198,6 +210,12 @@ class BCPolicy(L.LightningModule):
         observation = getattr(datamodule, "observation", None)
         if observation is not None and observation != self.hparams.observation:
             raise InputError(f"model observation={self.hparams.observation!r} but data observation={observation!r}")
+        observer = getattr(datamodule, "observer_params", None)
+        if observer is not None and observer != self.hparams.get("observer"):
+            raise InputError(
+                f"model observer={self.hparams.get('observer')!r} but the data's expert runs {observer!r}:"
+                " they must match"
+            )
 
     # ----------------------------------------------------------------- forward
     def net_forward(self, obs_n: Tensor) -> Tensor:

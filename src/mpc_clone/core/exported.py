@@ -91,6 +91,7 @@ class ExportedPolicy:
         self.window = int(manifest["window"])
         self.input_dim = int(manifest["input_dim"])
         self.output_dim = int(manifest["output_dim"])
+        self.observer = manifest.get("observer")  # the observer mode's {gain, delay, dt}
         self.recurrent = manifest["kind"] == "gru"
         bounds = manifest.get("action_bounds") or {}
         self.action_bounds = (np.asarray(bounds["low"]), np.asarray(bounds["high"])) if bounds else None

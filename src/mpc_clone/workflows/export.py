@@ -34,12 +34,20 @@ import torch
 
 from mpc_clone import __version__
 from mpc_clone.core.errors import InputError, Interrupted
-from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
+from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, specs_for
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.experts import ExpertSpecProtocol
+from mpc_clone.core.experts.episode import run_expert_episode
 from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.exported import FILES, MANIFEST, ExportError, load_exported
-from mpc_clone.core.observation import JOINT_GOAL_MODES, PREVIEW_OFFSETS, TRACK_MODES, goal_dim
+from mpc_clone.core.observation import (
+    JOINT_GOAL_MODES,
+    OBSERVER_MODES,
+    PREVIEW_OFFSETS,
+    TRACK_MODES,
+    build_observations,
+    goal_dim,
+)
 from mpc_clone.core.robot import Robot
 from mpc_clone.export_writers import write_formats
 from mpc_clone.lightning_modules import BCPolicy
@@ -124,6 +132,7 @@ def input_layout(observation: str, joints: list[str], window: int) -> list[str]:
         "cartesian_error": ["p_des.x", "p_des.y", "p_des.z", "e.x", "e.y", "e.z"],
         "joint_target": [f"q_des[{j}]" for j in joints],
         "joint_error": [f"(q_des-q)[{j}]" for j in joints],
+        "joint_error_observer": [f"(q_des-q)[{j}]" for j in joints] + [f"d_hat[{j}]" for j in joints],
         "joint_track": [f"(q_ref(t)-q)[{j}]" for j in joints] + [f"qd_ref(t)[{j}]" for j in joints]
         + [f"(q_ref(t+{o})-q)[{j}]" for o in PREVIEW_OFFSETS for j in joints],
         "cartesian_track": [f"(p_ref(t{f'+{o}' if o else ''})-p_ee).{c}" for o in (0, *PREVIEW_OFFSETS) for c in "xyz"],
@@ -135,7 +144,27 @@ def input_layout(observation: str, joints: list[str], window: int) -> list[str]:
 def parity_episodes(robot: Robot, spec: ExpertSpecProtocol, module: BCPolicy, decisions: int) -> list[np.ndarray]:
     """Observation sequences of real expert episodes (validation seed) in the policy's mode."""
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
-    return expert_observations(expert_states(robot, cfg, decisions), str(module.hparams.observation), module.window)
+    observation = str(module.hparams.observation)
+    if observation in OBSERVER_MODES:  # the expert's own episodes, with the estimates its decisions used
+        return observer_observations(robot, spec, cfg, observation, module.window, decisions)
+    return expert_observations(expert_states(robot, cfg, decisions), observation, module.window)
+
+
+def observer_observations(
+    robot: Robot, spec: ExpertSpecProtocol, cfg: EvalConfig, observation: str, window: int, decisions: int
+) -> list[np.ndarray]:
+    """The observer mode's float32 observations of the offset-free expert's episodes of ``cfg``'s
+    seed (its disturbance estimates as the data store them), enough for ``decisions`` rows."""
+    episodes = -(-decisions // cfg.steps)
+    specs, _ = specs_for(robot, cfg, range(episodes))
+    expert, sim, out = spec.make_expert(robot), spec.make_sim(robot), []
+    for ep in specs:
+        traj = run_expert_episode(expert, sim, ep.target.position, ep.q0, ep.qd0, cfg.steps, ik=ep.target.ik)
+        obs = build_observations(
+            observation, traj.states, traj.targets, traj.ee_pos, traj.ik.q, window, disturbance=traj.disturbance
+        )
+        out.append(obs.astype(np.float32))
+    return out
 
 
 def module_outputs(module: BCPolicy, episodes: list[np.ndarray]) -> list[np.ndarray]:
@@ -174,11 +203,26 @@ def open_checkpoint(
     return meta, module, Robot.from_header(meta), expert_spec_from_header(meta)
 
 
+def observer_entry(observer: dict | None) -> dict[str, Any]:
+    """The manifest's ``observer`` (the observer mode): what a robot integration must run to build
+    the ``d_hat`` columns, the offset-free expert's Luenberger observer (``core/observer.py``)."""
+    if observer is None:
+        return {}
+    return {
+        "observer": dict(observer),
+        "observer_rule": "per episode: d = 0 at its start; before each decision, after the first, with the measured"
+        " qd, the qd measured at the previous decision and u_delay = the command sent `delay` periods before the"
+        " last one (the last one when delay is 0; zeros before the first):"
+        " d += gain * ((qd - qd_prev) / dt - u_delay - d); d_hat = d",
+    }
+
+
 def base_manifest(
     name: str, arrays: dict[str, Any], observation: str, window: int, robot: Robot, spec: ExpertSpecProtocol,
-    meta: dict[str, Any], checkpoint: str | Path, formats: tuple[str, ...],
+    meta: dict[str, Any], checkpoint: str | Path, formats: tuple[str, ...], module_observer: dict | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """What every manifest states: input layout, units, clamp, files, robot, plant, provenance."""
+    """What every manifest states: input layout, units, clamp, files, robot, plant, provenance (and
+    the observer mode's observer, ``module_observer``)."""
     joints = [j.name for j in robot.joints]
     return {
         "name": name,
@@ -198,6 +242,7 @@ def base_manifest(
         # step and these steps ahead (held at its end; a reference without preview repeats step t)
         **({"needs_reference": True, "preview_offsets": list(PREVIEW_OFFSETS)} if observation in TRACK_MODES else {}),
         **({"task": json.loads(meta["task"])} if meta.get("task") else {}),  # the training data's task
+        **observer_entry(module_observer),
         "normalisation": "folded into the first and last layers: inputs raw SI, outputs raw action units",
         # JSON has no infinity: an unbounded output is null
         "action_bounds": {
@@ -315,8 +360,9 @@ def export(
     arrays = module_arrays(module)
     observation = str(module.hparams.observation)
     manifest = base_manifest(
-        Path(checkpoint).stem, arrays, observation, module.window, robot, spec, meta, checkpoint, formats
-    )
+        Path(checkpoint).stem, arrays, observation, module.window, robot, spec, meta, checkpoint, formats,
+        module.hparams.get("observer"),
+    )  # fmt: skip
     if module.recurrent:
         manifest.update(layers=int(module.net.gru.num_layers), hidden=int(module.net.gru.hidden_size))
         manifest["hidden_state"] = "ONNX: inputs obs, h_in [layers, B, hidden]; outputs action, h_out"

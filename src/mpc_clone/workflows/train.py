@@ -186,6 +186,8 @@ class MpcCLI(LightningCLI):
         parser.link_arguments("data.act_dim", f"{net}.output_dim", apply_on="instantiate")
         parser.link_arguments("data.window", "model.init_args.input_window", apply_on="instantiate")
         parser.link_arguments("data.observation", "model.init_args.observation", apply_on="parse")
+        # the observer mode: the data's offset-free expert's observer, recorded in the checkpoint
+        parser.link_arguments("data.observer_params", "model.init_args.observer", apply_on="instantiate")
         parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
 
     def before_instantiate_classes(self) -> None:

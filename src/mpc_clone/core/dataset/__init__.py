@@ -43,6 +43,7 @@ header, crash-safe writing, resume checks), :mod:`.reader` (validation, reading)
 from mpc_clone.core.dataset.reader import (
     AGREE_ACROSS_FILES,
     DatasetInfo,
+    episodes_without,
     header_task,
     iter_episodes,
     read_reference,
@@ -97,6 +98,7 @@ __all__ = [
     "describe_key",
     "episode_key",
     "episode_name",
+    "episodes_without",
     "header_json",
     "header_task",
     "iter_episodes",

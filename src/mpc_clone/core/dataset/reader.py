@@ -315,6 +315,22 @@ def stop_statistics(files: Iterable[str | Path | h5py.File]) -> dict:
     return {"stop_reasons": count_reasons(reasons), "target_rejection": rejection_summary(draws) if draws else {}}
 
 
+def episodes_without(path: str | Path | Iterable[str | Path], key: str) -> tuple[list[str], int]:
+    """``(where, episodes)``: the kept episodes (``file:/episodes/name``) that hold no dataset
+    ``key`` (an optional per-step field, :data:`OPTIONAL_STEP_FIELDS`), and how many episodes
+    there are in all."""
+    missing, total = [], 0
+    for p in resolve_paths(path):
+        with _open(p) as f:
+            if EPISODES not in f:
+                continue
+            for name, g in f[EPISODES].items():
+                total += 1
+                if key not in g:
+                    missing.append(f"{p}:/{EPISODES}/{name}")
+    return missing, total
+
+
 def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -> Iterator[EpisodeRecord]:
     """Every kept episode of a file, list or shard directory, in episode-index order per file.
 

@@ -91,7 +91,8 @@ class PolicyController:
 
     Args:
         policy: ``observation``, ``window``, ``__call__(obs) -> actions``, optional
-            ``reset(batch_size)``, ``input_dim`` and ``name``.
+            ``reset(batch_size)``, ``input_dim``, ``name`` and ``observer`` (the observer mode's
+            ``{gain, delay, dt}``, which its checkpoint or manifest records).
         robot: the arm (its joint count must fit the policy's input size).
     """
 
@@ -101,7 +102,7 @@ class PolicyController:
         self.window = int(getattr(policy, "window", 1) or 1)
         self.name = str(getattr(policy, "name", type(policy).__name__))
         self.n = robot.n
-        self._builder = ObservationBuilder(self.observation, self.window)
+        self._builder = ObservationBuilder(self.observation, self.window, getattr(policy, "observer", None))
         expected = getattr(policy, "input_dim", None)
         d = obs_dim(self.observation, robot.n, self.window)
         if expected is not None and int(expected) != d:
@@ -123,9 +124,12 @@ class PolicyController:
 
     def observe(self, step: StepBatch) -> np.ndarray:
         """The observation batch ``(B, d)`` the policy gets at this step (the track modes read each
-        episode's reference at its simulation's control step, as the expert does)."""
+        episode's reference at its simulation's control step, the observer mode's observers the
+        command each simulation executed last, as the expert does)."""
         steps = np.array([getattr(sim, "step_index", 0) for sim in step.sims], dtype=np.int64)
-        return self._builder(step.states, step.ee_pos, steps if len(steps) == len(step.states) else None)
+        whole = len(steps) == len(step.states)
+        executed = [getattr(sim, "last_command", None) for sim in step.sims] if whole else None
+        return self._builder(step.states, step.ee_pos, steps if whole else None, executed)
 
     def act(self, step: StepBatch) -> np.ndarray:
         obs = self.observe(step)

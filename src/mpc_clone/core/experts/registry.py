@@ -21,6 +21,7 @@ import json
 from dataclasses import fields, replace
 from typing import Any
 
+from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts.protocol import ExpertError, ExpertSpecProtocol
 from mpc_clone.core.experts.user import KIND as USER_KIND
@@ -29,6 +30,7 @@ from mpc_clone.core.ik import IKParams
 from mpc_clone.core.mpc import MPCParams
 from mpc_clone.core.nmpc import NMPCParams
 from mpc_clone.core.nmpc_expert import NMPCExpertSpec
+from mpc_clone.core.observer import ObserverParams
 
 BUILT_IN = ("linear", "nmpc")
 KINDS = (*BUILT_IN, USER_KIND)
@@ -67,6 +69,20 @@ def expert_spec_from_header(header: dict[str, Any]) -> ExpertSpecProtocol:
         if key in header and str(header[key]) != str(getattr(spec, key)):
             raise ExpertError(f"the record's {key} {header[key]} differs from its expert's ({getattr(spec, key)})")
     return spec
+
+
+def header_observer(header: dict[str, Any], what: str) -> ObserverParams:
+    """The disturbance observer (gain, assumed delay, control period) of the offset-free expert a
+    dataset header (or a checkpoint's copy of it) records; any other expert is one
+    :class:`~mpc_clone.core.errors.InputError` saying that ``what`` needs the offset-free one."""
+    spec = expert_spec_from_header(header)
+    params = getattr(spec, "observer_params", lambda: None)()
+    if params is None:
+        raise InputError(
+            f"{what} needs data of the offset-free expert (generate --expert-option offset_free=true), whose"
+            f" observer's estimate it reads; this data's expert is {spec.label}"
+        )
+    return params
 
 
 def record_label(header: dict[str, Any]) -> str:
