@@ -89,10 +89,10 @@ class BCPolicy(L.LightningModule):
             raise InputError(f"--model.observation must be one of {', '.join(OBS_MODES)}, got {observation!r}")
         if input_window < 1:
             raise InputError(f"input_window must be >= 1, got {input_window}")
-        if (observation in OBSERVER_MODES) != (observer is not None):
+        if observer is not None and observation not in OBSERVER_MODES:
             raise InputError(
-                f"--model.observer: the {OBSERVER_MODES[0]} observation needs the observer's {{gain, delay, dt}}"
-                f" and no other takes one (observation {observation!r}, observer {observer!r})"
+                f"--model.observer: only the {', '.join(OBSERVER_MODES)} observation takes an observer, not"
+                f" {observation!r}"
             )
         if observer is not None:
             observer = ObserverParams.from_dict(dict(observer), "--model.observer").to_dict()

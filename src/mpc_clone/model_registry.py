@@ -101,7 +101,7 @@ def input_example(folder: Path, manifest: dict[str, Any], episodes: int = 2) -> 
     robot = export_robot(folder) or Robot()
     cfg = EvalConfig(episodes=episodes, seed=VALIDATION_SEED, expert=manifest_expert(manifest))
     specs, _ = specs_for(robot, cfg, list(range(episodes)))
-    builder = ObservationBuilder(str(manifest["observation"]), int(manifest["window"]))
+    builder = ObservationBuilder(str(manifest["observation"]), int(manifest["window"]), manifest.get("observer"))
     builder.reset(np.array([s.target.position for s in specs]), np.array([s.target.ik.q for s in specs]))
     states = np.array([np.concatenate([s.q0, s.qd0]) for s in specs])
     obs = builder(states, np.array([robot.fk(s.q0) for s in specs])).astype(np.float32)

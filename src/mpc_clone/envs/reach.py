@@ -275,7 +275,10 @@ class PolicyRunner:
     def __init__(self, policy: Any, n: int):
         self.policy, self.n = policy, int(n)
         window = int(getattr(policy, "window", 1) or 1)
-        self._builder = ObservationBuilder(str(policy.observation), window)
+        # the observer mode: the policy's observer, fed with the action this runner returned last
+        # (what the environment executes), as the expert's is with the simulation's last command
+        self._builder = ObservationBuilder(str(policy.observation), window, getattr(policy, "observer", None))
+        self._last: np.ndarray | None = None
         expected = getattr(policy, "input_dim", None)
         d = obs_dim(str(policy.observation), self.n, window)
         if expected is not None and int(expected) != d:
@@ -287,11 +290,13 @@ class PolicyRunner:
     def reset(self, obs: np.ndarray) -> None:
         parts = split_observation(obs, self.n)
         self._builder.reset(parts["target"][None], parts["q_target"][None])
+        self._last = None
         if callable(getattr(self.policy, "reset", None)):
             self.policy.reset(1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         parts = split_observation(obs, self.n)
-        x = self._builder(np.concatenate([parts["q"], parts["qd"]])[None], parts["ee_pos"][None])
+        x = self._builder(np.concatenate([parts["q"], parts["qd"]])[None], parts["ee_pos"][None], None, [self._last])
         with np.errstate(all="ignore"):
-            return np.asarray(self.policy(x), dtype=float).reshape(self.n)
+            self._last = np.asarray(self.policy(x), dtype=float).reshape(self.n)
+        return self._last.copy()

@@ -24,7 +24,7 @@ from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig
 from mpc_clone.core.evaluation.latency import expert_observations, expert_states
 from mpc_clone.core.exported import FILES, ExportError
 from mpc_clone.core.ik_data import ik_pairs
-from mpc_clone.core.observation import JOINT_GOAL_MODES
+from mpc_clone.core.observation import JOINT_GOAL_MODES, OBSERVER_MODES
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.components.ik_head import BranchIK, fit_branch_ik
 from mpc_clone.workflows import options
@@ -107,9 +107,10 @@ def compose(
         )
     meta, module, robot, spec = open_checkpoint(checkpoint, out, formats, register, log_to_mlflow)
     observation = str(module.hparams.observation)
-    if observation not in JOINT_GOAL_MODES or module.recurrent or module.window != 1:
+    composable = tuple(m for m in JOINT_GOAL_MODES if m not in OBSERVER_MODES)  # the observer's state: not composed
+    if observation not in composable or module.recurrent or module.window != 1:
         raise ExportError(
-            f"compose needs a memoryless joint-goal policy ({', '.join(JOINT_GOAL_MODES)}, flat view); {checkpoint}"
+            f"compose needs a memoryless joint-goal policy ({', '.join(composable)}, flat view); {checkpoint}"
             f" takes {observation!r} ({module.view} view)"
         )
     t_data = time.perf_counter()
