@@ -171,3 +171,25 @@ def test_fit_export_and_evaluate_an_observer_policy(offset_free_data, tmp_path, 
         [e.final_error for e in from_export.episodes], [e.final_error for e in from_ckpt.episodes], atol=1e-4
     )
     assert from_ckpt.summary["observation"] == MODE
+
+
+def test_fit_on_plain_data_in_the_observer_mode_is_one_line_and_leaves_nothing(
+    offset_free_data, tmp_path, monkeypatch, capsys
+):
+    from mpc_clone.workflows.cli import main
+    from mpc_clone.workflows.train import config_path
+
+    _, plain = offset_free_data
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    argv = ["fit", "--config", config_path("mlp_small"), "--data.path", str(plain), "--data.observation", MODE]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = [line for line in (captured.out + captured.err).splitlines() if line.strip()]
+    text = " ".join(" ".join(lines).split())
+    assert len(lines) <= 3 and "Traceback" not in text, lines
+    assert f"--data.observation {MODE} needs data of the offset-free expert" in text
+    assert "offset_free=true" in text
+    assert list(work.iterdir()) == []  # no MLflow store, no checkpoint
