@@ -56,6 +56,8 @@ def tiny_export(folder: Path, kind: str, observation: str, n: int, window: int =
         "window": window, "input_dim": d, "output_dim": n, "layers": 1, "hidden": hidden,
         "action_bounds": {"low": [-3.0] * n, "high": [3.0] * n}, "expert": ExpertSpec().to_dict(),
     }  # fmt: skip
+    if observation == "joint_error_observer":  # the offset-free expert's observer, as export records it
+        manifest["observer"] = {"gain": 0.5, "delay": 0, "dt": 0.05}
     (folder / "manifest.json").write_text(json.dumps(manifest))
     return folder
 
@@ -143,7 +145,11 @@ def test_the_expert_on_the_7dof_arm():
 
 @pytest.mark.parametrize(
     ("kind", "observation", "protocol"),
-    [("mlp", "joint_error", "paper"), ("gru", "cartesian_error", "random-start")],
+    [
+        ("mlp", "joint_error", "paper"),
+        ("gru", "cartesian_error", "random-start"),
+        ("mlp", "joint_error_observer", "paper"),  # the runner's observer fed with the actions it returned
+    ],
 )
 def test_an_exported_policy_through_the_env_matches_evaluate(paper_robot, tmp_path, kind, observation, protocol):
     """Exactly equal with the evaluator's episodes one at a time (batch 1 both sides: a float32
