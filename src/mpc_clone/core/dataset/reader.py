@@ -19,6 +19,7 @@ from mpc_clone.core.dataset.schema import (
     EPISODES,
     FILE_ATTRS,
     OPTIONAL_FILE_ATTRS,
+    OPTIONAL_STEP_FIELDS,
     ORIGINS,
     REFERENCE,
     REFERENCE_FIELDS,
@@ -123,7 +124,8 @@ def _check_episode(g: h5py.Group, n: int, where: str, moving: bool = False) -> i
     """The steps of episode ``g`` after checking its datasets (and its reference: required when the
     file's task is a moving one, ``moving``)."""
     t = None
-    for key, (dtype, tail) in STEP_FIELDS.items():
+    fields = {**STEP_FIELDS, **{k: v for k, v in OPTIONAL_STEP_FIELDS.items() if k in g}}
+    for key, (dtype, tail) in fields.items():
         if key not in g:
             raise DatasetError(f"{where}: missing dataset {key!r}")
         ds = g[key]
@@ -313,6 +315,22 @@ def stop_statistics(files: Iterable[str | Path | h5py.File]) -> dict:
     return {"stop_reasons": count_reasons(reasons), "target_rejection": rejection_summary(draws) if draws else {}}
 
 
+def episodes_without(path: str | Path | Iterable[str | Path], key: str) -> tuple[list[str], int]:
+    """``(where, episodes)``: the kept episodes (``file:/episodes/name``) that hold no dataset
+    ``key`` (an optional per-step field, :data:`OPTIONAL_STEP_FIELDS`), and how many episodes
+    there are in all."""
+    missing, total = [], 0
+    for p in resolve_paths(path):
+        with _open(p) as f:
+            if EPISODES not in f:
+                continue
+            for name, g in f[EPISODES].items():
+                total += 1
+                if key not in g:
+                    missing.append(f"{p}:/{EPISODES}/{name}")
+    return missing, total
+
+
 def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -> Iterator[EpisodeRecord]:
     """Every kept episode of a file, list or shard directory, in episode-index order per file.
 
@@ -329,6 +347,7 @@ def iter_episodes(path: str | Path | Iterable[str | Path], check: bool = True) -
                 if check:
                     _check_episode(g, n, f"{p}:/{EPISODES}/{name}", bool(head["task"]))
                 data = {key: g[key][()] for key in STEP_FIELDS}
+                data.update({key: g[key][()] for key in OPTIONAL_STEP_FIELDS if key in g})
                 attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
                 attrs["origin"], attrs["round"], attrs["seed"], _ = episode_key(head, g)
                 index, q_target = int(attrs["index"]), g["q_target"][()]
