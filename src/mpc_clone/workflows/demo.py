@@ -91,7 +91,7 @@ class DemoSettings:
         if not self.lr > 0:
             raise InputError(f"--lr must be > 0, got {self.lr}")
         if self.observation not in ("auto", *OBS_MODES):
-            raise InputError(f"--observation must be auto or one of {', '.join(OBS_MODES)}, got {self.observation!r}")
+            raise InputError(f"--observation must be one of auto, {', '.join(OBS_MODES)}, got {self.observation!r}")
         self.expert_spec()  # a bad --task or --expert-options: one line, before any work
         if self.non_arm not in NON_ARM_MODES:
             raise InputError(f"--non-arm must be one of {', '.join(NON_ARM_MODES)}, got {self.non_arm!r}")
