@@ -74,7 +74,7 @@ def test_expert_through_the_shared_evaluator(paper_robot, two_link_robot):
     for robot in (paper_robot, two_link_robot):
         res = evaluate(robot, ExpertController, EvalConfig(episodes=3, steps=120), "expert", latency_decisions=0)
         s = res.summary
-        assert set(s["success_rate"]) == {"0.005", "0.01", "0.02", "0.03", "0.05"}
+        assert set(s["success_rate"]) == {"0.001", "0.0025", "0.005", "0.01", "0.02", "0.03", "0.05"}
         assert s["success_rate"]["0.02"] == 1.0 and s["failed_episodes"] == 0
         for e in res.episodes:  # the first entry into 2 cm is a step whose logged error is below 2 cm
             first = e.steps_to_first_entry["0.02"]
