@@ -138,6 +138,14 @@ def test_evaluate_and_certify_with_the_guard(fitted_checkpoint, tmp_path, capsys
     record = json.loads(cert.read_text())
     assert record["task"]["guard"] == "progress" and "fallback_steps" in record["evaluation"]
     assert main(["certify", "--verify", str(cert), ckpt, "--workers", "1", "--rerun", "2"]) == 0
+    # the fallback expert is part of the certificate's task, and a rerun uses it again
+    cert2 = tmp_path / "c2.json"
+    argv = ["certify", ckpt, *tiny, "--guard", "progress", "--guard-expert-option", "offset_free=true"]
+    assert main([*argv, "--out", str(cert2)]) == 0
+    record = json.loads(cert2.read_text())
+    assert record["task"]["guard_expert_option"] == ["offset_free=true"]
+    assert "fallback linear MPC (fast, offset-free)" in record["policy"]["name"]
+    assert main(["certify", "--verify", str(cert2), ckpt, "--workers", "1", "--rerun", "2"]) == 0
 
 
 def test_the_fallback_expert_can_be_another_than_the_policys(fitted_checkpoint, tmp_path, paper_robot):
@@ -173,6 +181,7 @@ def test_the_fallback_expert_can_be_another_than_the_policys(fitted_checkpoint, 
         (["evaluate", "--policy", "expert", "--guard", "oracle"], "--guard: guard checks must be among"),
         (["certify", "expert", "--guard", "oracle"], "--guard: guard checks must be among"),
         (["evaluate", "--policy", "expert", "--guard-expert-option", "offset_free=true"], "it needs --guard"),
+        (["certify", "expert", "--guard-expert-option", "offset_free=true"], "it needs --guard"),
     ],
 )
 def test_bad_guard_flags_are_one_line(argv, message, tmp_path, capsys):

@@ -83,12 +83,17 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
     if spec is None:  # the expert itself
         spec, factory = cfg.expert, expert_factory(cfg.expert)
     guard = options.guard_params(t.get("guard"))
+    fallback_options = t.get("guard_expert_option") or []
+    if fallback_options and guard is None:
+        raise InputError("--guard-expert-option sets the guard's fallback expert: it needs --guard")
     if guard is not None:
         if path == "expert":
             raise InputError("--guard guards a policy with its expert: `certify expert` has nothing to guard")
         from mpc_clone.workflows.evaluate import guarded
 
-        factory, name = guarded(factory, spec, guard), f"guarded({name})"
+        fallback = options.guard_fallback(spec, fallback_options, guard)
+        label = "" if fallback is spec else f", fallback {fallback.label}"
+        factory, name = guarded(factory, fallback, guard), f"guarded({name}{label})"
     cfg = replace(cfg, expert=spec)
     from mpc_clone.core.certify.run import certify_config
 
@@ -114,6 +119,7 @@ def task_of(args: argparse.Namespace) -> dict[str, Any]:
         "guard": args.guard, "perturbation": _perturbation_task(args),
         # only when given: the task of every certificate without it is unchanged
         **({"allow_contact": list(args.allow_contact)} if getattr(args, "allow_contact", None) else {}),
+        **({"guard_expert_option": list(opts)} if (opts := getattr(args, "guard_expert_option", None)) else {}),
         **({"task": task.to_dict()} if not (task := options.task_from_args(args)).is_reach else {}),
     }  # fmt: skip
 
