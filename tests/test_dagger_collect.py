@@ -49,6 +49,29 @@ def test_a_round_labels_the_visited_states_with_the_expert(tmp_path, paper_robot
     assert not np.array_equal(recs[1].states[0, :3], np.zeros(3))
 
 
+def test_a_round_on_a_moving_task_follows_and_labels_at_the_reference(tmp_path, paper_robot):
+    """DAgger on a moving task: the rollouts follow each episode's reference, the round file stores it
+    with the task, and each visited state is labelled at its own step of the reference."""
+    from mpc_clone.core.dataset import header_task
+    from mpc_clone.core.experts.protocol import target_of
+    from mpc_clone.core.task import TaskSpec
+
+    task = TaskSpec.parse("circle:radius=0.04,frequency=0.5,lead_in=0.25,ramp=0.25")
+    cfg = CollectConfig(round=1, episodes=2, seed=4, beta=0.0, steps=20, protocol="paper", task=task)
+    collect_round(paper_robot, _factory, cfg, tmp_path / "r1.h5")
+    assert header_task(validate(tmp_path / "r1.h5").header) == task
+    spec = ExpertSpec()
+    expert, sim = spec.make_expert(paper_robot), spec.make_sim(paper_robot)
+    for rec in iter_episodes(tmp_path / "r1.h5"):
+        ref = rec.reference
+        assert ref is not None and np.array_equal(rec.targets, ref.positions[: len(rec)].astype(np.float32))
+        target = replace(target_of(rec.targets[0], rec.q_target), reference=ref)
+        labels, _ = label_states(expert, sim, target, rec.states.astype(float))
+        np.testing.assert_allclose(rec.actions, labels, atol=2e-3)
+        still, _ = label_states(expert, sim, rec.q_target, rec.states.astype(float))  # without the reference
+        assert np.abs(still - rec.actions).max() > 0.1
+
+
 def test_rounds_are_deterministic_for_any_worker_count_and_resume(tmp_path, paper_robot):
     cfg = CollectConfig(round=2, episodes=4, seed=1, beta=0.5, steps=8, batch=2)
     collect_round(paper_robot, _factory, cfg, tmp_path / "a.h5")

@@ -192,6 +192,26 @@ def test_fit_evaluate_and_export_a_track_mode_policy(circle_data, tmp_path, pape
             argv = ["evaluate", "--policy", policy, "--episodes", "1", "--steps", str(STEPS), "--workers", "1"]
             assert main([*argv, "--latency-decisions", "0", "--out", str(out)]) == 0
             assert json.loads(out.read_text())["task"] == TaskSpec.parse(TASK).to_dict()
+        # DAgger on the task: its round follows the references (stored with the task) and selects on
+        # the tracking error of validation episodes of the task
+        from rich.console import Console
+
+        from mpc_clone.core.dataset import header_task, iter_episodes, validate
+        from mpc_clone.workflows.dagger import DaggerSettings, run_dagger
+
+        uri = f"sqlite:///{tmp_path}/dagger.db"
+        settings = DaggerSettings(
+            checkpoint=ckpt, data=[str(circle_data)], config=config_path(config), out=str(tmp_path / "rounds"),
+            rounds=1, episodes=2, betas=[0.5], max_epochs=1, val_episodes=1, workers=1, eval_episodes=1,
+            tracking_uri=uri, protocols=["paper"],
+            extra_args=[*TINY_FIT, "--checkpoint.root", str(tmp_path / "dck"), "--trainer.callbacks.steps", str(STEPS)],
+        )  # fmt: skip
+        result = run_dagger(Console(width=160), settings)
+        round1 = tmp_path / "rounds" / "round-1.h5"
+        assert header_task(validate(round1).header) == TaskSpec.parse(TASK)
+        assert all(r.reference is not None for r in iter_episodes(round1))
+        val = result["history"][0]["val"]
+        assert val is not None
 
 
 def test_an_episode_whose_reference_is_refused_is_skipped_with_its_reason(tmp_path, monkeypatch, paper_robot):

@@ -31,6 +31,7 @@ from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.parallel import check_picklable, make_pool
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
+from mpc_clone.core.task import REACH, TaskSpec
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,8 @@ class CollectConfig:
         init_velocity: random starts: bound of the initial joint velocities, rad/s.
         workers: worker processes.
         batch: rollouts run in lockstep per batch.
+        task: what the rollouts follow (the data's task; core/task.py): a moving task's rollouts
+            follow their references and the expert labels each visited state at its step.
     """
 
     round: int
@@ -65,6 +68,7 @@ class CollectConfig:
     init_velocity: float = 0.5
     workers: int = 1
     batch: int = 50
+    task: TaskSpec = REACH
 
     def __post_init__(self) -> None:
         if self.round < 1:
@@ -79,7 +83,7 @@ class CollectConfig:
             raise InputError(f"steps and workers must be >= 1, got {self.steps} and {self.workers}")
 
     def header(self, robot: Robot) -> dict[str, Any]:
-        params = {k: v for k, v in asdict(self).items() if k not in ("expert", "workers", "batch")}
+        params = {k: v for k, v in asdict(self).items() if k not in ("expert", "workers", "batch", "task")}
         return dataset_header(
             robot,
             self.expert,
@@ -89,6 +93,7 @@ class CollectConfig:
             profile="dagger",
             profile_params=header_json(params),
             episodes_planned=self.episodes,
+            task=None if self.task.is_reach else self.task,
         )
 
 
@@ -98,7 +103,10 @@ def _specs(robot: Robot, cfg: CollectConfig, indices: list[int]):
     out = []
     for i in indices:
         initial = ("zero" if i % 2 == 0 else "random") if cfg.protocol == "mixed" else PROTOCOLS[cfg.protocol]
-        specs, _ = episode_specs(robot, sampler, cfg.seed, [i], initial, stream=DATA_STREAM, **start)
+        specs, _ = episode_specs(
+            robot, sampler, cfg.seed, [i], initial, stream=DATA_STREAM, task=cfg.task, steps=cfg.steps,
+            dt=cfg.expert.control_period, **start,
+        )  # fmt: skip
         out += specs
     return out
 
@@ -110,7 +118,8 @@ def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[i
         ExpertController(robot, cfg.expert), as_controller(policy, robot), cfg.beta, seed=cfg.seed
     )
     eval_cfg = EvalConfig(
-        episodes=len(specs), steps=cfg.steps, seed=cfg.seed, expert=cfg.expert, record_trajectories=True
+        episodes=len(specs), steps=cfg.steps, seed=cfg.seed, expert=cfg.expert, record_trajectories=True,
+        task=cfg.task,
     )
     results, _ = run_batch(robot, mixture, specs, eval_cfg, ik_time=0.0)
     expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)
@@ -124,11 +133,12 @@ def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[i
         labels, solved = label_states(expert, sim, spec.target, states)
         per_step = (time.perf_counter() - t0) / steps
         final = res.final_error
+        ref = spec.target.reference  # a moving task's: stored with the episode, its point per step the target
         records.append(
             EpisodeRecord(
                 index=spec.index,
                 states=states,
-                targets=np.tile(spec.target.position, (steps, 1)),
+                targets=np.tile(spec.target.position, (steps, 1)) if ref is None else ref.positions[:steps],
                 actions=labels,
                 torques=res.torques[:steps],
                 ee_pos=res.ee_pos[:steps],
@@ -136,6 +146,7 @@ def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[i
                 solve_time=np.full(steps, per_step),
                 saturated=res.saturated_steps[:steps],
                 q_target=spec.target.ik.q,
+                reference=ref,
                 attrs={
                     "seed": cfg.seed,
                     "origin": "dagger",

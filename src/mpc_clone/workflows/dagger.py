@@ -30,13 +30,14 @@ from rich.console import Console
 from rich.table import Table
 
 from mpc_clone.core.dagger import CollectConfig, collect_round
-from mpc_clone.core.dataset import task_label, validate
+from mpc_clone.core.dataset import header_task, validate
 from mpc_clone.core.episodes import PROTOCOLS
 from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, evaluate
 from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.robot import Robot
+from mpc_clone.core.task import REACH, TaskSpec
 from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
 from mpc_clone.lightning_modules.module_policy import load_checkpoint_policy
 from mpc_clone.workflows import options
@@ -124,17 +125,25 @@ class DaggerSettings:
         options.writable_dir(self.out, "--out")
 
 
-def validation_score(robot: Robot, ckpt: str, spec: ExpertSpecProtocol, s: DaggerSettings) -> dict[str, Any]:
-    """Closed loop on the validation seed, each protocol: success per tolerance and the score."""
+def validation_score(
+    robot: Robot, ckpt: str, spec: ExpertSpecProtocol, s: DaggerSettings, task: TaskSpec = REACH
+) -> dict[str, Any]:
+    """Closed loop on the validation seed, each protocol: success per tolerance and the score; a
+    moving task's error is its tracking RMSE after the transient (the final error on reach)."""
     per = {}
     for protocol in s.protocols:
         cfg = EvalConfig(
-            episodes=s.val_episodes, seed=VALIDATION_SEED, protocol=protocol, expert=spec, workers=s.workers
-        )
+            episodes=s.val_episodes, seed=VALIDATION_SEED, protocol=protocol, expert=spec, workers=s.workers,
+            task=task,
+        )  # fmt: skip
         per[protocol] = evaluate(robot, partial(load_checkpoint_policy, ckpt), cfg, latency_decisions=0).summary
     tol = str(float(s.select_tolerance))
     success = sum(p["success_rate"][tol] for p in per.values()) / len(per)
-    error = sum(p["mean_final_error_m"] for p in per.values()) / len(per)
+
+    def error_of(p: dict[str, Any]) -> float:
+        return p["tracking"]["rmse_m"]["mean"] if p.get("tracking") else p["mean_final_error_m"]
+
+    error = sum(error_of(p) for p in per.values()) / len(per)
     return {"score": (success, -error), "success": success, "mean_final_error_m": error, "per_protocol": per}
 
 
@@ -209,11 +218,7 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
     meta = checkpoint_meta(s.checkpoint)
     info = validate(s.data)
     head = info.header
-    if head.get("task"):  # its rollouts, labels and validation episodes are the reach task's
-        raise InputError(
-            f"--data {s.data}: its episodes follow the task {task_label(head['task'])}; dagger runs reach episodes"
-            " only (its rollouts do not follow a moving reference): use plain or DART data of that task"
-        )
+    task = header_task(head)  # the data's task: the rounds' rollouts and the validation follow it
     robot = Robot.from_header(head)
     if meta.get("robot_sha256") and meta["robot_sha256"] != head["robot_sha256"]:
         from mpc_clone.core.robot_diff import describe_difference, summary
@@ -226,7 +231,7 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
     observation = str(meta.get("observation", "cartesian"))
     parent = ParentRun(s)
     try:
-        result = _rounds(console, s, robot, spec, observation, info.valid_samples, parent)
+        result = _rounds(console, s, robot, spec, observation, info.valid_samples, parent, task)
     except BaseException as exc:
         parent.fail(exc)
         if isinstance(exc, KeyboardInterrupt):
@@ -244,18 +249,21 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
 
 
 def _rounds(
-    console: Console, s: DaggerSettings, robot: Robot, spec: ExpertSpecProtocol, observation: str, labels: int, parent
+    console: Console, s: DaggerSettings, robot: Robot, spec: ExpertSpecProtocol, observation: str, labels: int, parent,
+    task: TaskSpec = REACH,
 ) -> dict[str, Any]:
     out = Path(s.out)
     selected = {"round": 0, "checkpoint": s.checkpoint, "labels": labels}
-    selected["val"] = validation_score(robot, s.checkpoint, spec, s)
+    selected["val"] = validation_score(robot, s.checkpoint, spec, s, task)
     history = [{"round": 0, "labels": labels, "val": _brief(selected["val"]), "kept": True, "checkpoint": s.checkpoint}]
     parent.log_round(0, labels, selected["val"], True)
     _print_round(console, history[-1], s)
     rounds: list[str] = []
     stale = 0
     for r in range(1, s.rounds + 1):
-        cfg = CollectConfig(round=r, episodes=s.episodes, seed=s.seed, beta=s.beta(r), expert=spec, workers=s.workers)
+        cfg = CollectConfig(
+            round=r, episodes=s.episodes, seed=s.seed, beta=s.beta(r), expert=spec, workers=s.workers, task=task
+        )
         path = out / f"round-{r}.h5"
         with console.status(f"round {r}: {s.episodes} rollouts at beta {cfg.beta:g}, labelled by the expert"):
             res = collect_round(
@@ -265,7 +273,7 @@ def _rounds(
         labels += res.labels
         init = selected["checkpoint"] if s.warm_start else None
         ckpt = _fit(s, [*s.data, *rounds], r, parent.run_id, observation, init)
-        val = validation_score(robot, ckpt, spec, s)
+        val = validation_score(robot, ckpt, spec, s, task)
         kept = val["score"] > selected["val"]["score"]
         if kept:
             selected = {"round": r, "checkpoint": ckpt, "labels": labels, "val": val}
