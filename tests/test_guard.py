@@ -132,6 +132,9 @@ def test_evaluate_and_certify_with_the_guard(fitted_checkpoint, tmp_path, capsys
     assert summary["controller"].startswith("guarded(") and "fallback_steps" in summary
     assert sum(e["fallback_steps"] for e in summary["per_episode"]) == summary["fallback_steps"]
     assert "the expert decided" in capsys.readouterr().out
+    # a moving task is not guarded: one line before any episode
+    assert main([*argv, "--task", "circle", "--latency-decisions", "0"]) == 2
+    assert "--guard checks progress to one target; the task circle moves" in capsys.readouterr().out
     cert = tmp_path / "c.json"
     tiny = ["--fail-rate", "0.5", "--confidence", "0.75", "--steps", "40", "--workers", "1"]
     assert main(["certify", ckpt, *tiny, "--guard", "progress", "--out", str(cert)]) == 0
@@ -182,6 +185,7 @@ def test_the_fallback_expert_can_be_another_than_the_policys(fitted_checkpoint, 
         (["certify", "expert", "--guard", "oracle"], "--guard: guard checks must be among"),
         (["evaluate", "--policy", "expert", "--guard-expert-option", "offset_free=true"], "it needs --guard"),
         (["certify", "expert", "--guard-expert-option", "offset_free=true"], "it needs --guard"),
+        (["certify", "expert", "--guard", "progress", "--task", "circle"], "a moving task (--task) is not guarded"),
     ],
 )
 def test_bad_guard_flags_are_one_line(argv, message, tmp_path, capsys):

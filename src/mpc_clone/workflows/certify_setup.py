@@ -86,6 +86,8 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
     fallback_options = t.get("guard_expert_option") or []
     if fallback_options and guard is None:
         raise InputError("--guard-expert-option sets the guard's fallback expert: it needs --guard")
+    if guard is not None and t.get("task"):
+        raise InputError("--guard checks progress to one target; a moving task (--task) is not guarded")
     if guard is not None:
         if path == "expert":
             raise InputError("--guard guards a policy with its expert: `certify expert` has nothing to guard")

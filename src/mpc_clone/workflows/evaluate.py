@@ -263,6 +263,8 @@ def run_evaluate(
         policy, robot_path, site, actuation, joints, non_arm, force_robot, force_unchecked, allow_contact
     )
     options.report_contacts(console, robot)
+    if guard is not None and not cfg.task.is_reach:
+        raise InputError(f"--guard checks progress to one target; the task {cfg.task.label} moves (guard reach tasks)")
     if guard is not None and factory is not None:
         fallback = options.guard_fallback(spec, guard_expert, guard)
         label = "" if fallback is spec else f", fallback {fallback.label}"

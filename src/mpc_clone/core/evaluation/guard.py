@@ -99,6 +99,8 @@ class GuardedController:
         self.fallback_steps = np.zeros(0, dtype=np.int64)
 
     def reset(self, episodes: Sequence[EpisodeSpec]) -> None:
+        if any(s.target.reference is not None for s in episodes):
+            raise InputError("the runtime guard checks progress to one target: a moving reference is not guarded")
         self.policy.reset(episodes)
         self.expert.reset(episodes)
         b = len(episodes)
