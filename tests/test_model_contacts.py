@@ -193,3 +193,16 @@ def test_allowed_pairs_travel_with_the_data_and_name_a_mismatch(tmp_path, capsys
     assert describe_difference(robot, Robot(arm)) == ["allowed contacts (--allow-contact) link3:wall vs none"]
     assert main(["check", str(data)]) == 0
     assert "end_effector/wall" in capsys.readouterr().out  # read back from the episodes' attributes
+
+
+def test_the_demo_takes_allow_contact_and_refuses_a_bad_pair_before_any_work(tmp_path, capsys):
+    """`demo --allow-contact`: the pairs reach the robot the demo builds; a bad one is one line."""
+    from mpc_clone.workflows.demo import DemoSettings
+
+    path = _arm(tmp_path, wall=True)
+    robot = DemoSettings(robot=str(path), data=str(tmp_path / "d.h5"), allow_contact=["wall:link3"]).check()
+    assert robot.allow_contact == (("link3", "wall"),)
+    argv = ["demo", "--robot", str(path), "--allow-contact", "wall:nope", "--data", str(tmp_path / "x.h5")]
+    assert main(argv) == 2
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--allow-contact: MJCF" in text and "Traceback" not in text and not (tmp_path / "x.h5").exists()

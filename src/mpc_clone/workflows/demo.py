@@ -60,6 +60,8 @@ class DemoSettings:
         site: end-effector site name.
         joints: the arm's joints (default: every actuated hinge on the chain to the site).
         non_arm: actuated joints that are not the arm's: hold (their own actuator) or free.
+        allow_contact: body pairs ``BODY_A:BODY_B`` whose contacts belong to the model (left out of
+            the target, path and stall checks; README "Real robot models").
     """
 
     data: str = "data/demo.h5"
@@ -81,6 +83,7 @@ class DemoSettings:
     site: str = "ee_site"
     joints: list[str] | None = None
     non_arm: str = DEFAULT_NON_ARM
+    allow_contact: list[str] | None = None
 
     def check(self) -> Robot:
         """Every value and the dataset's place, before any work; returns the robot."""
@@ -96,7 +99,9 @@ class DemoSettings:
         if self.non_arm not in NON_ARM_MODES:
             raise InputError(f"--non-arm must be one of {', '.join(NON_ARM_MODES)}, got {self.non_arm!r}")
         options.writable_file(self.data_path, "--data", overwrite=True)  # there already: resumed
-        return Robot(self.robot, site=self.site, joints=options.joint_names(self.joints), non_arm=self.non_arm)
+        return options.load_robot(
+            self.robot, self.site, options.joint_names(self.joints), self.non_arm, self.allow_contact
+        )
 
 
     @property
@@ -151,6 +156,7 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
     from mpc_clone.workflows.train import cli_main, config_path
 
     robot = s.check()
+    options.report_contacts(console, robot)  # contacts that belong to the model, named once
     t0 = time.perf_counter()
     task = s.task_spec
     console.rule(f"[bold]1/3 expert demonstrations{'' if task.is_reach else f' ({task.label})'}")
