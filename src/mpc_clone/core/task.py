@@ -43,9 +43,7 @@ from mpc_clone.core.ik import IKResult
 from mpc_clone.core.targets import REACH_TOL, Sampler, Target, UnreachableTargetError
 
 TASK_KINDS = ("reach", "jump", "waypoints", "circle", "figure8", "spline")
-MOVING_KINDS = ("circle", "figure8", "spline")
 PLANES = ("random", "xy", "xz", "yz")
-REFUSE_REASONS = ("ik", "contact", "branch", "too_fast")
 ARRAY_FIELDS = ("positions", "joints", "velocities", "accelerations")
 
 

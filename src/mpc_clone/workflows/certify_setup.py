@@ -93,7 +93,7 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
             raise InputError("--guard guards a policy with its expert: `certify expert` has nothing to guard")
         from mpc_clone.workflows.evaluate import guarded
 
-        fallback = options.guard_fallback(spec, fallback_options, guard)
+        fallback = options.guard_fallback(spec, fallback_options)
         label = "" if fallback is spec else f", fallback {fallback.label}"
         factory, name = guarded(factory, fallback, guard), f"guarded({name}{label})"
     cfg = replace(cfg, expert=spec)

@@ -266,7 +266,7 @@ def run_evaluate(
     if guard is not None and not cfg.task.is_reach:
         raise InputError(f"--guard checks progress to one target; the task {cfg.task.label} moves (guard reach tasks)")
     if guard is not None and factory is not None:
-        fallback = options.guard_fallback(spec, guard_expert, guard)
+        fallback = options.guard_fallback(spec, guard_expert)
         label = "" if fallback is spec else f", fallback {fallback.label}"
         factory, name = guarded(factory, fallback, guard), f"guarded({name}{label})"
     if spec is None:

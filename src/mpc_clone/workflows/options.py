@@ -178,14 +178,13 @@ def add_guard_argument(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def guard_fallback(spec, pairs: Sequence[str] | None, guard) -> Any:
+def guard_fallback(spec, pairs: Sequence[str] | None) -> Any:
     """The guard's fallback expert: ``spec`` (the policy's own expert) with ``--guard-expert-option``
-    settings on top. Refused without ``--guard``, for a kind other than ``linear``, or when the
-    settings would change the plant (actuation, control period) the policy runs on."""
+    settings on top. Refused for a kind other than ``linear``, or when the settings would change
+    the plant (actuation, control period) the policy runs on. (Without ``--guard`` the option is
+    refused by the command's checks, before any work.)"""
     if not pairs:
         return spec
-    if guard is None:
-        raise InputError("--guard-expert-option sets the guard's fallback expert: it needs --guard")
     from mpc_clone.core.experts.registry import expert_spec, parse_options
 
     if getattr(spec, "kind", None) != "linear":

@@ -35,7 +35,6 @@ from mpc_clone.core.experts.episode import label_states
 from mpc_clone.core.parallel import check_picklable, make_pool
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ArmSim
-from mpc_clone.core.targets import Target
 
 DEFAULT_WARM_START = 4  # states before the sampled one the expert labels first (its warm start)
 _TRAJECTORY_FIELDS = (
@@ -99,21 +98,11 @@ def label_sample(
         return ActionSample(spec.index, None, [], [], False)
     t = sample_step(seed, spec.index, decisions)
     first = 0 if warm_start is None else max(0, t - warm_start)
-    labels, solved = label_states(expert, sim, from_step(spec.target, first), result.states[first : t + 1])
+    labels, solved = label_states(expert, sim, spec.target, result.states[first : t + 1], first_step=first)
     du = result.actions[t] - labels[-1]  # sim is at states[t] now (label_states' last reset)
     return ActionSample(
         spec.index, t, np.abs(du).tolist(), torque_units(sim, robot, du).tolist(), bool(solved[-1])
     )
-
-
-def from_step(target: Target, first: int) -> Target:
-    """``target`` as seen from control step ``first`` on (``label_states`` counts the states it labels
-    from 0): a moving task's reference shifted by ``first`` steps; a fixed target as it is."""
-    ref = target.reference
-    if ref is None or first == 0:
-        return target
-    arrays = {k: v[first:] for k, v in ref.to_arrays().items()}
-    return replace(target, reference=replace(ref, **arrays), step=0)
 
 
 def certify_chunk(

@@ -160,7 +160,7 @@ def run_expert_episode(
 
 
 def label_states(
-    expert: ExpertProtocol, sim: ArmSim, target: Target | np.ndarray, states: np.ndarray
+    expert: ExpertProtocol, sim: ArmSim, target: Target | np.ndarray, states: np.ndarray, first_step: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """The expert's action at each of ``states (T, 2n)`` of one episode aiming at ``target`` (a
     :class:`~mpc_clone.core.targets.Target`, or an IK joint goal ``(n,)``, whose position is its FK).
@@ -169,6 +169,8 @@ def label_states(
     visited), DART and relabelled noise (perturbed states). The expert is reset once, with the
     target, then the states are labelled in order (an MPC's warm starts from the previous state's
     plan change iterations, not the optimum), so the labels are a function of the episode alone.
+    State ``t`` is at control step ``first_step + t`` of the episode (where a moving reference is):
+    a window of an episode that does not start at its first step says where it starts.
 
     Returns:
         ``(actions (T, n), solved (T,) bool)``; an unsolved step has action 0 and ``solved=False``.
@@ -179,7 +181,7 @@ def label_states(
     solved = np.zeros(len(states), dtype=bool)
     for t, x in enumerate(np.asarray(states, dtype=float)):
         sim.reset(x[:n], x[n:])
-        sim.step_index = t  # the control step of the state (where a moving reference is)
+        sim.step_index = first_step + t  # the control step of the state (where a moving reference is)
         dec = expert.act(sim)
         actions[t], solved[t] = dec.u, dec.solved
     return actions, solved
