@@ -27,7 +27,6 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
-from mpc_clone.core.dataset import header_task
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.evaluation import (
     TOLERANCES,
@@ -37,13 +36,13 @@ from mpc_clone.core.evaluation import (
     evaluate,
     evaluate_with_expert,
 )
-from mpc_clone.core.evaluation.cache import evaluate_expert_cached
-from mpc_clone.core.experts.registry import expert_spec_from_header
-from mpc_clone.core.parallel import make_pool
+from mpc_clone.core.evaluation.cache import ExpertAhead
+from mpc_clone.core.evaluation.config import eval_config_from_header
 from mpc_clone.core.robot import Robot
 from mpc_clone.lightning_modules.module_policy import ModulePolicy, load_checkpoint_policy
 
 PERIODIC_PREFIX = "val/"
+
 
 
 def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, float]:
@@ -140,7 +139,7 @@ class ClosedLoopEvalCallback(Callback):
         self.workers, self.latency_decisions = workers, latency_decisions
         self.figures, self.render = figures, render
         self.expert_ahead = expert_ahead
-        self._ahead: tuple[Any, Any] | None = None  # (pool, async result) of the expert computed ahead
+        self._ahead: ExpertAhead | None = None  # the final evaluation's expert, computed while it trains
         self.result: EvalResult | None = None
         self.expert: dict[str, Any] | None = None
         self._last: dict[str, float] | None = None  # the latest periodic evaluation
@@ -150,19 +149,10 @@ class ClosedLoopEvalCallback(Callback):
         header = getattr(trainer.datamodule, "header", None)
         if not header:
             raise RuntimeError("ClosedLoopEvalCallback needs an MPCDataModule (robot and plant come from the data)")
-        robot = Robot.from_header(header)  # MJCF text, assets and joint selection, checked by hash
-        cfg = EvalConfig(
-            episodes=episodes,
-            steps=self.steps,
-            seed=seed,
-            protocol=self.protocol,
-            expert=expert_spec_from_header(header),
-            task=header_task(header),  # the data's task: a tracking policy is scored on its references
-            tolerances=tuple(self.tolerances),
-            workers=self.workers,
-            record_qpos=self.render,
-        )
-        return robot, cfg
+        return eval_config_from_header(
+            header, episodes=episodes, steps=self.steps, seed=seed, protocol=self.protocol,
+            tolerances=self.tolerances, workers=self.workers, record_qpos=self.render,
+        )  # fmt: skip
 
     def _periodic_keys(self) -> list[str]:
         return [f"{PERIODIC_PREFIX}success@{t}" for t in self.tolerances] + [f"{PERIODIC_PREFIX}mean_final_error_m"]
@@ -221,16 +211,13 @@ class ClosedLoopEvalCallback(Callback):
         if not (self.expert_ahead and trainer.is_global_zero) or trainer.fast_dev_run:
             return
         robot, cfg = self._robot_and_config(trainer, self.episodes, self.seed)
-        pool = make_pool(1)
-        self._ahead = (pool, pool.apply_async(evaluate_expert_cached, (robot, replace(cfg, workers=1, record_qpos=0))))
+        self._ahead = ExpertAhead(robot, cfg, self.latency_decisions)
 
     def _join_ahead(self) -> None:
         """End the background process (done by now, or not needed: its file is read under a lock)."""
         if self._ahead is not None:
-            pool, _ = self._ahead
+            self._ahead.close()
             self._ahead = None
-            pool.terminate()
-            pool.join()
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
         self._join_ahead()

@@ -3,9 +3,12 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
+from mpc_clone.core.evaluation import TOLERANCES
 from mpc_clone.workflows.benchmark.expert import FAST_BOX_ROW, FAST_ROW, PAPER_ROW, STRICT_ROW, bench_expert
 from mpc_clone.workflows.cli import main
+from mpc_clone.workflows.train import config_path
 
 
 def test_benchmark_expert_prints_ratio_and_success(capsys):
@@ -36,6 +39,23 @@ def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "paper: MPC expert" in out and "MLP (joint_error)" in out and "expert (same episodes)" in out
     assert (tmp_path / "demo.h5").is_file() and list((tmp_path / "checkpoints").glob("*/best*.ckpt"))
+    # the expert the demo computed ahead (before its data existed) is the one the callback reads
+    from mpc_clone.core.dataset import validate
+    from mpc_clone.core.evaluation.cache import expert_cache_key
+    from mpc_clone.core.evaluation.config import eval_config_from_header
+    import inspect
+
+    from mpc_clone.callbacks import ClosedLoopEvalCallback
+    from mpc_clone.workflows.demo import FINAL_EVAL, FINAL_EVAL_LATENCY, DemoSettings, final_evaluation
+
+    settings = DemoSettings(data=str(tmp_path / "demo.h5"), episodes=12, eval_episodes=4, workers=1)
+    callback = yaml.safe_load(Path(config_path("base")).read_text())["trainer"]["callbacks"][0]["init_args"]
+    assert {k: callback[k] for k in FINAL_EVAL} == FINAL_EVAL and "latency_decisions" not in callback
+    default = inspect.signature(ClosedLoopEvalCallback).parameters["latency_decisions"].default
+    assert default == FINAL_EVAL_LATENCY
+    header = validate(tmp_path / "demo.h5").header
+    fitted = eval_config_from_header(header, episodes=4, tolerances=TOLERANCES, **FINAL_EVAL)
+    assert expert_cache_key(*final_evaluation(settings, settings.check())) == expert_cache_key(*fitted)
 
 
 @pytest.mark.slow

@@ -280,5 +280,5 @@ def test_the_rollouts_of_a_slow_expert_are_computed_once(paper_robot, tmp_path, 
     for (a, xa, pa), (b, xb, pb) in zip(first, more, strict=False):
         assert a.index == b.index and np.array_equal(xa, xb) and np.array_equal(pa, pb)
     assert len(list(tmp_path.glob("states-*.npz"))) == 1
-    expert_states(paper_robot, replace(cfg, expert=ExpertSpec()), 5)  # the linear expert: not kept
-    assert len(list(tmp_path.glob("states-*.npz"))) == 1
+    expert_states(paper_robot, replace(cfg, expert=ExpertSpec()), 5)  # the linear expert's: kept too
+    assert len(list(tmp_path.glob("states-*.npz"))) == 2

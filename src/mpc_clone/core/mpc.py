@@ -98,6 +98,10 @@ def cost_weights(n: int, params: MPCParams) -> tuple[np.ndarray, np.ndarray, np.
     return q, r, qn
 
 
+# (n, repr(params), per_step) -> the condensed cost's (hessian, gradient map): LinearMPC._condense
+_CONDENSED: dict[tuple[int, str, bool], tuple[np.ndarray, np.ndarray]] = {}
+
+
 class LinearMPC:
     """Fast condensed MPC; build once per arm.
 
@@ -129,8 +133,19 @@ class LinearMPC:
 
     @staticmethod
     def _condense(n: int, p: MPCParams, per_step: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Hessian and gradient map of the condensed cost, written in CasADi; ``per_step``: the
-        gradient map of ``[x0, x_ref_0, ..., x_ref_N]`` (a reference per step) instead."""
+        """Hessian and gradient map of the condensed cost (read-only arrays), written in CasADi;
+        ``per_step``: the gradient map of ``[x0, x_ref_0, ..., x_ref_N]`` (a reference per step)
+        instead. A function of ``(n, p, per_step)`` alone, so built once per process: an expert is
+        made per episode, and building them was 10 ms of every episode's 0.1 s."""
+        key = (n, repr(p), per_step)
+        if key not in _CONDENSED:
+            h, g = LinearMPC._build_condensed(n, p, per_step)
+            h.flags.writeable = g.flags.writeable = False
+            _CONDENSED[key] = (h, g)
+        return _CONDENSED[key]
+
+    @staticmethod
+    def _build_condensed(n: int, p: MPCParams, per_step: bool) -> tuple[np.ndarray, np.ndarray]:
         a_np, b_np = double_integrator(n, p.dt, p.discretization)
         q_np, r_np, qn_np = cost_weights(n, p)
         u = ca.SX.sym("U", n * p.horizon)

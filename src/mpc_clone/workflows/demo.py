@@ -17,6 +17,9 @@ from pathlib import Path
 from rich.console import Console
 
 from mpc_clone.core.errors import InputError, Interrupted
+from mpc_clone.core.evaluation import TOLERANCES
+from mpc_clone.core.evaluation.cache import ExpertAhead
+from mpc_clone.core.evaluation.config import EvalConfig, eval_config_from_header
 from mpc_clone.core.generation import PROFILES
 from mpc_clone.core.observation import OBS_MODES
 from mpc_clone.core.robot import DEFAULT_NON_ARM, NON_ARM_MODES, Robot
@@ -109,6 +112,11 @@ class DemoSettings:
         return TaskSpec.parse(self.task)
 
     @property
+    def profile(self):
+        """The data's generation profile: coverage, with the demo's DART noise and task."""
+        return replace(PROFILES["coverage"], dart_noise=self.dart_noise, task=self.task_spec)
+
+    @property
     def obs_mode(self) -> str:
         if self.observation != "auto":
             return self.observation
@@ -136,6 +144,24 @@ class DemoSettings:
 TRACKING_EXPERT = {"discretization": "zoh", "q_weight": [2000.0, 20.0], "qn_weight": [10000.0, 100.0]}
 
 
+def final_evaluation(s: DemoSettings, robot: Robot) -> tuple[Robot, EvalConfig]:
+    """The robot and episodes of the fit's final evaluation, from the header the data will have
+    (the callback's own builder, with its configs/base.yaml settings: the cache key is the same)."""
+    from mpc_clone.core.generation import run_expert, run_header
+
+    profile = s.profile
+    header = run_header(robot, profile, run_expert(profile, s.expert_spec()), s.seed, s.episodes, (0, 1))
+    return eval_config_from_header(
+        header, episodes=s.eval_episodes, steps=FINAL_EVAL["steps"], seed=FINAL_EVAL["seed"],
+        protocol=FINAL_EVAL["protocol"], tolerances=TOLERANCES,
+    )  # fmt: skip
+
+
+# the closed-loop callback's final evaluation in configs/base.yaml (tests/test_cli.py holds the two equal)
+FINAL_EVAL = {"steps": 150, "seed": 0, "protocol": "paper"}
+FINAL_EVAL_LATENCY = 2000  # its latency_decisions (the callback's default)
+
+
 def main(argv: list[str], console: Console) -> None:
     """``mpc-clone demo ...``: the settings from the flags (and ``--config FILE``), then the demo."""
     from mpc_clone.workflows.settings_parser import parse_settings, settings_parser
@@ -145,53 +171,57 @@ def main(argv: list[str], console: Console) -> None:
 
 
 def run_demo(console: Console, s: DemoSettings) -> dict:
-    import torch
-
-    from mpc_clone.callbacks import ClosedLoopEvalCallback
-    from mpc_clone.core import interrupts
-    from mpc_clone.tracking import default_tracking_uri
-    from mpc_clone.workflows.evaluate import render_table
-    from mpc_clone.workflows.fit_command import fit_command
-    from mpc_clone.workflows.tracking_view import render_tracking
-    from mpc_clone.workflows.train import cli_main, config_path
-
     robot = s.check()
     options.report_contacts(console, robot)  # contacts that belong to the model, named once
     t0 = time.perf_counter()
     task = s.task_spec
-    console.rule(f"[bold]1/3 expert demonstrations{'' if task.is_reach else f' ({task.label})'}")
     path = Path(s.data_path)
-    profile = replace(PROFILES["coverage"], dart_noise=s.dart_noise, task=task)
+    console.rule(f"[bold]1/3 expert demonstrations{'' if task.is_reach else f' ({task.label})'}")
     try:
         run_generate(
-            console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers, resume=path.exists(),
-            profile=profile, expert=s.expert_spec(),
+            console, robot, out=path, episodes=s.episodes, seed=s.seed, workers=s.workers,
+            resume=path.exists(), profile=s.profile, expert=s.expert_spec(),
         )  # fmt: skip
     except Interrupted as exc:
         raise Interrupted(f"{exc} (the demo resumes its data when run again)") from exc
     t_data = time.perf_counter() - t0
 
-    console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
-    # the last epoch's weights (no periodic evaluation to select on); the final evaluation's expert
-    # computed in the background while the model trains (the fit uses one CPU)
-    args = fit_command(
-        [config_path("mlp_deep")], str(path), observation=s.obs_mode, max_epochs=s.max_epochs,
-        batch_size=s.batch_size, eval_episodes=s.eval_episodes, every_n_epochs=0, experiment=s.experiment,
-        run_name=f"demo_mlp_deep_{s.obs_mode}{'' if task.is_reach else '_' + task.kind}", tracking_uri=s.tracking_uri,
-        extra=["--model.init_args.optimizer.init_args.lr", str(s.lr), "--checkpoint.monitor", "null",
-               "--trainer.callbacks.expert_ahead", "true"],
-    )  # fmt: skip
-    threads = torch.get_num_threads()
-    torch.set_num_threads(s.fit_threads)
-    try:
-        cli = cli_main(args)
-    except (KeyboardInterrupt, SystemExit) as exc:
-        if not interrupts.was_interrupt(exc):
-            raise
-        raise Interrupted(f"the data {path} is kept; run the demo again to fit (its data is reused)") from exc
-    finally:
-        torch.set_num_threads(threads)
-    t_fit = time.perf_counter() - t0 - t_data
+    # the final evaluation's expert starts now, in one background process: it fills the core that
+    # the fit's set-up and its one thread leave idle; the callback reads its cache at the end
+    with ExpertAhead(*final_evaluation(s, robot), latency_decisions=FINAL_EVAL_LATENCY):
+        console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
+        # imported now, beside the expert's process (before the data they kept a core idle)
+        import torch
+
+        from mpc_clone.callbacks import ClosedLoopEvalCallback
+        from mpc_clone.core import interrupts
+        from mpc_clone.workflows.fit_command import fit_command
+        from mpc_clone.workflows.train import cli_main, config_path
+
+        # the last epoch's weights (no periodic evaluation to select on)
+        args = fit_command(
+            [config_path("mlp_deep")], str(path), observation=s.obs_mode, max_epochs=s.max_epochs,
+            batch_size=s.batch_size, eval_episodes=s.eval_episodes, eval_workers=1, every_n_epochs=0,
+            experiment=s.experiment,
+            run_name=f"demo_mlp_deep_{s.obs_mode}{'' if task.is_reach else '_' + task.kind}",
+            tracking_uri=s.tracking_uri,
+            extra=["--model.init_args.optimizer.init_args.lr", str(s.lr), "--checkpoint.monitor", "null"],
+        )  # fmt: skip
+        threads = torch.get_num_threads()
+        torch.set_num_threads(s.fit_threads)
+        try:
+            cli = cli_main(args)
+        except (KeyboardInterrupt, SystemExit) as exc:
+            if not interrupts.was_interrupt(exc):
+                raise
+            raise Interrupted(f"the data {path} is kept; run the demo again to fit (its data is reused)") from exc
+        finally:
+            torch.set_num_threads(threads)
+        t_fit = time.perf_counter() - t0 - t_data
+
+    from mpc_clone.tracking import default_tracking_uri
+    from mpc_clone.workflows.evaluate import render_table
+    from mpc_clone.workflows.tracking_view import render_tracking
 
     console.rule("[bold]3/3 closed loop (best checkpoint, same episodes as the expert)")
     callback = next(c for c in cli.trainer.callbacks if isinstance(c, ClosedLoopEvalCallback))

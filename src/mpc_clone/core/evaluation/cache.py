@@ -14,7 +14,7 @@ from typing import Any
 from mpc_clone.core.episodes import EVAL_STREAM
 from mpc_clone.core.evaluation.config import EvalConfig, default_cache_dir
 from mpc_clone.core.evaluation.controllers import ExpertController, expert_factory
-from mpc_clone.core.evaluation.latency import LATENCY_KEYS, measure_latency
+from mpc_clone.core.evaluation.latency import LATENCY_KEYS, WARMUP_DECISIONS, expert_states, measure_latency
 from mpc_clone.core.evaluation.rollout import evaluate
 from mpc_clone.core.robot import Robot
 
@@ -72,6 +72,39 @@ def evaluate_expert_cached(
         tmp.write_text(result.to_json(with_episodes=True))
         tmp.replace(path)
     return json.loads(path.read_text())
+
+
+class ExpertAhead:
+    """The expert's cached evaluation computed ahead, in one background process, while the caller
+    does other work (the demo trains; the callback with ``expert_ahead`` too); the caller's later
+    :func:`evaluate_expert_cached` on the same episodes reads its file, waiting on the cache lock
+    while it is written. With ``latency_decisions`` the states the latencies replay are made first
+    (:func:`~mpc_clone.core.evaluation.latency.expert_states`, cached). :meth:`close` ends the
+    process (done by then, or no longer needed). A context manager."""
+
+    def __init__(self, robot: Robot, cfg: EvalConfig, latency_decisions: int = 0):
+        from mpc_clone.core.parallel import make_pool
+
+        self._pool = make_pool(1)
+        self._pool.apply_async(_compute_ahead, (robot, replace(cfg, workers=1, record_qpos=0), latency_decisions))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            pool.terminate()
+            pool.join()
+
+    def __enter__(self) -> ExpertAhead:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _compute_ahead(robot: Robot, cfg: EvalConfig, latency_decisions: int) -> None:
+    if latency_decisions > 0:
+        expert_states(robot, cfg, latency_decisions + WARMUP_DECISIONS)
+    evaluate_expert_cached(robot, cfg)
 
 
 def _read(path: Path) -> dict[str, Any] | None:

@@ -11,6 +11,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from mpc_clone.core.episodes import EVAL_STREAM, PROTOCOLS, EpisodeSpec, episode_specs
 from mpc_clone.core.errors import InputError
@@ -114,3 +115,28 @@ def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[li
         robot, sampler, cfg.seed, indices, cfg.initial, stream=cfg.stream, task=cfg.task, steps=cfg.steps,
         dt=cfg.control_period,
     )  # fmt: skip
+
+
+def eval_config_from_header(
+    header: dict[str, Any], *, episodes: int, steps: int, seed: int, protocol: str,
+    tolerances: Sequence[float], workers: int = 1, record_qpos: int = 0,
+) -> tuple[Robot, EvalConfig]:  # fmt: skip
+    """The robot and the evaluation of a dataset's policy: the data's arm (MJCF text, assets and
+    joints, checked by hash), plant, expert and task (a tracking policy is scored on its
+    references). The closed-loop callback's evaluations, and the demo's expert computed ahead of them."""
+    from mpc_clone.core.dataset import header_task
+    from mpc_clone.core.experts.registry import expert_spec_from_header
+
+    robot = Robot.from_header(header)
+    cfg = EvalConfig(
+        episodes=episodes,
+        steps=steps,
+        seed=seed,
+        protocol=protocol,
+        expert=expert_spec_from_header(header),
+        task=header_task(header),
+        tolerances=tuple(float(t) for t in tolerances),
+        workers=workers,
+        record_qpos=record_qpos,
+    )
+    return robot, cfg

@@ -1,8 +1,7 @@
 """Per-decision latency at batch 1 on one thread, the same way for every controller.
 
 The states come from expert rollouts of the evaluation episodes (the same states for every
-controller; the rollouts of an expert other than the linear one, the NMPC or a user's controller,
-are computed once and kept in the cache directory, :func:`expert_states`). Each decision is
+controller; computed once and kept in the cache directory, :func:`expert_states`). Each decision is
 ``controller.act`` on one replayed state, timed with ``perf_counter``: for a policy that is
 building its observation and the forward pass, for the expert its whole decision (the linear
 expert's: the torque bounds and the MPC solve). Episodes are replayed in order, so stateful policies
@@ -41,11 +40,13 @@ def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[o
     """``(spec, states (T, 2n), ee (T, 3))`` of enough expert episodes for ``decisions`` states.
 
     Episode ``i`` depends on the episode alone (the expert is reset per episode), so the rollouts
-    of an expert other than the linear one (seconds per episode for the NMPC) are kept in the
-    cache directory, keyed by everything they depend on, and only missing episodes are run."""
+    are kept in the cache directory, keyed by everything they depend on, and only missing episodes
+    are run: seconds per episode for the NMPC; for the linear expert the 1-2 s that a policy's and
+    its expert's latencies would each spend on them (the demo's expert process makes them ahead,
+    :class:`~mpc_clone.core.evaluation.cache.ExpertAhead`)."""
     episodes = math.ceil(decisions / cfg.steps)
     specs, _ = specs_for(robot, cfg, range(episodes))
-    path = None if cfg.expert.kind == "linear" else default_cache_dir() / f"states-{_states_key(robot, cfg)}.npz"
+    path = default_cache_dir() / f"states-{_states_key(robot, cfg)}.npz"
     have_x, have_p = _read_states(path)
     done = min(len(have_x), episodes)
     xs, ps = list(have_x[:done]), list(have_p[:done])
@@ -61,7 +62,7 @@ def expert_states(robot: Robot, cfg: EvalConfig, decisions: int) -> list[tuple[o
                 sim.step(expert.act(sim).u)
             xs.append(np.array(states))
             ps.append(np.array(ee))
-        if path is not None and len(xs) > len(have_x):
+        if len(xs) > len(have_x):
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
             np.savez(tmp, states=np.array(xs), ee=np.array(ps))
@@ -81,7 +82,7 @@ def _states_key(robot: Robot, cfg: EvalConfig) -> str:
 
 def _read_states(path) -> tuple[np.ndarray, np.ndarray]:
     empty = np.zeros((0, 0, 0))
-    if path is None or not path.is_file():
+    if not path.is_file():
         return empty, empty
     try:
         with np.load(path) as f:
@@ -105,8 +106,12 @@ def expert_observations(
     ]
 
 
+# decisions replayed before the timed ones (caches and branch predictors warm)
+WARMUP_DECISIONS = 200
+
+
 def measure_latency(
-    robot: Robot, controller: Controller, cfg: EvalConfig, decisions: int = 2000, warmup: int = 200
+    robot: Robot, controller: Controller, cfg: EvalConfig, decisions: int = 2000, warmup: int = WARMUP_DECISIONS
 ) -> dict[str, float]:
     """p50/p95/p99/mean in microseconds, the decision count, and the CPU share of the timed section."""
     try:
