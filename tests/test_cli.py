@@ -40,12 +40,12 @@ def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
     assert "paper: MPC expert" in out and "MLP (joint_error)" in out and "expert (same episodes)" in out
     assert (tmp_path / "demo.h5").is_file() and list((tmp_path / "checkpoints").glob("*/best*.ckpt"))
     # the expert the demo computed ahead (before its data existed) is the one the callback reads
-    from mpc_clone.core.dataset import validate
-    from mpc_clone.core.evaluation.cache import expert_cache_key
-    from mpc_clone.core.evaluation.config import eval_config_from_header
     import inspect
 
     from mpc_clone.callbacks import ClosedLoopEvalCallback
+    from mpc_clone.core.dataset import validate
+    from mpc_clone.core.evaluation.cache import expert_cache_key
+    from mpc_clone.core.evaluation.config import eval_config_from_header
     from mpc_clone.workflows.demo import FINAL_EVAL, FINAL_EVAL_LATENCY, DemoSettings, final_evaluation
 
     settings = DemoSettings(data=str(tmp_path / "demo.h5"), episodes=12, eval_episodes=4, workers=1)
