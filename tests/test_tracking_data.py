@@ -156,7 +156,7 @@ def test_track_modes_on_reach_are_the_constant_target(paper_robot):
 
 
 @pytest.mark.parametrize(("config", "view"), [("mlp_small", None), ("gru_shallow", "sequence")])
-def test_fit_evaluate_and_export_a_track_mode_policy(circle_data, tmp_path, paper_robot, config, view):
+def test_fit_evaluate_and_export_a_track_mode_policy(circle_data, tmp_path, paper_robot, config, view, capsys):
     from mpc_clone.workflows.train import cli_main, config_path
 
     args = ["fit", "--config", config_path(config), "--data.path", str(circle_data)]
@@ -192,6 +192,14 @@ def test_fit_evaluate_and_export_a_track_mode_policy(circle_data, tmp_path, pape
             argv = ["evaluate", "--policy", policy, "--episodes", "1", "--steps", str(STEPS), "--workers", "1"]
             assert main([*argv, "--latency-decisions", "0", "--out", str(out)]) == 0
             assert json.loads(out.read_text())["task"] == TaskSpec.parse(TASK).to_dict()
+        # certify too; the robustness sweep (reach only) refuses it in one line
+        cert = tmp_path / "cert.json"
+        argv = ["certify", ckpt, "--episodes", "1", "--steps", str(STEPS), "--workers", "1", "--no-mlflow"]
+        assert main([*argv, "--out", str(cert)]) == 0
+        assert json.loads(cert.read_text())["task"]["task"] == TaskSpec.parse(TASK).to_dict()
+        capsys.readouterr()
+        assert main(["robustness", ckpt, "--episodes", "1", "--workers", "1"]) == 2
+        assert "was trained on a moving task (circle" in capsys.readouterr().out
         # DAgger on the task: its round follows the references (stored with the task) and selects on
         # the tracking error of validation episodes of the task
         from rich.console import Console

@@ -62,9 +62,14 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
     from mpc_clone.core.experts import preflight
     from mpc_clone.core.perturbation import perturbation_from_record
     from mpc_clone.core.task import REACH, TaskSpec
-    from mpc_clone.workflows.evaluate import resolve_controller
+    from mpc_clone.workflows.evaluate import policy_task, resolve_controller
 
     t = task or task_of(args)
+    path, uri = options.resolve_policy(args.policy, args.tracking_uri)
+    if task is None and args.task is None and path != "expert":  # certified on the task it was trained for
+        trained = policy_task(path)
+        if not trained.is_reach:
+            t = {**t, "task": trained.to_dict()}
     cfg = EvalConfig(
         episodes=episodes, steps=t["steps"], seed=t["seed"], protocol=t["protocol"], workers=args.workers,
         sampler=t["region"] or "auto", tolerances=(t["tolerance_m"],),
@@ -75,7 +80,6 @@ def resolve(args: argparse.Namespace, episodes: int, task: dict[str, Any] | None
         cfg = replace(cfg, expert=options.expert_from_args(args, actuation=t["actuation"]))
     elif args.expert or args.expert_options or args.expert_option:
         raise InputError("--expert chooses the expert of `certify expert`; a policy's expert is recorded in it")
-    path, uri = options.resolve_policy(args.policy, args.tracking_uri)
     robot, factory, name, spec = resolve_controller(
         path, t["robot"], t["site"], t["actuation"], options.joint_names(t["joints"]), t["non_arm"],
         args.force_robot, args.force_unchecked, t.get("allow_contact"),

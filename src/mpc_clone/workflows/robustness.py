@@ -96,7 +96,7 @@ def resolve_controllers(args: argparse.Namespace, cfg: Any) -> tuple[Any, list[A
     from mpc_clone.core.evaluation.controllers import as_controller
     from mpc_clone.core.experts import preflight
     from mpc_clone.core.robustness import SweepController
-    from mpc_clone.workflows.evaluate import resolve_controller
+    from mpc_clone.workflows.evaluate import policy_task, resolve_controller
 
     if not args.policy and args.no_expert:
         raise InputError("nothing to sweep: give a policy, or leave out --no-expert")
@@ -108,6 +108,12 @@ def resolve_controllers(args: argparse.Namespace, cfg: Any) -> tuple[Any, list[A
     found = []
     for given in args.policy:
         path, uri = options.resolve_policy(given, args.tracking_uri)
+        trained = policy_task(path)
+        if not trained.is_reach:
+            raise InputError(
+                f"{given} was trained on a moving task ({trained.label}); the robustness sweep runs the paper's"
+                " reach task: sweep reach policies (evaluate --perturb scores a tracking policy on one plant)"
+            )
         robot, factory, name, spec = resolve_controller(path, args.robot, *arm, args.force_robot,
                                                         args.force_unchecked, args.allow_contact)  # fmt: skip
         found.append((given, path, uri, robot, factory, name, spec))
