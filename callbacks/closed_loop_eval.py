@@ -44,7 +44,6 @@ from mpc_clone.lightning_modules.module_policy import ModulePolicy, load_checkpo
 PERIODIC_PREFIX = "val/"
 
 
-
 def eval_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str, float]:
     """Flat scalar metrics of an evaluation summary (``eval/success@0.02``, ``eval/paper_success@0.02``, ...)."""
     out = {f"{prefix}success@{k}": v for k, v in summary["success_rate"].items()}

@@ -106,7 +106,6 @@ class DemoSettings:
             self.robot, self.site, options.joint_names(self.joints), self.non_arm, self.allow_contact
         )
 
-
     @property
     def task_spec(self) -> TaskSpec:
         return TaskSpec.parse(self.task)
@@ -145,8 +144,9 @@ TRACKING_EXPERT = {"discretization": "zoh", "q_weight": [2000.0, 20.0], "qn_weig
 
 
 def final_evaluation(s: DemoSettings, robot: Robot) -> tuple[Robot, EvalConfig]:
-    """The robot and episodes of the fit's final evaluation, from the header the data will have
-    (the callback's own builder, with its configs/base.yaml settings: the cache key is the same)."""
+    """The robot and episodes of the fit's final evaluation, built from the data's header (rebuilt from
+    the settings) by the callback's own builder with its configs/base.yaml settings, so that the
+    expert computed ahead has the cache key the callback reads (tests/test_cli.py holds them equal)."""
     from mpc_clone.core.generation import run_expert, run_header
 
     profile = s.profile
