@@ -109,12 +109,13 @@ def write_report(
     out = s.out_dir
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
+    code = provenance.commit()  # before the figures: the report's own files are not "local changes"
     recs = records(s.uri, s.experiment_name, parent)
     parts, b = set(s.parts), s.plan_budget
     figures(recs, parts, b, experts, latency, figdir)
     p = provenance.Provenance(
         command=s.command or "mpc-clone study",
-        commit=provenance.commit(),
+        commit=code,
         machine=provenance.machine(),
         elapsed_s=elapsed,
         segments=segments,
