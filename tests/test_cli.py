@@ -55,7 +55,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
     assert default == FINAL_EVAL_LATENCY
     header = validate(tmp_path / "demo.h5").header
     fitted = eval_config_from_header(header, episodes=4, tolerances=TOLERANCES, **FINAL_EVAL)
-    assert expert_cache_key(*final_evaluation(settings, settings.check())) == expert_cache_key(*fitted)
+    assert expert_cache_key(*final_evaluation(settings)) == expert_cache_key(*fitted)
 
 
 @pytest.mark.slow

@@ -143,16 +143,14 @@ class DemoSettings:
 TRACKING_EXPERT = {"discretization": "zoh", "q_weight": [2000.0, 20.0], "qn_weight": [10000.0, 100.0]}
 
 
-def final_evaluation(s: DemoSettings, robot: Robot) -> tuple[Robot, EvalConfig]:
-    """The robot and episodes of the fit's final evaluation, built from the data's header (rebuilt from
-    the settings) by the callback's own builder with its configs/base.yaml settings, so that the
-    expert computed ahead has the cache key the callback reads (tests/test_cli.py holds them equal)."""
-    from mpc_clone.core.generation import run_expert, run_header
+def final_evaluation(s: DemoSettings) -> tuple[Robot, EvalConfig]:
+    """The robot and episodes of the fit's final evaluation: the callback's own builder on the
+    data's header, with its configs/base.yaml settings, so that the expert computed ahead has the
+    cache key the callback reads (tests/test_cli.py holds them equal)."""
+    from mpc_clone.core.dataset import read_header
 
-    profile = s.profile
-    header = run_header(robot, profile, run_expert(profile, s.expert_spec()), s.seed, s.episodes, (0, 1))
     return eval_config_from_header(
-        header, episodes=s.eval_episodes, steps=FINAL_EVAL["steps"], seed=FINAL_EVAL["seed"],
+        read_header(s.data_path), episodes=s.eval_episodes, steps=FINAL_EVAL["steps"], seed=FINAL_EVAL["seed"],
         protocol=FINAL_EVAL["protocol"], tolerances=TOLERANCES,
     )  # fmt: skip
 
@@ -188,7 +186,7 @@ def run_demo(console: Console, s: DemoSettings) -> dict:
 
     # the final evaluation's expert starts now, in one background process: it fills the core that
     # the fit's set-up and its one thread leave idle; the callback reads its cache at the end
-    with ExpertAhead(*final_evaluation(s, robot), latency_decisions=FINAL_EVAL_LATENCY):
+    with ExpertAhead(*final_evaluation(s), latency_decisions=FINAL_EVAL_LATENCY):
         console.rule("[bold]2/3 fit MLP_Deep (LightningCLI, MLflow)")
         # imported now, beside the expert's process (before the data they kept a core idle)
         import torch

@@ -64,6 +64,14 @@ def _open(path: Path) -> h5py.File:
         raise DatasetError(f"{path} is not a readable HDF5 file ({exc})") from exc
 
 
+def read_header(path: str | Path) -> dict:
+    """The root attributes of one dataset file, checked and decoded as :func:`validate` reads them
+    (its ``header``), without reading the episodes."""
+    p = Path(path)
+    with _open(p) as f:
+        return _header(f, p)
+
+
 def _header(f: h5py.File, path: Path) -> dict:
     if "schema_version" not in f.attrs:
         raise DatasetError(f"{path}: no schema_version attribute: not an mpc-clone dataset")
