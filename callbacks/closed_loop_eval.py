@@ -69,7 +69,8 @@ def tracking_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str
     """A moving task's tracking metrics (the summary's ``tracking`` block; none for reach):
     ``eval/tracking_rmse_m`` (mean over episodes), ``eval/tracking_max_error_m`` (mean) and
     ``..._worst``, ``eval/time_within@<eps>``, ``eval/torque_limit_steps``, ``eval/transient_steps``
-    and, for jump/waypoints, ``eval/settle@<eps>`` (fraction of held segments settled)."""
+    and, for jump/waypoints, ``eval/settle@<eps>`` (fraction of held segments settled) and
+    ``eval/segments`` (the held segments they are counted on)."""
     track = summary.get("tracking")
     if not track:
         return {}
@@ -84,6 +85,8 @@ def tracking_metrics(summary: dict[str, Any], prefix: str = "eval/") -> dict[str
         out[f"{prefix}transient_steps"] = track["transient_steps"]
     out.update({f"{prefix}time_within@{k}": v for k, v in track["time_within"].items()})
     out.update({f"{prefix}settle@{k}": v for k, v in (track.get("settle_rate") or {}).items()})
+    if "segments" in track:  # what the settle rates are counted on
+        out[f"{prefix}segments"] = track["segments"]
     return {k: v for k, v in out.items() if v is not None}
 
 

@@ -33,26 +33,21 @@ def study_in_process(monkeypatch):
     local backend of `generate` (the same profiles, seeds and experts), the trials one after
     another by :func:`run_trial` (what each Tune trial runs). ``state["interrupt_after"] = n``
     makes a Ctrl-C arrive once n trials have finished."""
-    from dataclasses import replace
-
     import torch
 
-    from mpc_clone.core.generation import PROFILE_EXPERTS, PROFILES
     from mpc_clone.workflows.generate import run_generate
     from mpc_clone.workflows.study import data, tune_runner
     from mpc_clone.workflows.study.trials import run_trial
 
     state = {"interrupt_after": None, "ran": []}
 
-    def local_datasets(work, names, budget, robot, address, console, fidelity_expert=None):
+    def local_datasets(work, names, budget, robot, address, console, fidelity_expert=None, task=None):
         paths = {}
         for name in names:
-            profile, dart, field, seed = data.DATASETS[name]
+            profile, episodes, seed, expert = data.dataset_plan(name, budget, fidelity_expert, task)
             out = work / "data" / f"{name}.h5"
-            fidelity = fidelity_expert is not None and name != "paper"
-            run_generate(console, robot, out=out, episodes=int(getattr(budget, field)), seed=seed, workers=1,
-                         resume=out.exists(), profile=replace(PROFILES[profile], dart_noise=dart),
-                         expert=fidelity_expert if fidelity else PROFILE_EXPERTS[profile])  # fmt: skip
+            run_generate(console, robot, out=out, episodes=episodes, seed=seed, workers=1, resume=out.exists(),
+                         profile=profile, expert=expert)  # fmt: skip
             paths[name] = str(out)
         return paths
 
@@ -236,3 +231,64 @@ def test_a_trial_child_run_is_left_for_the_runner_to_mark_done(tmp_path):
     assert run.data.metrics["test/mse"] == 1.5 and run.data.params["rows"] == "10"
     assert run.data.tags[tr.KEY] == spec["key"] and run.data.tags["mlflow.parentRunId"] == parent
     assert tr.DONE not in run.data.tags and tr.finished_run(uri, "e", parent, spec["key"]) is None
+
+
+def test_a_tracking_study_clones_beside_its_expert_on_the_moving_task(study_in_process, tmp_path):
+    """``--task circle``: the task's data (its references, the tracking expert), a joint_track trial
+    evaluated on the task beside the expert on the same episodes, the report's tracking section
+    and figure, and none of the paper's tables."""
+    from mpc_clone.core.dataset import read_header
+
+    budget = {"track_episodes": 3, "track_epochs": 1, "eval_track": 2, "eval_small": 2}
+    args = [
+        "study", "--task", "circle", "--configs", "mlp_deep", "--runs", "1", "--out", str(tmp_path / "docs"),
+        "--work", str(tmp_path / "work"), "--experiment", "track", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db",
+        *[a for k, v in budget.items() for a in (f"--budget.{k.replace('_', '-')}", str(v))],
+    ]  # fmt: skip
+    assert main(args) == 0
+    header = read_header(str(tmp_path / "work" / "data" / "track.h5"))
+    assert json.loads(header["task"])["kind"] == "circle" and '"discretization": "zoh"' in header["expert_params"]
+    _, runs = _children(tmp_path, "track")
+    (run,) = runs
+    assert run.data.tags["study_key"] == "track/mlp_deep/joint_track/s0" and run.data.tags["task"] == "circle"
+    assert run.data.tags["observation"] == "joint_track"
+    assert {"eval/tracking_rmse_m", "eval/tracking_max_error_m", "eval/time_within0.01"} <= set(run.data.metrics)
+    text = (tmp_path / "docs" / "RESULTS.md").read_text()
+    assert text.startswith("# Results: the tracking study, circle") and "## Tracking: circle" in text
+    assert "| MPC expert (the labeller) | — |" in text and "| MLP_Deep | 1 |" in text
+    assert "## Table" not in text and "## Deviations" not in text
+    assert (tmp_path / "docs" / "figures" / "tracking.png").is_file()
+
+
+def test_tracking_study_settings_and_its_trials(tmp_path):
+    """A moving task's study: its part and configs by default, its own work, report and
+    experiment; the paper's parts refused with it, its part refused without it; its trials."""
+    from pathlib import Path
+
+    from mpc_clone.core.errors import InputError
+    from mpc_clone.workflows.study import plan
+    from mpc_clone.workflows.study.settings import QUICK, TRACK_CONFIGS, StudySettings
+
+    s = StudySettings(task="circle:radius=0.08", quick=True, budget=QUICK, work=str(tmp_path))
+    assert s.parts == ("tracking",) and s.configs == TRACK_CONFIGS and s.tracking
+    assert StudySettings(task="circle").out_dir == Path("docs/tracking/circle")
+    assert StudySettings(task="circle").work_dir.name == "study-circle"
+    assert StudySettings(task="spline", quick=True).experiment_name == "study-spline-quick"
+    assert StudySettings.from_json(s.to_json()).task == "circle:radius=0.08"  # --resume keeps the task
+    with pytest.raises(InputError, match="moving task's study has the part tracking only"):
+        StudySettings(task="circle", parts=("architectures",))
+    with pytest.raises(InputError, match="--parts tracking needs a moving --task"):
+        StudySettings(parts=("tracking",))
+    with pytest.raises(InputError, match="--task: kind must be one of"):
+        StudySettings(task="square")
+    specs = {t["key"]: t for t in plan.independent(s, {"track": "/d/track"}, "p0", {})}
+    assert sorted(specs) == [f"track/{m}/joint_track/s{r}" for m in sorted(TRACK_CONFIGS) for r in (0, 1)]
+    mlp, gru = specs["track/mlp_deep/joint_track/s0"], specs["track/gru_deep/joint_track/s1"]
+    assert mlp["epochs"] == QUICK.track_epochs and mlp["batch_size"] == 512 and gru["batch_size"] is None
+    assert mlp["eval_episodes"] == QUICK.eval_track and mlp["data"] == "/d/track" and mlp["tags"]["task"] == "circle"
+    assert plan.dependent(s, {"track": "/d/track"}, "p0") == []
+    from mpc_clone.workflows.study.trials import fit_args
+
+    args = fit_args(mlp | {"work": str(tmp_path), "uri": s.uri, "experiment": "e", "parent": "p0"})
+    assert args[args.index("--model.init_args.optimizer.init_args.lr") + 1] == "0.003"
+    assert args[args.index("--data.observation") + 1] == "joint_track"

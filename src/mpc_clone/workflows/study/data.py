@@ -18,23 +18,46 @@ DATASETS = {
     # fidelity: coverage episodes of the plain expert, and with DART noise (sigma 1, the measured best)
     "coverage": ("coverage", 0.0, "coverage_episodes", 0),
     "dart": ("coverage", 1.0, "coverage_episodes", 0),
+    # tracking (``--task``): the task's references, the tracking expert, DART sigma 1 (README "Moving references")
+    "track": ("coverage", 1.0, "track_episodes", 0),
 }
 
 
+def tracking_expert():
+    """The expert of a moving task's data: the linear MPC with the exact hold and stiffer weights
+    (the demo's ``TRACKING_EXPERT``: Euler lags a moving reference)."""
+    from mpc_clone.core.experts.registry import expert_spec
+    from mpc_clone.workflows.demo import TRACKING_EXPERT
+
+    return expert_spec("linear", TRACKING_EXPERT, linear=PROFILE_EXPERTS["coverage"])
+
+
+def dataset_plan(name: str, budget, fidelity_expert=None, task=None):
+    """The profile, episodes, seed and expert of the study's dataset ``name``: the fidelity
+    datasets (``coverage``, ``dart``) with ``fidelity_expert`` (the coverage profile's linear expert
+    when ``None``), ``track`` on ``task`` with :func:`tracking_expert`."""
+    profile_name, dart, field, seed = DATASETS[name]
+    profile = replace(PROFILES[profile_name], dart_noise=dart)
+    expert = PROFILE_EXPERTS[profile_name]
+    if name == "track":
+        profile, expert = replace(profile, task=task), tracking_expert()
+    elif fidelity_expert is not None and name != "paper":
+        expert = fidelity_expert
+    return profile, int(getattr(budget, field)), seed, expert
+
+
 def make_datasets(
-    work: Path, names: list[str], budget, robot: Robot, address: str | None, console: Console, fidelity_expert=None
-):
-    """Generate (or complete: always resumable) the datasets ``names`` under ``work/data``; the
-    fidelity datasets (``coverage``, ``dart``) with ``fidelity_expert`` (the coverage profile's
-    linear expert when ``None``)."""
+    work: Path, names: list[str], budget, robot: Robot, address: str | None, console: Console, fidelity_expert=None,
+    task=None,
+):  # fmt: skip
+    """Generate (or complete: always resumable) the datasets ``names`` under ``work/data``
+    (:func:`dataset_plan`)."""
     paths = {}
     for name in names:
-        profile_name, dart, field, seed = DATASETS[name]
         out = work / "data" / name
-        profile = replace(PROFILES[profile_name], dart_noise=dart)
-        episodes = int(getattr(budget, field))
-        expert = fidelity_expert if fidelity_expert is not None and name != "paper" else PROFILE_EXPERTS[profile_name]
-        console.print(f"[bold]data[/] {name}: {episodes} {profile_name} episodes{' (DART 1.0)' if dart else ''}")
+        profile, episodes, seed, expert = dataset_plan(name, budget, fidelity_expert, task)
+        what = (f" ({profile.task.label})" if name == "track" else "") + (" (DART 1.0)" if profile.dart_noise else "")
+        console.print(f"[bold]data[/] {name}: {episodes} {profile.name} episodes{what}")
         run_generate_ray(
             console, robot, out=out, episodes=episodes, seed=seed, resume=out.exists(), profile=profile,
             expert=expert, address=address,

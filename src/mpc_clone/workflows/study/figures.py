@@ -114,3 +114,19 @@ def label_efficiency(path: Path, series: dict[str, list[tuple[float, float, floa
     axes[1].legend(fontsize=8)
     fig.suptitle("Label efficiency: BC vs DART vs DAgger vs the composed Cartesian-goal policy")
     return _save(fig, path)
+
+
+def tracking(path: Path, rows: list[tuple[str, float, float, float, float]], title: str) -> Path:
+    """The tracking study: RMSE and maximum error (mm) per controller, ``(label, rmse, std, max,
+    std)``, mean ± std over runs."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 4))
+    x = np.arange(len(rows))
+    for j, (name, col) in enumerate((("RMSE", 1), ("max error", 3))):
+        ax.bar(x + (j - 0.5) * 0.38, [r[col] for r in rows], 0.38, yerr=[r[col + 1] for r in rows], capsize=3,
+               label=name)  # fmt: skip
+    ax.set_xticks(x, [r[0] for r in rows], rotation=20, ha="right")
+    ax.set_ylabel("end-effector error after the transient, mm")
+    ax.set_title(title)
+    ax.legend()
+    return _save(fig, path)

@@ -5,7 +5,8 @@ row of Table II, of the observation sweep and of Fig. 8) appears once.
 Paper setting (Tables I-III, Figs. 5, 7, 8, 9): the paper-profile data (q = 0 starts, stop at
 2 cm, bias actuation, N*m labels), the paper's Cartesian input, the paper's noise and validation-
 loss checkpoint, evaluated on the paper protocol. Fidelity: coverage data, computed-torque plant,
-the measured recipe (configs/base.yaml).
+the measured recipe (configs/base.yaml). Tracking (``--task``): the task's data, the reference and
+its preview as input (``joint_track``), the tracking recipe (:data:`TRACK_LR`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ from mpc_clone.workflows.study.baselines import BASELINES
 from mpc_clone.workflows.study.settings import ARCHITECTURES, HEADLINE, Budget, StudySettings
 
 OBS_SWEEP = ("cartesian_error", "joint_target", "joint_error")
+# the tracking recipe measured on circle and spline (README "Moving references"): configs/base.yaml
+# (cosine decay, checkpoint by closed loop on the validation seed) with batch 512 and lr 0.003
+TRACK_BATCH, TRACK_LR = 512, 0.003
 
 
 def _common(s: StudySettings, parent: str) -> dict[str, Any]:
@@ -62,6 +66,9 @@ def _sk(s: StudySettings, b: Budget, model: str, seed: int, **kw) -> dict[str, A
 
 def independent(s: StudySettings, data: dict[str, str], parent: str, fidelity_sizes: dict[str, int]) -> list[dict]:
     """Phase 1: every trial that needs only the data."""
+    if s.tracking:
+        b = s.plan_budget
+        return _unique([_track(s, b, m, seed, data["track"]) for m in s.configs for seed in range(s.n_runs)], parent, s)
     b, runs = s.plan_budget, s.n_runs
     paper = data.get("paper")
     specs: list[dict[str, Any]] = []
@@ -147,6 +154,11 @@ def independent(s: StudySettings, data: dict[str, str], parent: str, fidelity_si
             for frac in b.fidelity_fractions:
                 specs.append(_fid(s, b, method, data[name], obs, frac, fidelity_sizes[name]))
         specs.append(_fid(s, b, "bc", data["coverage"], "cartesian_error", 1.0, fidelity_sizes["coverage"]))
+    return _unique(specs, parent, s)
+
+
+def _unique(specs: list[dict[str, Any]], parent: str, s: StudySettings) -> list[dict[str, Any]]:
+    """One trial per key, with the common fields, longest first."""
     common = _common(s, parent)
     unique: dict[str, dict] = {}
     for spec in specs:
@@ -184,9 +196,30 @@ def _fid(s: StudySettings, b: Budget, method: str, data: str, obs: str, frac: fl
     }
 
 
+def _track(s: StudySettings, b: Budget, model: str, seed: int, data: str) -> dict[str, Any]:
+    """A tracking trial: ``model`` on the task's data, evaluated on the task beside its expert."""
+    gru = model.startswith("gru")
+    return {
+        "key": f"track/{model}/joint_track/s{seed}",
+        "part": "tracking",
+        "kind": "lightning",
+        "model": model,
+        "recipe": "track",
+        "seed": seed,
+        "observation": "joint_track",
+        "data": data,
+        "epochs": b.gru_epochs if gru else b.track_epochs,
+        "batch_size": None if gru else TRACK_BATCH,  # sequence batches stay 16 episodes
+        "extra_args": ["--model.init_args.optimizer.init_args.lr", str(TRACK_LR)],
+        "eval_episodes": b.eval_track,
+        "periodic_episodes": min(50, b.eval_small),
+        "tags": {"config": model, "seed": seed, "task": s.task_spec.kind},
+    }
+
+
 def dependent(s: StudySettings, data: dict[str, str], parent: str) -> list[dict]:
     """Phase 2: DAgger from the BC cartesian_error policy; the composed policy from the DART joint_error one."""
-    if "fidelity" not in s.parts:
+    if "fidelity" not in s.parts or s.tracking:
         return []
     b = s.plan_budget
     common = _common(s, parent)

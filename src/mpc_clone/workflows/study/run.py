@@ -36,6 +36,8 @@ def _load_state(s: StudySettings) -> tuple[StudySettings, dict[str, Any] | None]
 
 
 def _needed_data(s: StudySettings) -> list[str]:
+    if s.tracking:
+        return ["track"]
     names = []
     if set(s.parts) - {"fidelity"}:
         names.append("paper")
@@ -49,22 +51,25 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
     trials), each a child run; returns ``{data name: {episodes: summary}}``."""
     from mpc_clone.callbacks.closed_loop_eval import eval_metrics
     from mpc_clone.core.dataset import validate
-    from mpc_clone.core.evaluation import EvalConfig, evaluate_expert_cached
-    from mpc_clone.core.experts.registry import expert_spec_from_header
-    from mpc_clone.core.robot import Robot
+    from mpc_clone.core.evaluation import evaluate_expert_cached
+    from mpc_clone.core.evaluation.config import TOLERANCES, eval_config_from_header
     from mpc_clone.ray_backend import cluster_cpus
 
     b = s.plan_budget
-    sets = {"paper": sorted({b.eval_big, b.eval_small, 1}), "coverage": [b.eval_fidelity, 1]}
+    sets = {"paper": sorted({b.eval_big, b.eval_small, 1}), "coverage": [b.eval_fidelity, 1], "track": [b.eval_track]}
     out: dict[str, dict] = {}
     for name, sizes in sets.items():
         if name not in data:
             continue
         header = validate(data[name]).header
-        robot, spec = Robot.from_header(header), expert_spec_from_header(header)
         out[name] = {}
         for n in sizes:
-            cfg = EvalConfig(episodes=n, seed=0, protocol="paper", expert=spec, workers=min(2, cluster_cpus()))
+            # the closed-loop callback's final evaluation (configs/base.yaml): its cache entry
+            robot, cfg = eval_config_from_header(
+                header, episodes=n, steps=150, seed=0, protocol="paper", tolerances=TOLERANCES,
+                workers=min(2, cluster_cpus()),
+            )  # fmt: skip
+            spec = cfg.expert
             with console.status(f"expert: {n} episodes ({name} plant, cached after the first time)"):
                 full = evaluate_expert_cached(robot, cfg)
             summary = {k: v for k, v in full.items() if k != "per_episode"}  # paper_success_rate included
@@ -146,7 +151,8 @@ def run_study(s: StudySettings, console: Console) -> dict[str, Any]:
     cpus = cluster_cpus()
     limit = s.max_concurrent or (min(cpus, 4) if s.uri.startswith("sqlite") else cpus)
     if state is None:
-        params = {"parts": ",".join(s.parts), "runs": s.n_runs, "quick": s.quick, "work": str(work)}
+        params = {"parts": ",".join(s.parts), "runs": s.n_runs, "quick": s.quick, "work": str(work),
+                  "task": s.task_spec.label}  # fmt: skip
         parent = tr.create_parent(s.uri, s.experiment_name, "study" + ("-quick" if s.quick else ""), params)
         state = {"parent_run_id": parent, "started": t0, "settings": json.loads(s.to_json()), "elapsed_s": 0.0}
     else:
@@ -182,7 +188,9 @@ def _run(s: StudySettings, state: dict[str, Any], parent: str, limit: int, t0: f
 
     work = s.work_dir
     try:  # the wall time of every segment of a killed, crashed or resumed study adds up in study.json
-        data = make_datasets(work, _needed_data(s), s.plan_budget, Robot(), s.address, console, s.fidelity_spec())
+        data = make_datasets(
+            work, _needed_data(s), s.plan_budget, Robot(), s.address, console, s.fidelity_spec(), s.task_spec
+        )
         experts = _expert_runs(s, data, parent, console)
         sizes = _train_sizes(data) if "fidelity" in s.parts else {}
         failed: list[str] = []

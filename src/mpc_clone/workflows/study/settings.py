@@ -10,6 +10,9 @@ from typing import Any
 from mpc_clone.core.errors import InputError
 
 PARTS = ("baselines", "loss", "architectures", "scale", "online", "latency", "fidelity")
+# the study of a moving task (``--task``): its one part, and the configs it trains by default
+TRACKING_PARTS = ("tracking",)
+TRACK_CONFIGS = ("mlp_deep", "win5_mlp_deep", "gru_deep")
 # the paper's Table III: the 12 configs shipped in configs/
 ARCHITECTURES = (
     "mlp_small",
@@ -55,6 +58,11 @@ class Budget:
         compose_ik_samples: IK solutions the composed policy's learned IK trains on.
         compose_ik_epochs: its epochs.
         latency_decisions: decisions timed per implementation (Fig. 9).
+        track_episodes: episodes of the tracking part's data (``--task``: the task's references,
+            the tracking expert, DART sigma 1).
+        track_epochs: epochs of the tracking recipe for the flat and window views (the GRUs take
+            ``gru_epochs``).
+        eval_track: closed-loop episodes of every tracking policy and of its expert (report seed 0).
     """
 
     paper_episodes: int = 1715
@@ -78,6 +86,9 @@ class Budget:
     compose_ik_samples: int = 10_000
     compose_ik_epochs: int = 40
     latency_decisions: int = 3_000
+    track_episodes: int = 600
+    track_epochs: int = 30
+    eval_track: int = 1000
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -112,6 +123,9 @@ QUICK = Budget(
     compose_ik_samples=600,
     compose_ik_epochs=4,
     latency_decisions=400,
+    track_episodes=30,
+    track_epochs=2,
+    eval_track=20,
 )
 
 
@@ -120,7 +134,8 @@ class StudySettings:
     """The settings of mpc-clone study: flags, and keys of a --config YAML file.
 
     Args:
-        parts: the parts to run (:data:`PARTS`).
+        parts: the parts to run (:data:`PARTS`; with a moving ``task``, :data:`TRACKING_PARTS`, its
+            default).
         quick: the smoke budget (:data:`QUICK`) instead of the full one.
         runs: runs (seeds) per config; the paper's 5 by default (2 with ``quick``).
         out: where RESULTS.md and figures/ are written (default ``docs``, the committed report; with
@@ -131,13 +146,18 @@ class StudySettings:
         experiment: MLflow experiment.
         tracking_uri: MLflow store (absolute; a relative sqlite path is made absolute).
         max_concurrent: trials at once (default: the cluster's CPUs; at most 4 on a SQLite store).
-        configs: subset of the Table III configs (default: all 12).
+        configs: subset of the Table III configs (default: all 12; with a moving ``task``, the
+            three of :data:`TRACK_CONFIGS`).
         budget: an explicit budget (``--budget.FIELD VALUE`` or a ``budget:`` mapping in ``--config``;
             fields not given keep the full study's values); overrides ``quick``.
         fidelity_expert: the expert of the fidelity part's data (plain and DART), as ``generate
             --expert``: ``linear`` (the default), ``nmpc`` or ``package.module:factory``; its trials,
             their expert runs and DAgger's oracle take it from the data.
         fidelity_expert_options: its settings, as ``--expert-options``.
+        task: a moving task (``--task`` of ``generate``: ``circle``, ``spline``, ``jump``, ``waypoints``,
+            ``figure8``, with parameters): the tracking study instead of the paper's (which is the
+            reach task: its tables compare with the paper's reach numbers). Its data, trials and
+            report are the task's own (default work ``data/study-KIND``, report ``docs/tracking/KIND``).
         command: the command line, for the report.
     """
 
@@ -155,11 +175,25 @@ class StudySettings:
     budget: Budget | None = None
     fidelity_expert: str = "linear"
     fidelity_expert_options: dict[str, Any] = field(default_factory=dict)
+    task: str | None = None
     command: str = ""
 
     def __post_init__(self) -> None:
-        bad = [p for p in self.parts if p not in PARTS]
+        moving = not self.task_spec.is_reach  # a bad --task fails here, in one line
+        if moving and tuple(self.parts) == PARTS:  # the defaults of a tracking study
+            self.parts = TRACKING_PARTS
+        if moving and tuple(self.configs) == ARCHITECTURES:
+            self.configs = TRACK_CONFIGS
+        allowed = TRACKING_PARTS if moving else PARTS
+        bad = [p for p in self.parts if p not in allowed]
         if bad or not self.parts:
+            if moving:
+                raise InputError(
+                    f"--task {self.task}: a moving task's study has the part {','.join(TRACKING_PARTS)} only (the"
+                    f" paper's parts compare with its reach numbers); got {','.join(bad) or 'nothing'}"
+                )
+            if set(bad) <= set(TRACKING_PARTS):
+                raise InputError(f"--parts {','.join(bad)} needs a moving --task (e.g. --task circle)")
             raise InputError(f"--parts must be a comma-separated subset of {','.join(PARTS)}; got {bad or 'nothing'}")
         unknown = [c for c in self.configs if c not in ARCHITECTURES]
         if unknown:
@@ -178,6 +212,17 @@ class StudySettings:
         return expert_spec(self.fidelity_expert, self.fidelity_expert_options, linear=PROFILE_EXPERTS["coverage"])
 
     @property
+    def task_spec(self):
+        from mpc_clone.core.task import TaskSpec
+
+        return TaskSpec.parse(self.task)
+
+    @property
+    def tracking(self) -> bool:
+        """A moving task's study (its part and report instead of the paper's)."""
+        return not self.task_spec.is_reach
+
+    @property
     def n_runs(self) -> int:
         return self.runs if self.runs is not None else (2 if self.quick else 5)
 
@@ -187,18 +232,21 @@ class StudySettings:
 
     @property
     def work_dir(self) -> Path:
-        default = "data/study-quick" if self.quick else "data/study"
+        default = "data/study" + (f"-{self.task_spec.kind}" if self.tracking else "") + ("-quick" if self.quick else "")
         return Path(self.work or default).resolve()
 
     @property
     def out_dir(self) -> Path:
         if self.out:
             return Path(self.out)
-        return self.work_dir / "report" if self.quick else Path("docs")
+        if self.quick:
+            return self.work_dir / "report"
+        return Path("docs") / "tracking" / self.task_spec.kind if self.tracking else Path("docs")
 
     @property
     def experiment_name(self) -> str:
-        return self.experiment or ("study-quick" if self.quick else "study")
+        name = "study" + (f"-{self.task_spec.kind}" if self.tracking else "")
+        return self.experiment or (name + ("-quick" if self.quick else ""))
 
     @property
     def uri(self) -> str:

@@ -23,7 +23,8 @@ from typing import Any
 from mpc_clone import tracking as tr
 
 # MLflow metrics a trial reports back to Tune (and the report reads from MLflow)
-REPORTED = ("test/mse", "test/mae", "eval/success0.02", "eval/first_passage0.02", "eval/mean_final_error_m")
+REPORTED = ("test/mse", "test/mae", "eval/success0.02", "eval/first_passage0.02", "eval/mean_final_error_m",
+            "eval/tracking_rmse_m", "eval/tracking_max_error_m")  # fmt: skip
 
 
 def _threads(cpus: int) -> None:
@@ -70,7 +71,7 @@ def fit_args(spec: dict[str, Any]) -> list[str]:
     configs = [config_path(spec["model"])]
     if spec["recipe"] in ("paper", "study"):
         configs.append(config_path("recipes/paper"))
-    base = spec["recipe"] == "base"  # selection by closed loop on the validation seed
+    base = spec["recipe"] in ("base", "track")  # selection by closed loop on the validation seed
     return fit_command(
         configs,
         spec["data"],

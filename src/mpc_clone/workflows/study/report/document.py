@@ -11,9 +11,23 @@ from rich.console import Console
 
 from mpc_clone.workflows.study import figures as fg
 from mpc_clone.workflows.study.collect import Record, records
-from mpc_clone.workflows.study.report import fidelity, fig5, fig8, fig9, headline, provenance, table1, table2, table3
-from mpc_clone.workflows.study.report.notes import LEFT_OUT, NOTES, READING
+from mpc_clone.workflows.study.report import (
+    fidelity,
+    fig5,
+    fig8,
+    fig9,
+    headline,
+    provenance,
+    table1,
+    table2,
+    table3,
+    tracking,
+)
+from mpc_clone.workflows.study.report.notes import LEFT_OUT, NOTES, READING, TRACKING_READING
 from mpc_clone.workflows.study.settings import Budget, StudySettings
+
+# the budget fields a tracking study uses (its report's head states these only)
+TRACKING_BUDGET = ("track_episodes", "track_epochs", "gru_epochs", "eval_track", "eval_small")
 
 
 def sections(
@@ -22,9 +36,14 @@ def sections(
     b: Budget,
     experts: dict[str, dict[int, dict[str, Any]]],
     latency: dict[str, Any] | None,
+    task: str = "reach",
+    configs: tuple[str, ...] = (),
 ) -> list[str]:
-    """The Markdown of every section the parts ask for, in the report's order."""
+    """The Markdown of every section the parts ask for, in the report's order (``task`` and
+    ``configs``: the tracking part's)."""
     out = []
+    if "tracking" in parts:
+        out.append(tracking.markdown(recs, experts.get("track", {}).get(b.eval_track), b, task, configs))
     if "baselines" in parts:
         out.append(table1.markdown(recs))
     if "loss" in parts:
@@ -49,8 +68,12 @@ def figures(
     experts: dict[str, dict[int, dict[str, Any]]],
     latency: dict[str, Any] | None,
     figdir: Path,
+    task: str = "reach",
+    configs: tuple[str, ...] = (),
 ) -> None:
     """The PNGs the sections link to."""
+    if "tracking" in parts and (rows := tracking.bars(recs, experts.get("track", {}).get(b.eval_track), configs)):
+        fg.tracking(figdir / "tracking.png", rows, f"Tracking {task}: clones beside their expert, same episodes")
     if parts & {"architectures", "online", "loss"}:
         bars = table3.fig7(recs)
         if bars["labels"]:
@@ -87,10 +110,16 @@ def render(
     b: Budget,
     experts: dict[str, dict[int, dict[str, Any]]],
     latency: dict[str, Any] | None,
+    configs: tuple[str, ...] = (),
 ) -> str:
-    """RESULTS.md: the head, how to read it, the sections, the closing notes."""
-    body = sections(recs, parts, b, experts, latency)
-    return "\n\n".join([*provenance.header(p, recs), READING.strip(), *body, LEFT_OUT.strip(), NOTES.strip()]) + "\n"
+    """RESULTS.md: the head, how to read it, the sections, the closing notes (a tracking study's:
+    no deviations from the paper, which has no moving task)."""
+    body = sections(recs, parts, b, experts, latency, p.task, configs)
+    if "tracking" in parts:
+        prose = [TRACKING_READING.strip(), *body]
+    else:
+        prose = [READING.strip(), *body, LEFT_OUT.strip()]
+    return "\n\n".join([*provenance.header(p, recs), *prose, NOTES.strip()]) + "\n"
 
 
 def write_report(
@@ -112,7 +141,8 @@ def write_report(
     code = provenance.commit()  # before the figures: the report's own files are not "local changes"
     recs = records(s.uri, s.experiment_name, parent)
     parts, b = set(s.parts), s.plan_budget
-    figures(recs, parts, b, experts, latency, figdir)
+    task = s.task_spec.label
+    figures(recs, parts, b, experts, latency, figdir, task, tuple(s.configs))
     p = provenance.Provenance(
         command=s.command or "mpc-clone study",
         commit=code,
@@ -126,11 +156,12 @@ def write_report(
         parent=parent,
         uri=s.uri,
         data=dict(data),
-        budget=dict(b.__dict__),
+        budget={k: v for k, v in b.__dict__.items() if k in TRACKING_BUDGET} if s.tracking else dict(b.__dict__),
         concurrent=concurrent or os.cpu_count() or 1,
         failed=tuple(failed),
+        task=task,
     )
-    text = render(p, recs, parts, b, experts, latency)
+    text = render(p, recs, parts, b, experts, latency, tuple(s.configs))
     (out / "RESULTS.md").write_text(text)
     console.print(f"wrote {out / 'RESULTS.md'} and {len(list(figdir.glob('*.png')))} figures in {figdir}")
     return text

@@ -9,6 +9,14 @@ Offline metrics (test MSE and MAE: not rates) are the mean over runs ± the 95 %
 ± the standard deviation over runs (Tables II and III, Figs. 5 and 7).
 """
 
+TRACKING_READING = """**How to read the numbers.** A tracking study follows one moving task (`--task`), which the paper
+has not: there are no paper numbers to stand beside. Every clone is measured against the expert that labelled its data,
+on the same references, starts and plant. Errors are of the end effector from the reference after the lead-in
+(mean over episodes); the spread over runs (training seeds on the same data and episodes) is the standard deviation
+and the lowest–highest run, not an interval over episodes. Rates (the settle rate of held tasks) pool the
+segments of all runs, with the two-sided 95 % Wilson interval.
+"""
+
 LEFT_OUT = """## Deviations from the paper's protocol, and what is left out
 
 * **Splits**: by episode everywhere (the paper split Table I's rows inside episodes, SPEC 5.12), seeded and the same

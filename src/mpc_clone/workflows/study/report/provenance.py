@@ -16,7 +16,7 @@ from mpc_clone.workflows.study.collect import Record
 
 DEFAULT_RUNS = 5  # the study's default --runs (the paper's five runs per config)
 # the trials whose number grows with --runs (Tables I-III)
-RUN_PROPORTIONAL = ("arch", "loss", "baseline")
+RUN_PROPORTIONAL = ("arch", "loss", "baseline", "track")
 
 
 def machine() -> str:
@@ -72,6 +72,7 @@ class Provenance:
     budget: dict[str, Any]
     concurrent: int
     failed: tuple[str, ...] = ()
+    task: str = "reach"  # a moving task: the tracking study
 
 
 def _seconds(recs: list[Record], groups: tuple[str, ...] | None = None) -> float:
@@ -84,8 +85,9 @@ def _seconds(recs: list[Record], groups: tuple[str, ...] | None = None) -> float
 
 def header(p: Provenance, recs: list[Record]) -> list[str]:
     """The report's head paragraphs."""
+    title = "the paper's study, regenerated" if p.task == "reach" else f"the tracking study, {p.task}"
     head = [
-        "# Results: the paper's study, regenerated",
+        f"# Results: {title}",
         "",
         f"Written by `{p.command}` (code at commit {p.commit}) on {p.machine}.",
         "",
@@ -106,7 +108,8 @@ def header(p: Provenance, recs: list[Record]) -> list[str]:
         extra = scaled * (DEFAULT_RUNS / p.runs - 1) / max(1, p.concurrent) / 60
         head += [
             f"Trials took {_seconds(recs) / 60:.0f} CPU-minutes in all. With the default `--runs {DEFAULT_RUNS}`, the"
-            f" run-proportional trials (Tables I-III: {scaled / 60:.0f} CPU-minutes here) grow by"
+            f" run-proportional trials ({'Tables I-III' if p.task == 'reach' else 'every trial'}:"
+            f" {scaled / 60:.0f} CPU-minutes here) grow by"
             f" {DEFAULT_RUNS}/{p.runs}: about {p.elapsed_s / 60 + extra:.0f} min of wall time on this machine"
             " (measured per-trial times, extrapolated)."
         ]
