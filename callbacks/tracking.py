@@ -39,6 +39,7 @@ from mpc_clone.tracking import (
     client_for,
     default_tracking_uri,
     ensure_experiment,
+    retry,
     tag_model_training,
 )
 
@@ -318,7 +319,7 @@ class MLflowSaveConfigCallback(SaveConfigCallback):
         hp = dict(pl_module.hparams)
         dm = trainer.datamodule
         if stage == "fit" and getattr(dm, "info", None) is not None:
-            client.log_inputs(run_id, datasets=[dataset_input(dm)])
+            retry(client.log_inputs, run_id, datasets=[dataset_input(dm)])  # trials at once: the same row
         tags = {
             # the architecture (the injected net's class: MLP, GRUNet); the view tells flat from window
             "model": getattr(pl_module, "arch", type(pl_module).__name__),

@@ -95,3 +95,32 @@ def test_run_tags_are_strings_as_a_tracking_servers_rest_api_needs(uri):
         RunTag(key, value).to_proto()  # what the REST store sends (raised TypeError for an int)
     with pytest.raises(TypeError):
         RunTag("seed", 0).to_proto()
+
+
+def test_retry_waits_out_a_lock_and_a_row_another_process_created_but_nothing_else(monkeypatch):
+    """Two study trials on the same data log the same dataset input at the same moment: SQLite's
+    unique constraint fails for one of them, whose retry then finds and links the row."""
+    import pytest
+
+    from mpc_clone import tracking as tr
+
+    monkeypatch.setattr(tr.time, "sleep", lambda s: None)
+    for message in ("database is locked", "(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.digest"):
+        calls = []
+
+        def flaky(x, message=message, calls=calls):
+            calls.append(x)
+            if len(calls) == 1:
+                raise RuntimeError(message)
+            return x * 2
+
+        assert tr.retry(flaky, 21) == 42 and calls == [21, 21]
+    calls = []
+
+    def broken():
+        calls.append(1)
+        raise ValueError("no such run")
+
+    with pytest.raises(ValueError, match="no such run"):
+        tr.retry(broken)
+    assert calls == [1]  # not retried

@@ -73,12 +73,15 @@ def client_for(uri: str):
 
 
 def retry(fn, *args, attempts: int = 8, **kwargs):
-    """``fn(*args, **kwargs)``, retried with jittered back-off while SQLite reports a lock."""
+    """``fn(*args, **kwargs)``, retried with jittered back-off while SQLite reports a lock, or a
+    unique row that another process created at the same moment (two study trials logging the same
+    dataset as their input: the retry finds the row and links it)."""
     for i in range(attempts):
         try:
             return fn(*args, **kwargs)
-        except Exception as exc:  # MlflowException wraps sqlalchemy's OperationalError
-            if "locked" not in str(exc).lower() or i == attempts - 1:
+        except Exception as exc:  # MlflowException wraps sqlalchemy's OperationalError and IntegrityError
+            text = str(exc).lower()
+            if ("locked" not in text and "unique constraint failed" not in text) or i == attempts - 1:
                 raise
             time.sleep(0.2 * (2**i) * (0.5 + random.random()))
     return None
