@@ -454,3 +454,71 @@ def test_records_from_the_study_runs(monkeypatch):
     assert dagger.episodes is None and dagger.texts == {"study/dagger_curve.json": "[]"}
     # the evaluation JSON is read only where the metric is missing, never for a run without closed loop
     assert sorted(asked) == [("r2", "eval/policy.json"), ("r3", "study/dagger_curve.json"), ("r6", "eval/policy.json")]
+
+
+def _track_expert(segments: int | None = None) -> dict:
+    track = {
+        "transient_steps": 0 if segments else 50,
+        "rmse_m": {"mean": 0.004},
+        "max_error_m": {"mean": 0.006},
+        "time_within": {"0.005": 0.8, "0.01": 1.0},
+        "torque_limit_steps": 2,
+    }
+    if segments:
+        track |= {"segments": segments, "settle_rate": {"0.01": 0.9}}
+    return {"episodes": 10, "tracking": track}
+
+
+def _track_rec(model: str, seed: int, rmse: float, mx: float, settle: float | None = None, segments: int = 20):
+    metrics = {
+        "eval/tracking_rmse_m": rmse,
+        "eval/tracking_max_error_m": mx,
+        "eval/time_within0.005": 0.5,
+        "eval/time_within0.01": 0.9,
+        "eval/torque_limit_steps": float(seed),
+        "eval/cost_ratio_median": 1.01,
+    }
+    if settle is not None:
+        metrics |= {"eval/settle0.01": settle, "eval/segments": float(segments)}
+    return rec(f"track/{model}/joint_track/s{seed}", metrics, 10)
+
+
+def test_tracking_rows_ratios_to_the_expert_and_settle_rates_pooled_over_segments():
+    from mpc_clone.workflows.study.report import tracking
+
+    recs = [_track_rec("mlp_deep", 0, 0.0040, 0.0066), _track_rec("mlp_deep", 1, 0.0044, 0.0072)]
+    recs += [_track_rec("gru_deep", 0, 0.008, 0.012)]
+    md = tracking.markdown(recs, _track_expert(), B, "circle", ("mlp_deep", "win5_mlp_deep", "gru_deep"))
+    rows = [line for line in md.splitlines() if line.startswith("| ") and not line.startswith("| controller")]
+    assert rows[0] == "| MPC expert (the labeller) | — | 4 | 1 | 6 | 1 | 80.0 | 100.0 | 2 | 1 |"
+    # the mean over runs ± their std, its ratio to the expert's, in brackets the lowest-highest run
+    assert rows[1].startswith(
+        "| MLP_Deep | 2 | 4.2 ± 0.28 | 1.05 (1–1.1) | 6.9 ± 0.42 | 1.15 (1.1–1.2) | 50.0 | 90.0 | 0–1 |"
+    )
+    assert rows[2].startswith("| GRU_Deep | 1 | 8 | 2 | 12 | 2 |") and len(rows) == 3  # no Win5 runs: no row
+    assert "after the first 50 steps" in md and "settled" not in md.split("| controller")[1]
+    assert [b[0] for b in tracking.bars(recs, _track_expert(), ("mlp_deep", "gru_deep"))] == [
+        "expert", "MLP_Deep", "GRU_Deep"
+    ]  # fmt: skip
+    # a held task: the settle rate pooled over the runs' segments, Wilson interval, ratio to the expert's
+    held = [_track_rec("mlp_deep", 0, 0.004, 0.006, 0.85, 20), _track_rec("mlp_deep", 1, 0.004, 0.006, 0.95, 20)]
+    md = tracking.markdown(held, _track_expert(segments=20), B, "jump", ("mlp_deep",))
+    rows = [line for line in md.splitlines() if line.startswith("| ") and not line.startswith("| controller")]
+    assert rows[0].endswith("| 90.0 [69.9, 97.2] | 1 |")  # 18 of 20 segments
+    assert rows[1].endswith("| 90.0 [76.9, 96.0] | 1 |")  # 36 of 40
+    assert tracking.markdown([], None, B, "circle", ("mlp_deep",)) == ""
+
+
+def test_a_tracking_document_has_no_paper_sections():
+    from mpc_clone.workflows.study.report import document
+
+    recs = [_track_rec("mlp_deep", 0, 0.004, 0.006)]
+    b = Budget(eval_track=10)
+    text = document.render(
+        _provenance(1, task="circle", parts=("tracking",)), recs, {"tracking"}, b, {"track": {10: _track_expert()}},
+        None, ("mlp_deep",),
+    )  # fmt: skip
+    assert text.startswith("# Results: the tracking study, circle")
+    order = ["**How to read the numbers.** A tracking study", "## Tracking: circle", "## How this was run"]
+    assert [text.index(h) for h in order] == sorted(text.index(h) for h in order)
+    assert "## Deviations" not in text and "## Table" not in text and "(every trial:" in text

@@ -109,8 +109,13 @@ def default_cache_dir() -> Path:
 
 
 def specs_for(robot: Robot, cfg: EvalConfig, indices: Sequence[int]) -> tuple[list[EpisodeSpec], float]:
-    """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s)."""
+    """The evaluation episodes ``indices`` of ``cfg`` and the IK time per target (s); a moving
+    task's are drawn once and kept in the cache directory (:mod:`.references`)."""
     sampler = make_sampler(cfg.sampler, IKSolver(robot, cfg.expert.ik))
+    if not cfg.task.is_reach:
+        from mpc_clone.core.evaluation.references import cached_specs
+
+        return cached_specs(robot, sampler, cfg, indices, default_cache_dir())
     return episode_specs(
         robot, sampler, cfg.seed, indices, cfg.initial, stream=cfg.stream, task=cfg.task, steps=cfg.steps,
         dt=cfg.control_period,
