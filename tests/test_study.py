@@ -71,7 +71,7 @@ def study_in_process(monkeypatch):
 
 def test_a_study_interrupted_after_a_trial_resumes_without_duplicated_or_lost_runs(study_in_process, tmp_path,
                                                                                    capsys):  # fmt: skip
-    """The in-process twin of both Ray tests below: the parent and child runs, the report, and an
+    """The in-process twin of the Ray test below: the parent and child runs, the report, and an
     interrupt once the first trial finished: the parent ends KILLED, no report; --resume keeps the
     finished trial (not run again), runs the other, writes the report and ends FINISHED."""
     import mlflow
@@ -121,39 +121,12 @@ def _children(tmp, name: str):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")
-def test_tiny_study_two_trials_at_once_with_mlflow_children(ray_local, tmp_path, capsys):
+def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_path, capsys):
+    """A study on a local Ray, SIGKILLed once a trial has finished and another is under way, then
+    resumed: none lost, none twice; the parent and child runs, two trials at once, the expert's
+    runs and the report (the tiny study of the in-process twin, here on Ray)."""
     import mlflow
 
-    assert main(_args(tmp_path, "mlp_small,mlp_medium", "tiny")) == 0
-    parent, runs = _children(tmp_path, "tiny")
-    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    assert client.get_run(parent).info.status == "FINISHED"
-    exp = client.get_experiment_by_name("tiny")
-    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
-    keys = sorted(r.data.tags["study_key"] for r in runs)
-    assert keys == ["arch/mlp_medium/cartesian/s0", "arch/mlp_small/cartesian/s0"]
-    assert len({r.info.run_id for r in runs}) == 2
-    for r in runs:
-        assert r.data.tags["mlflow.parentRunId"] == parent and r.data.tags["study_done"] == "1"
-        assert r.info.status == "FINISHED"
-        assert {"test/mse", "eval/success0.02", "eval/paper_success0.02", "data/train_samples"} <= set(r.data.metrics)
-    # two trials at once (2 CPUs, one per trial). Whether their runs overlap in time is the OS's
-    # scheduling, not the study's: a loaded machine can start the second after the first ended, so
-    # the test checks what the study asked Ray Tune for, not wall-clock overlap
-    assert "Ray 2 CPUs, 2 trials at once" in capsys.readouterr().out
-    # the expert is a child run too, and the report has the rows
-    experts = [
-        r for r in client.search_runs([exp.experiment_id]) if r.data.tags.get("study_key", "").startswith("expert/")
-    ]
-    assert experts and all(r.data.tags["mlflow.parentRunId"] == parent for r in experts)
-    text = (tmp_path / "docs" / "RESULTS.md").read_text()
-    assert "| MLP_Small |" in text and "| MLP_Medium |" in text and "Wall time" in text
-    assert (tmp_path / "docs" / "figures" / "fig7_architectures.png").is_file()
-
-
-@pytest.mark.slow
-@pytest.mark.xdist_group("ray")
-def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_path):
     configs = "mlp_small,mlp_medium,win5_mlp_small,gru_shallow"
     cmd = [sys.executable, "-m", "mpc_clone.workflows.cli", *_args(tmp_path, configs, "killed")]
     env = dict(os.environ, PYTHONWARNINGS="ignore")
@@ -183,7 +156,24 @@ def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_pat
     assert sorted(keys) == sorted(f"arch/{c}/cartesian/s0" for c in configs.split(","))  # none lost, none twice
     assert all(r.data.tags["study_done"] == "1" and r.info.status == "FINISHED" for r in runs)
     assert first.info.run_id in {r.info.run_id for r in runs}  # the finished trial was not run again
-    assert (tmp_path / "docs" / "RESULTS.md").is_file()
+    parent = json.loads((tmp_path / "work" / "study.json").read_text())["parent_run_id"]
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    assert client.get_run(parent).info.status == "FINISHED"
+    exp = client.get_experiment_by_name("killed")
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    for r in runs:
+        assert r.data.tags["mlflow.parentRunId"] == parent
+        assert {"test/mse", "eval/success0.02", "eval/paper_success0.02", "data/train_samples"} <= set(r.data.metrics)
+    # two trials at once (2 CPUs, one per trial). Whether their runs overlap in time is the OS's
+    # scheduling, not the study's: a loaded machine can start the second after the first ended, so
+    # the test checks what the study asked Ray Tune for, not wall-clock overlap
+    assert "Ray 2 CPUs, 2 trials at once" in capsys.readouterr().out
+    every = client.search_runs([exp.experiment_id])
+    experts = [r for r in every if r.data.tags.get("study_key", "").startswith("expert/")]
+    assert experts and all(r.data.tags["mlflow.parentRunId"] == parent for r in experts)
+    text = (tmp_path / "docs" / "RESULTS.md").read_text()
+    assert "| MLP_Small |" in text and "| GRU_Shallow |" in text and "Wall time" in text
+    assert (tmp_path / "docs" / "figures" / "fig7_architectures.png").is_file()
 
 
 def test_a_resumed_study_reads_its_finished_latency_from_its_own_store(tmp_path, monkeypatch):

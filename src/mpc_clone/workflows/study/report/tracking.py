@@ -33,11 +33,12 @@ def _mm(x: float) -> str:
 
 
 def _spread(values: list[float], digits: int = 3) -> str:
-    """``1.04`` for one run, ``1.04 (1.03–1.06)``: the ratio of the means, the lowest-highest run."""
+    """The lowest–highest of per-run values (``1.03–1.06``; the one value of one run)."""
     v = [x for x in values if math.isfinite(x)]
     if not v:
         return "—"
-    return num(v[0], digits) if len(v) == 1 else f"{num(min(v), digits)}–{num(max(v), digits)}"
+    lo, hi = num(min(v), digits), num(max(v), digits)
+    return lo if lo == hi else f"{lo}–{hi}"
 
 
 def _ratio(mean: float, per_run: list[float], expert: float) -> str:
