@@ -118,3 +118,58 @@ def test_compose_and_export_of_one_checkpoint_both_stay_in_its_mlflow_run(two_li
             dst_path=str(tmp_path / folder), tracking_uri=meta["mlflow_tracking_uri"],
         )  # fmt: skip
         assert json.loads(Path(text).read_text())["kind"] == kind
+
+
+def test_the_differentiable_forward_kinematics_is_mujocos_on_every_shipped_arm():
+    """ChainFK (PyTorch, batched, from Robot.chain()) puts the hand where MuJoCo's mj_kinematics
+    does, to 1e-12 m, on the paper arm, the 7-DOF arm beside its table and the servo arm (a held
+    gripper off the chain); and its gradient is the MuJoCo Jacobian's."""
+    import numpy as np
+    import torch
+
+    from mpc_clone.core.robot import Robot
+    from mpc_clone.lightning_modules.components.fk import ChainFK
+
+    assets = "src/mpc_clone/core/assets"
+    for path in (None, f"{assets}/arm7dof_table.xml", f"{assets}/servo6dof/arm.xml"):
+        robot = Robot(path)
+        fk = ChainFK(robot.chain()).double()
+        q = np.random.default_rng(0).uniform(robot.lower, robot.upper, (20, robot.n))
+        ours = fk(torch.as_tensor(q)).numpy()
+        np.testing.assert_allclose(ours, [robot.fk(x) for x in q], atol=1e-12)
+        x = torch.as_tensor(q[0], dtype=torch.float64).requires_grad_(True)
+        jac = torch.autograd.functional.jacobian(lambda v, fk=fk: fk(v[None])[0], x).numpy()
+        np.testing.assert_allclose(jac, robot.jacobian(q[0])[1], atol=1e-9)
+
+
+def test_the_learned_ik_with_the_hand_position_loss_puts_the_hand_closer():
+    """fit_branch_ik with the FK loss: on the same IK data and epochs its answers put the paper
+    arm's hand closer to held-out targets than the joint-space loss alone, and it says so."""
+    import numpy as np
+    import torch
+
+    from mpc_clone.core.ik_data import ik_pairs
+    from mpc_clone.core.robot import Robot
+    from mpc_clone.lightning_modules.components.fk import ChainFK
+    from mpc_clone.lightning_modules.components.ik_head import fit_branch_ik
+
+    robot = Robot()
+    p, q, _ = ik_pairs(robot, 600, seed=0)
+    held, _, _ = ik_pairs(robot, 200, seed=1)
+    errors = {}
+    for w in (0.0, 1.0):
+        fk = ChainFK(robot.chain()).float() if w else None
+        net, info = fit_branch_ik(p, q, robot.lower, robot.upper, epochs=8, hidden=[64, 64], fk=fk, fk_weight=w)
+        with torch.no_grad():
+            q_hat = net(torch.as_tensor(held, dtype=torch.float32)).numpy().astype(float)
+        errors[w] = np.median([np.linalg.norm(robot.fk(a) - b) for a, b in zip(q_hat, held, strict=True)])
+        assert ("fk_weight" in info) == bool(w)
+    assert errors[1.0] < errors[0.0]
+
+
+def test_a_negative_hand_position_weight_is_one_line_before_any_work(tmp_path, capsys):
+    from mpc_clone.workflows.cli import main
+
+    assert main(["compose", str(tmp_path / "none.ckpt"), "--out", str(tmp_path / "c"), "--ik-fk-weight", "-1"]) == 2
+    out = capsys.readouterr()
+    assert "--ik-fk-weight must be >= 0, got -1.0" in out.out + out.err and not (tmp_path / "c").exists()

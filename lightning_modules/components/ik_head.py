@@ -149,9 +149,17 @@ def fit_branch_ik(
     hidden: list[int] = [256, 256, 256],  # noqa: B006
     seed: int = 0,
     log=None,
+    fk: nn.Module | None = None,
+    fk_weight: float = 1.0,
+    fk_scale: float = 0.01,
 ) -> tuple[BranchIK, dict]:
     """Train a :class:`BranchIK` on IK solutions (AdamW, cosine decay to the end): the gate on
-    every target, each head on its branch's targets. Returns the net and training facts."""
+    every target, each head on its branch's targets. Returns the net and training facts.
+
+    With ``fk`` (the arm's differentiable forward kinematics, :class:`~.fk.ChainFK`), each head
+    also learns where its answer puts the hand: ``fk_weight * |fk(q_hat) - p|^2 / fk_scale^2``
+    beside the distance to the expert's IK in joint space (on an arm whose solutions form a
+    continuum, a few hundredths of a radian per joint are a centimetre at the hand)."""
     torch.manual_seed(seed)
     labels = discover_branches(targets, q)
     k = int(labels.max()) + 1
@@ -181,6 +189,9 @@ def fit_branch_ik(
             heads = net.raw_heads(p)  # (B, K, e)
             own = heads[torch.arange(len(rows)), lab]
             loss = ((own - (target - net.y_mean[lab]) / net.y_std[lab]) ** 2).mean()
+            if fk is not None:
+                q_hat = net.decode(own * net.y_std[lab] + net.y_mean[lab])
+                loss = loss + fk_weight * (((fk(q_hat) - p) / fk_scale) ** 2).sum(1).mean()
             if k > 1:
                 loss = loss + nn.functional.cross_entropy(net.gate_logits(p), lab)
             opt.zero_grad()
@@ -191,4 +202,5 @@ def fit_branch_ik(
         if log is not None:
             log(epoch, total / len(p_t))
     net.eval()
-    return net, {"branches": k, "branch_sizes": np.bincount(labels).tolist(), "samples": len(targets)}
+    facts = {"branches": k, "branch_sizes": np.bincount(labels).tolist(), "samples": len(targets)}
+    return net, facts | ({"fk_weight": fk_weight, "fk_scale_m": fk_scale} if fk is not None else {})

@@ -26,6 +26,7 @@ from mpc_clone.core.exported import FILES, ExportError
 from mpc_clone.core.ik_data import ik_pairs
 from mpc_clone.core.observation import JOINT_GOAL_MODES, OBSERVER_MODES
 from mpc_clone.lightning_modules import BCPolicy
+from mpc_clone.lightning_modules.components.fk import ChainFK
 from mpc_clone.lightning_modules.components.ik_head import BranchIK, fit_branch_ik
 from mpc_clone.workflows import options
 from mpc_clone.workflows.export import (
@@ -95,6 +96,7 @@ def compose(
     log_to_mlflow: bool = True,
     console=None,
     register: str | None = None,
+    ik_fk_weight: float = 0.0,
 ) -> dict[str, Any]:
     """Train the learned IK for the checkpoint's arm and export the composed policy into ``out``
     (logged on the checkpoint's run as the MLflow model ``composed``; ``register``: also registered)."""
@@ -123,7 +125,11 @@ def compose(
         if console is not None and (epoch + 1) % 10 == 0:
             console.print(f"learned IK, epoch {epoch + 1}/{ik_epochs}: loss {loss:.2e}")
 
-    ik, info = fit_branch_ik(targets, solutions, robot.lower, robot.upper, epochs=ik_epochs, seed=seed, log=log)
+    fk = ChainFK(robot.chain()).float() if ik_fk_weight > 0 else None  # trains on where q_hat puts the hand
+    ik, info = fit_branch_ik(
+        targets, solutions, robot.lower, robot.upper, epochs=ik_epochs, seed=seed, log=log, fk=fk,
+        fk_weight=ik_fk_weight,
+    )  # fmt: skip
     t_fit = time.perf_counter() - t_fit
     with torch.no_grad():
         q_hat = ik(torch.as_tensor(held_p, dtype=torch.float32)).numpy().astype(float)
@@ -140,6 +146,7 @@ def compose(
             "samples": int(ik_samples),
             "ik_solves": int(solves),
             "epochs": int(ik_epochs),
+            "fk_weight": float(ik_fk_weight),  # 0: trained in joint space only
             "branches": info["branches"],
             "branch_sizes": info["branch_sizes"],
             "held_out_targets": len(held_p),
@@ -170,6 +177,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="directory to write (must not exist or be empty)")
     p.add_argument("--ik-samples", type=int, default=20_000, help="IK solutions the learned IK trains on")
     p.add_argument("--ik-epochs", type=int, default=60)
+    p.add_argument(
+        "--ik-fk-weight", type=float, default=0.0,
+        help="weight of the learned IK's hand-position loss |fk(q_hat) - p|^2 (per cm^2) beside its joint-space"
+        " loss; 0: joint space only",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--formats", default="numpy,onnx,torchscript")
@@ -181,11 +193,12 @@ def run(args: argparse.Namespace, console) -> None:
     options.at_least(args.ik_epochs, 1, "--ik-epochs")
     options.at_least(args.workers, 1, "--workers")
     options.seed(args.seed)
+    options.non_negative(args.ik_fk_weight, "--ik-fk-weight")
     formats = options.formats(args.formats, tuple(FILES))
     try:
         manifest = compose(
             args.checkpoint, args.out, args.ik_samples, args.ik_epochs, args.seed, args.workers, formats,
-            log_to_mlflow=not args.no_mlflow, console=console, register=args.register,
+            log_to_mlflow=not args.no_mlflow, console=console, register=args.register, ik_fk_weight=args.ik_fk_weight,
         )  # fmt: skip
     except KeyboardInterrupt as exc:
         raise Interrupted(f"nothing written to {args.out}") from exc

@@ -45,3 +45,32 @@ class ArmKinematics:
 
     def clip_to_limits(self, q: np.ndarray) -> np.ndarray:
         return np.clip(q, self.lower, self.upper)
+
+    def chain(self) -> dict:
+        """The kinematic chain from the world to the end-effector site as plain arrays, for a
+        forward kinematics written elsewhere (a differentiable one trains the learned IK): per
+        body on the path, its offset ``pos`` and orientation ``quat`` (w, x, y, z) in its parent's
+        frame and its joints (``hinge`` or slide, ``axis`` and ``anchor`` in the body's frame,
+        ``arm``: the joint's index in ``q``, -1 for a joint held at ``value``; ``qpos0``: MuJoCo's
+        reference angle); then the site's ``site_pos`` in the last body's frame."""
+        m = self.model
+        path, b = [], int(m.site_bodyid[self.site_id])
+        while b > 0:
+            path.append(b)
+            b = int(m.body_parentid[b])
+        arm = {int(adr): i for i, adr in enumerate(self.qpos_idx)}
+        bodies = []
+        for b in reversed(path):
+            joints = []
+            for j in range(int(m.body_jntadr[b]), int(m.body_jntadr[b] + m.body_jntnum[b])):
+                kind = int(m.jnt_type[j])
+                if kind not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+                    raise ValueError(f"joint {j} on the chain to the site is neither a hinge nor a slide")
+                adr = int(m.jnt_qposadr[j])
+                joints.append({
+                    "hinge": kind == mujoco.mjtJoint.mjJNT_HINGE, "axis": m.jnt_axis[j].copy(),
+                    "anchor": m.jnt_pos[j].copy(), "arm": arm.get(adr, -1), "value": float(self.qpos_home[adr]),
+                    "qpos0": float(m.qpos0[adr]),
+                })  # fmt: skip
+            bodies.append({"pos": m.body_pos[b].copy(), "quat": m.body_quat[b].copy(), "joints": joints})
+        return {"bodies": bodies, "site_pos": m.site_pos[self.site_id].copy()}
