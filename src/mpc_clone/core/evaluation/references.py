@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,13 +30,15 @@ from mpc_clone.core.targets import Sampler, Target
 from mpc_clone.core.task import ARRAY_FIELDS, Reference
 
 if TYPE_CHECKING:
-    from mpc_clone.core.evaluation.config import EvalConfig
     from mpc_clone.core.robot import Robot
+
+# ``cfg`` below is an :class:`~mpc_clone.core.evaluation.config.EvalConfig` (which calls this module:
+# not imported here, so the two do not import each other)
 
 REFERENCE_FORMAT = 1  # bumped whenever what a kept episode holds changes within one package version
 
 
-def reference_key(robot: Robot, cfg: EvalConfig) -> str:
+def reference_key(robot: Robot, cfg: Any) -> str:
     """Everything an evaluation episode of a moving task depends on, but its index: the arm (its
     model, arm selection, allowed contacts, end-effector site), the sampler and the IK that check
     the points, seed, stream, start protocol, task, episode length and control period, version."""
@@ -60,7 +62,7 @@ def reference_key(robot: Robot, cfg: EvalConfig) -> str:
 
 
 def cached_specs(
-    robot: Robot, sampler: Sampler, cfg: EvalConfig, indices: Sequence[int], cache_dir: Path
+    robot: Robot, sampler: Sampler, cfg: Any, indices: Sequence[int], cache_dir: Path
 ) -> tuple[list[EpisodeSpec], float]:
     """The specs of episodes ``indices`` of ``cfg`` (a moving task), read from ``cache_dir`` where
     they were kept and drawn (then kept) where not; and the mean seconds each took to draw (the
