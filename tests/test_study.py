@@ -96,18 +96,28 @@ def test_a_study_interrupted_after_a_trial_resumes_without_duplicated_or_lost_ru
     assert first.info.run_id in {r.info.run_id for r in runs}
     resumed = [r for r in study_in_process["ran"] if r["resumed"]]
     assert [r["run_id"] for r in resumed] == [first.info.run_id]  # found done, not fitted again
+    _finished_study(tmp_path, "inproc", parent, runs, ("MLP_Small", "MLP_Medium"))
+
+
+def _finished_study(tmp, name: str, parent: str, runs, rows: tuple[str, ...]) -> None:
+    """What a finished study leaves: its parent run FINISHED, the experiment tagged as model
+    development, every trial and the expert's runs children of the parent with their metrics, the
+    report with a row per config and its figure."""
+    import mlflow
+
+    client = mlflow.MlflowClient(f"sqlite:///{tmp}/mlflow.db")
     for r in runs:
         assert r.data.tags["mlflow.parentRunId"] == parent
         assert {"test/mse", "eval/success0.02", "eval/paper_success0.02", "data/train_samples"} <= set(r.data.metrics)
     assert client.get_run(parent).info.status == "FINISHED"
-    exp = client.get_experiment_by_name("inproc")
+    exp = client.get_experiment_by_name(name)
     assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
     every = client.search_runs([exp.experiment_id])
     experts = [r for r in every if r.data.tags.get("study_key", "").startswith("expert/")]
     assert experts and all(r.data.tags["mlflow.parentRunId"] == parent for r in experts)
-    text = (tmp_path / "docs" / "RESULTS.md").read_text()
-    assert "| MLP_Small |" in text and "| MLP_Medium |" in text and "Wall time" in text
-    assert (tmp_path / "docs" / "figures" / "fig7_architectures.png").is_file()
+    text = (tmp / "docs" / "RESULTS.md").read_text()
+    assert all(f"| {row} |" in text for row in rows) and "Wall time" in text
+    assert (tmp / "docs" / "figures" / "fig7_architectures.png").is_file()
 
 
 def _children(tmp, name: str):
@@ -125,8 +135,6 @@ def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_pat
     """A study on a local Ray, SIGKILLed once a trial has finished and another is under way, then
     resumed: none lost, none twice; the parent and child runs, two trials at once, the expert's
     runs and the report (the tiny study of the in-process twin, here on Ray)."""
-    import mlflow
-
     configs = "mlp_small,mlp_medium,win5_mlp_small,gru_shallow"
     cmd = [sys.executable, "-m", "mpc_clone.workflows.cli", *_args(tmp_path, configs, "killed")]
     env = dict(os.environ, PYTHONWARNINGS="ignore")
@@ -157,23 +165,11 @@ def test_killed_study_resumes_without_duplicated_or_lost_runs(ray_local, tmp_pat
     assert all(r.data.tags["study_done"] == "1" and r.info.status == "FINISHED" for r in runs)
     assert first.info.run_id in {r.info.run_id for r in runs}  # the finished trial was not run again
     parent = json.loads((tmp_path / "work" / "study.json").read_text())["parent_run_id"]
-    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
-    assert client.get_run(parent).info.status == "FINISHED"
-    exp = client.get_experiment_by_name("killed")
-    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
-    for r in runs:
-        assert r.data.tags["mlflow.parentRunId"] == parent
-        assert {"test/mse", "eval/success0.02", "eval/paper_success0.02", "data/train_samples"} <= set(r.data.metrics)
+    _finished_study(tmp_path, "killed", parent, runs, ("MLP_Small", "GRU_Shallow"))
     # two trials at once (2 CPUs, one per trial). Whether their runs overlap in time is the OS's
     # scheduling, not the study's: a loaded machine can start the second after the first ended, so
     # the test checks what the study asked Ray Tune for, not wall-clock overlap
     assert "Ray 2 CPUs, 2 trials at once" in capsys.readouterr().out
-    every = client.search_runs([exp.experiment_id])
-    experts = [r for r in every if r.data.tags.get("study_key", "").startswith("expert/")]
-    assert experts and all(r.data.tags["mlflow.parentRunId"] == parent for r in experts)
-    text = (tmp_path / "docs" / "RESULTS.md").read_text()
-    assert "| MLP_Small |" in text and "| GRU_Shallow |" in text and "Wall time" in text
-    assert (tmp_path / "docs" / "figures" / "fig7_architectures.png").is_file()
 
 
 def test_a_resumed_study_reads_its_finished_latency_from_its_own_store(tmp_path, monkeypatch):
@@ -271,6 +267,8 @@ def test_tracking_study_settings_and_its_trials(tmp_path):
         StudySettings(parts=("tracking",))
     with pytest.raises(InputError, match="--task: kind must be one of"):
         StudySettings(task="square")
+    with pytest.raises(InputError, match="labels its data with the tracking expert"):
+        StudySettings(task="circle", fidelity_expert="nmpc")
     specs = {t["key"]: t for t in plan.independent(s, {"track": "/d/track"}, "p0", {})}
     assert sorted(specs) == [f"track/{m}/joint_track/s{r}" for m in sorted(TRACK_CONFIGS) for r in (0, 1)]
     mlp, gru = specs["track/mlp_deep/joint_track/s0"], specs["track/gru_deep/joint_track/s1"]

@@ -195,6 +195,11 @@ class StudySettings:
             if set(bad) <= set(TRACKING_PARTS):
                 raise InputError(f"--parts {','.join(bad)} needs a moving --task (e.g. --task circle)")
             raise InputError(f"--parts must be a comma-separated subset of {','.join(PARTS)}; got {bad or 'nothing'}")
+        if moving and (self.fidelity_expert != "linear" or self.fidelity_expert_options):
+            raise InputError(
+                f"--fidelity-expert and --fidelity-expert-options set the fidelity part's expert; the study of --task"
+                f" {self.task} labels its data with the tracking expert (README \"Moving references\")"
+            )
         unknown = [c for c in self.configs if c not in ARCHITECTURES]
         if unknown:
             raise InputError(f"--configs must be among {','.join(ARCHITECTURES)}; got {unknown}")
