@@ -68,6 +68,7 @@ def test_compose_exports_one_cartesian_policy_on_a_second_arm(two_link_checkpoin
     assert manifest["kind"] == "composed" and not manifest["needs_ik_target"]
     assert max(manifest["parity"]["max_abs_diff"].values()) <= 1e-5
     assert manifest["ik"]["samples"] == 400 and manifest["ik"]["branches"] >= 1
+    assert manifest["ik"]["fk_weight"] == 1.0  # the hand-position loss, by default (its own FK of this arm)
     cfg = EvalConfig(episodes=3, steps=20)
     results = [
         evaluate(robot, partial(load_exported, tmp_path / "c", fmt), cfg, latency_decisions=0)

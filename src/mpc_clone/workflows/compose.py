@@ -96,7 +96,7 @@ def compose(
     log_to_mlflow: bool = True,
     console=None,
     register: str | None = None,
-    ik_fk_weight: float = 0.0,
+    ik_fk_weight: float = 1.0,
 ) -> dict[str, Any]:
     """Train the learned IK for the checkpoint's arm and export the composed policy into ``out``
     (logged on the checkpoint's run as the MLflow model ``composed``; ``register``: also registered)."""
@@ -178,9 +178,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ik-samples", type=int, default=20_000, help="IK solutions the learned IK trains on")
     p.add_argument("--ik-epochs", type=int, default=60)
     p.add_argument(
-        "--ik-fk-weight", type=float, default=0.0,
+        "--ik-fk-weight", type=float, default=1.0,
         help="weight of the learned IK's hand-position loss |fk(q_hat) - p|^2 (per cm^2) beside its joint-space"
-        " loss; 0: joint space only",
+        " loss (default 1, chosen in closed loop on three arms); 0: joint space only",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
