@@ -35,7 +35,9 @@ if TYPE_CHECKING:
 # ``cfg`` below is an :class:`~mpc_clone.core.evaluation.config.EvalConfig` (which calls this module:
 # not imported here, so the two do not import each other)
 
-REFERENCE_FORMAT = 1  # bumped whenever what a kept episode holds changes within one package version
+# bumped whenever what a kept episode holds, or how an episode is drawn (the sampler's checks, the
+# task's reference), changes within one package version: the key names the inputs, not the code
+REFERENCE_FORMAT = 1
 
 
 def reference_key(robot: Robot, cfg: Any) -> str:
