@@ -174,3 +174,18 @@ def test_a_negative_hand_position_weight_is_one_line_before_any_work(tmp_path, c
     assert main(["compose", str(tmp_path / "none.ckpt"), "--out", str(tmp_path / "c"), "--ik-fk-weight", "-1"]) == 2
     out = capsys.readouterr()
     assert "--ik-fk-weight must be >= 0, got -1.0" in out.out + out.err and not (tmp_path / "c").exists()
+
+
+def test_an_arm_without_a_hinge_and_slide_chain_is_one_error_naming_the_way_out(two_link_checkpoint, tmp_path,
+                                                                              monkeypatch):  # fmt: skip
+    from mpc_clone.core.exported import ExportError
+    from mpc_clone.core.robot import Robot
+
+    def no_chain(self):
+        raise ValueError("joint 2 on the chain to the site is neither a hinge nor a slide")
+
+    monkeypatch.setattr(Robot, "chain", no_chain)
+    ckpt, _ = two_link_checkpoint
+    with pytest.raises(ExportError, match="neither a hinge nor a slide.*use --ik-fk-weight 0"):
+        compose(ckpt, tmp_path / "c", ik_samples=100, ik_epochs=1, workers=1)
+    assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())

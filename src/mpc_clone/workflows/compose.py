@@ -115,6 +115,14 @@ def compose(
             f"compose needs a memoryless joint-goal policy ({', '.join(composable)}, flat view); {checkpoint}"
             f" takes {observation!r} ({module.view} view)"
         )
+    fk = None  # with a weight: the learned IK trains on where q_hat puts the hand (checked before any work)
+    if ik_fk_weight > 0:
+        try:
+            fk = ChainFK(robot.chain()).float()
+        except ValueError as exc:  # a ball or free joint on the chain to the site
+            raise ExportError(
+                f"--ik-fk-weight: no forward kinematics of this arm ({exc}); use --ik-fk-weight 0"
+            ) from exc
     t_data = time.perf_counter()
     targets, solutions, solves = ik_pairs(robot, ik_samples, seed=seed, params=spec.ik, workers=workers)
     held_p, _, _ = ik_pairs(robot, 2000, seed=seed + 1, params=spec.ik, workers=workers)
@@ -125,7 +133,6 @@ def compose(
         if console is not None and (epoch + 1) % 10 == 0:
             console.print(f"learned IK, epoch {epoch + 1}/{ik_epochs}: loss {loss:.2e}")
 
-    fk = ChainFK(robot.chain()).float() if ik_fk_weight > 0 else None  # trains on where q_hat puts the hand
     ik, info = fit_branch_ik(
         targets, solutions, robot.lower, robot.upper, epochs=ik_epochs, seed=seed, log=log, fk=fk,
         fk_weight=ik_fk_weight,
