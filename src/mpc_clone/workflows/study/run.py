@@ -54,6 +54,7 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
     from mpc_clone.core.evaluation import evaluate_expert_cached
     from mpc_clone.core.evaluation.config import TOLERANCES, eval_config_from_header
     from mpc_clone.ray_backend import cluster_cpus
+    from mpc_clone.workflows.demo import FINAL_EVAL
 
     b = s.plan_budget
     sets = {"paper": sorted({b.eval_big, b.eval_small, 1}), "coverage": [b.eval_fidelity, 1], "track": [b.eval_track]}
@@ -64,11 +65,11 @@ def _expert_runs(s: StudySettings, data: dict[str, str], parent: str, console: C
         header = validate(data[name]).header
         out[name] = {}
         for n in sizes:
-            # the closed-loop callback's final evaluation (configs/base.yaml): its cache entry
+            # the closed-loop callback's final evaluation (configs/base.yaml, held equal to FINAL_EVAL by
+            # tests/test_cli.py): its cache entry
             robot, cfg = eval_config_from_header(
-                header, episodes=n, steps=150, seed=0, protocol="paper", tolerances=TOLERANCES,
-                workers=min(2, cluster_cpus()),
-            )  # fmt: skip
+                header, episodes=n, tolerances=TOLERANCES, workers=min(2, cluster_cpus()), **FINAL_EVAL
+            )
             spec = cfg.expert
             with console.status(f"expert: {n} episodes ({name} plant, cached after the first time)"):
                 full = evaluate_expert_cached(robot, cfg)

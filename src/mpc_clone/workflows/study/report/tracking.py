@@ -9,7 +9,7 @@ from typing import Any
 
 from mpc_clone.workflows.study.collect import Record, select
 from mpc_clone.workflows.study.report.fmt import NAMES, num, pct, rate, table
-from mpc_clone.workflows.study.report.stats import Rate, metric_stat, summary_rate
+from mpc_clone.workflows.study.report.stats import Rate, metric_stat
 from mpc_clone.workflows.study.settings import Budget
 
 SETTLE = "0.01"  # the settle rate's tolerance (issue 19's bar: success at 1 cm after each settle)
@@ -60,10 +60,12 @@ def settle(recs: list[Record]) -> Rate:
 
 
 def expert_settle(expert: dict[str, Any]) -> Rate:
+    """The expert's settle rate at :data:`SETTLE`, counted on its held segments."""
     track = expert.get("tracking") or {}
     if "segments" not in track:
         return Rate()
-    return summary_rate({"episodes": track["segments"], "settle": track["settle_rate"]}, "settle", SETTLE)
+    value, n = float(track["settle_rate"][SETTLE]), int(track["segments"])
+    return Rate((value,), round(value * n), n)
 
 
 def bars(recs: list[Record], expert: dict[str, Any] | None, configs: tuple[str, ...]) -> list[tuple]:
