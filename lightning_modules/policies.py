@@ -39,6 +39,9 @@ from .metrics import EpochAccumulator, make_metrics
 from .normalizer import Normalizer
 
 LOSSES = ("mse", "mae")
+# observations whose zero goal error at rest is the expert's equilibrium (action 0 on the nominal
+# plant: both actuation modes compensate gravity and bias), so a policy may be anchored there
+ANCHOR_MODES = ("joint_error",)
 _STAT_KEYS = ("obs_mean", "obs_std", "act_mean", "act_std")
 
 
@@ -69,6 +72,11 @@ class BCPolicy(L.LightningModule):
         observer: The ``joint_error_observer`` mode's disturbance observer ``{gain, delay, dt}``
             (the offset-free expert's, which every runner of the policy must run); the CLI links
             it from ``data.observer_params``; None for every other mode.
+        goal_anchor: Anchor the policy at the goal: ``u = f(q, qd, e) - f(q, 0, 0)`` (``e = q_des
+            - q``), so that at rest on the goal it commands exactly the expert's 0 whatever the
+            posture, instead of the small offset a regression leaves there (a steady-state error
+            of millimetres at the hand on a long arm). Flat ``joint_error`` policies only; trained
+            and run anchored (two passes of the net), and exported so.
     """
 
     def __init__(
@@ -81,6 +89,7 @@ class BCPolicy(L.LightningModule):
         observation: str = "cartesian",
         input_window: int = 1,
         observer: dict | None = None,
+        goal_anchor: bool = False,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
@@ -104,6 +113,12 @@ class BCPolicy(L.LightningModule):
         if self.recurrent and input_window != 1:
             raise InputError(f"a recurrent net takes the sequence view: input_window must be 1, got {input_window}")
         self.window = int(input_window)
+        if goal_anchor and (observation not in ANCHOR_MODES or self.recurrent or self.window != 1):
+            raise InputError(
+                f"--model.goal_anchor needs a flat {' or '.join(ANCHOR_MODES)} policy, not {observation!r}"
+                f" ({'recurrent' if self.recurrent else f'window {self.window}'})"
+            )
+        self.goal_anchor = bool(goal_anchor)
         self.view = "sequence" if self.recurrent else ("window" if self.window > 1 else "flat")
         self.net = net
         self._make_optimizer, self._make_scheduler = optimizer, lr_scheduler
@@ -124,6 +139,8 @@ class BCPolicy(L.LightningModule):
         # the expert's labels in the training split, which the MPC kept feasible for the actuators
         self.register_buffer("act_low", torch.full((self.output_dim,), -torch.inf))
         self.register_buffer("act_high", torch.full((self.output_dim,), torch.inf))
+        # the anchor's input [q, 0, 0]: the joint angles kept, velocity and goal error set to zero
+        self.register_buffer("anchor_keep", torch.arange(self.input_dim) < self.output_dim, persistent=False)
         self.train_metrics = make_metrics(self.output_dim, prefix="train/")
         self.val_metrics = make_metrics(self.output_dim, prefix="val/")
         self.test_metrics = make_metrics(self.output_dim, prefix="test/")
@@ -222,6 +239,8 @@ class BCPolicy(L.LightningModule):
         """Normalised observations to normalised actions (same leading shape); a recurrent net
         runs over whole sequences ``[B, T, d]`` from a zero hidden state."""
         if not self.recurrent:
+            if self.goal_anchor:
+                return self._anchored(obs_n)
             return self.net(obs_n)
         if obs_n.dim() != 3:
             raise ValueError(
@@ -229,6 +248,12 @@ class BCPolicy(L.LightningModule):
                 " use reset_state() + step() for one control step at a time"
             )
         return self.net(obs_n)[0]
+
+    def _anchored(self, obs_n: Tensor) -> Tensor:
+        """``f(x) - f(anchor(x))`` in raw action units, returned normalised: both passes in one call."""
+        zero_obs, zero_act = -self.obs_norm.mean / self.obs_norm.std, -self.act_norm.mean / self.act_norm.std
+        y = self.net(torch.cat([obs_n, torch.where(self.anchor_keep, obs_n, zero_obs)], 0))
+        return y[: len(obs_n)] - y[len(obs_n) :] + zero_act
 
     def forward(self, obs: Tensor) -> Tensor:
         """Map raw observations ``[..., d]`` to raw actions ``[..., n]``."""

@@ -24,6 +24,7 @@ import numpy as np
 
 from mpc_clone.core import numpy_policy
 from mpc_clone.core.exported import FILES, ExportError, quiet_torchscript
+from mpc_clone.export_ik_refine import onnx_refine_nodes, torch_refine
 
 ONNX_ACTIVATIONS = {"relu": "Relu", "tanh": "Tanh", "elu": "Elu", "leaky_relu": "LeakyRelu"}
 # the output clamp, the same in every runtime: y = max(min(y, high), low)
@@ -49,7 +50,8 @@ def onnx_model(arrays: dict[str, Any], opset: int = 17):
     inits, nodes = [], []
 
     def const(name: str, value: np.ndarray) -> str:
-        inits.append(numpy_helper.from_array(np.ascontiguousarray(value, dtype=np.float32), name))
+        if name not in {i.name for i in inits}:  # a second pass over the same weights reuses them
+            inits.append(numpy_helper.from_array(np.ascontiguousarray(value, dtype=np.float32), name))
         return name
 
     low, high = const("action_low", arrays["action_low"]), const("action_high", arrays["action_high"])
@@ -65,13 +67,26 @@ def onnx_model(arrays: dict[str, Any], opset: int = 17):
             n = len(np.asarray(arrays["ik_cols"]))
             d = 2 * n + 3
             x = _composed_input_nodes(helper, nodes, inits, const, arrays, n)
+            goal_io = (
+                [helper.make_tensor_value_info("goal_in", TensorProto.FLOAT, ["B", n]),
+                 helper.make_tensor_value_info("reuse", TensorProto.BOOL, [])],
+                [helper.make_tensor_value_info("goal_out", TensorProto.FLOAT, ["B", n])],
+            )  # fmt: skip
         else:
             d = int(np.asarray(arrays["w0"]).shape[0])
             x = "obs"
-        x = _mlp_nodes(helper, nodes, const, arrays, "", x, act)
-        nodes += clamp_nodes(helper, x, low, high)
+        y = _mlp_nodes(helper, nodes, const, arrays, "", x, act)
+        if "anchor_keep" in arrays:  # anchored at the goal: y = mlp(x) - mlp(x * keep)
+            nodes.append(helper.make_node("Mul", [x, const("anchor_keep", arrays["anchor_keep"])], ["x_anchor"]))
+            y_anchor = _mlp_nodes(helper, nodes, const, arrays, "", "x_anchor", act, tag="anchor_")
+            nodes.append(helper.make_node("Sub", [y, y_anchor], ["y_anchored"]))
+            y = "y_anchored"
+        nodes += clamp_nodes(helper, y, low, high)
         inputs = [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["B", d])]
         outputs = [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["B", n_out])]
+        if kind == "composed":  # the goal's joint angles, computed once per goal: GOAL_STATE
+            inputs += goal_io[0]
+            outputs += goal_io[1]
     else:
         layers = _n_layers(arrays, kind)
         hid = int(np.asarray(arrays["gru0_w_hh"]).shape[0])
@@ -119,18 +134,19 @@ def onnx_model(arrays: dict[str, Any], opset: int = 17):
     return model
 
 
-def _mlp_nodes(helper, nodes: list, const, arrays: dict, prefix: str, x: str, act: str) -> str:
-    """Nodes of ``x @ w_i + b_i`` with the activation between layers; returns the output name."""
+def _mlp_nodes(helper, nodes: list, const, arrays: dict, prefix: str, x: str, act: str, tag: str = "") -> str:
+    """Nodes of ``x @ w_i + b_i`` with the activation between layers; returns the output name
+    (``tag``: a second pass over the same weights names its values apart)."""
     layers = sum(1 for k in arrays if k.startswith(f"{prefix}w") and k[len(prefix) + 1 :].isdigit())
     for i in range(layers):
         w, b = const(f"{prefix}w{i}", arrays[f"{prefix}w{i}"]), const(f"{prefix}b{i}", arrays[f"{prefix}b{i}"])
-        mm, z = f"{prefix}mm{i}", f"{prefix}z{i}"
+        mm, z = f"{tag}{prefix}mm{i}", f"{tag}{prefix}z{i}"
         nodes += [helper.make_node("MatMul", [x, w], [mm]), helper.make_node("Add", [mm, b], [z])]
         x = z
         if i < layers - 1:
             kwargs = {"alpha": 0.01} if act == "leaky_relu" else {}
-            nodes.append(helper.make_node(ONNX_ACTIVATIONS[act], [x], [f"{prefix}a{i}"], **kwargs))
-            x = f"{prefix}a{i}"
+            nodes.append(helper.make_node(ONNX_ACTIVATIONS[act], [x], [f"{tag}{prefix}a{i}"], **kwargs))
+            x = f"{tag}{prefix}a{i}"
     return x
 
 
@@ -158,7 +174,13 @@ def _atan2_nodes(helper, nodes: list, const, y: str, x: str, out: str) -> None:
 
 
 def _composed_input_nodes(helper, nodes: list, inits: list, const, arrays: dict, n: int) -> str:
-    """``[q, qd, p_des]`` -> the joint policy's input ``[q, qd, q_hat - q]`` (or ``q_hat``)."""
+    """``[q, qd, p_des]`` -> the joint policy's input ``[q, qd, q_hat - q]`` (or ``q_hat``). The
+    learned IK and its refinement run in the ``else`` branch of an ``If`` on the input ``reuse``;
+    its ``then`` branch passes ``goal_in`` through (the answer for this goal from the last call),
+    and ``goal_out`` returns the goal's angles for the next call (:data:`GOAL_STATE`)."""
+    from onnx import TensorProto
+
+    main_nodes, nodes = nodes, []  # the IK's nodes go into the branch
     act = str(arrays["ik_activation"])
 
     def cols(name: str, start: int, stop: int, src: str = "obs") -> str:
@@ -177,6 +199,8 @@ def _composed_input_nodes(helper, nodes: list, inits: list, const, arrays: dict,
         return name
 
     q, qd, p = cols("in_q", 0, n), cols("in_qd", n, 2 * n), cols("in_p", 2 * n, 2 * n + 3)
+    main_nodes += nodes  # the slices are the graph's; from here on, the IK branch's
+    nodes.clear()
     gate = _mlp_nodes(helper, nodes, const, arrays, "ik_gate_", p, act)
     nodes.append(helper.make_node("ArgMax", [gate], ["branch"], axis=1, keepdims=1))
     heads = sum(1 for k in arrays if k.startswith("ik_head") and k.endswith("_w0"))
@@ -201,11 +225,24 @@ def _composed_input_nodes(helper, nodes: list, inits: list, const, arrays: dict,
     nodes.append(helper.make_node("Concat", angles, ["q_raw"], axis=1))
     lo, hi = const("ik_lower", arrays["ik_lower"]), const("ik_upper", arrays["ik_upper"])
     nodes += [helper.make_node("Min", ["q_raw", hi], ["q_min"]), helper.make_node("Max", ["q_min", lo], ["q_hat"])]
-    goal = "q_hat"
+    q_goal = "q_hat"
+    if int(arrays.get("ik_refine_steps", 0)) > 0:  # Gauss-Newton steps on the arm's forward kinematics
+        from onnx import numpy_helper
+
+        q_goal = onnx_refine_nodes(helper, numpy_helper, nodes, inits, arrays, "q_hat", p)
+    nodes.append(helper.make_node("Identity", [q_goal], ["goal_learned"]))
+    out = [helper.make_tensor_value_info(name, TensorProto.FLOAT, ["B", n]) for name in ("goal_given", "goal_learned")]
+    reuse = helper.make_graph([helper.make_node("Identity", ["goal_in"], ["goal_given"])], "reuse_goal", [], [out[0]])
+    learn = helper.make_graph(nodes, "learned_ik", [], [out[1]])
+    main_nodes += [
+        helper.make_node("If", ["reuse"], ["q_goal"], then_branch=reuse, else_branch=learn),
+        helper.make_node("Identity", ["q_goal"], ["goal_out"]),
+    ]
+    goal = "q_goal"
     if str(arrays["goal"]) == "joint_error":
-        nodes.append(helper.make_node("Sub", ["q_hat", q], ["q_err"]))
+        main_nodes.append(helper.make_node("Sub", [goal, q], ["q_err"]))
         goal = "q_err"
-    nodes.append(helper.make_node("Concat", [q, qd, goal], ["policy_in"], axis=1))
+    main_nodes.append(helper.make_node("Concat", [q, qd, goal], ["policy_in"], axis=1))
     return "policy_in"
 
 
@@ -224,9 +261,37 @@ def const_i64(inits: list, name: str, value: list[int]) -> str:
     return name
 
 
+# A composed policy's goal state, the same in ONNX and TorchScript: the goal's joint angles (the
+# learned IK and its refinement) are computed when ``reuse`` is false and passed through otherwise
+GOAL_STATE = (
+    "inputs obs, goal_in [B, n], reuse (bool); outputs action, goal_out [B, n]: with reuse false the"
+    " goal's joint angles are computed from p_des (the learned IK and its refinement) and returned as"
+    " goal_out; pass them back as goal_in with reuse true while p_des stays the same"
+)
+
+
+def _goal_state_class():
+    import torch
+    from torch import nn
+
+    class GoalState(nn.Module):
+        """``forward(obs, goal_in, reuse) -> (action, goal_out)`` (:data:`GOAL_STATE`)."""
+
+        def __init__(self, goal: nn.Module, act: nn.Module) -> None:
+            super().__init__()
+            self.goal, self.act = goal, act
+
+        def forward(self, obs: torch.Tensor, goal_in: torch.Tensor, reuse: bool) -> tuple[torch.Tensor, torch.Tensor]:
+            q_goal = goal_in if reuse else self.goal(obs)
+            return self.act(obs, q_goal), q_goal
+
+    return GoalState
+
+
 def torch_module(arrays: dict[str, Any]):
-    """An ``nn.Module`` computing exactly the folded arrays (for TorchScript): ``forward(obs)`` for
-    an MLP, ``forward(obs, h) -> (action, h)`` for a GRU."""
+    """``nn.Module``s computing exactly the folded arrays (for TorchScript): ``forward(obs)`` for
+    an MLP, ``forward(obs, h) -> (action, h)`` for a GRU; a composed policy's two parts ``(goal,
+    act)``: ``goal(obs) -> q_goal`` and ``act(obs, q_goal) -> action`` (:data:`GOAL_STATE`)."""
     import torch
     from torch import nn
 
@@ -257,37 +322,67 @@ def torch_module(arrays: dict[str, Any]):
                 mods.append(acts[activation]())
         return nn.Sequential(*mods)
 
+    class Anchored(nn.Module):
+        """``net(x) - net(x * keep)``: the policy anchored at the goal (``anchor_keep``)."""
+
+        def __init__(self, net: nn.Module) -> None:
+            super().__init__()
+            self.net = net
+            self.register_buffer("keep", t["anchor_keep"])
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.net(x) - self.net(x * self.keep)
+
+    def policy_net() -> nn.Module:
+        net = sequential("", str(arrays["activation"]))
+        return Anchored(net) if "anchor_keep" in t else net
+
     if kind == "mlp":
-        return nn.Sequential(sequential("", str(arrays["activation"])), Clamp()).eval()
+        return nn.Sequential(policy_net(), Clamp()).eval()
     if kind == "composed":
         ik_act = str(arrays["ik_activation"])
         heads = sum(1 for k in arrays if k.startswith("ik_head") and k.endswith("_w0"))
         cols = [int(c) for c in np.asarray(arrays["ik_cols"])]
         wrap = [bool(w) for w in np.asarray(arrays["ik_wrap"])]
         joint_error = str(arrays["goal"]) == "joint_error"
+        refine = int(arrays.get("ik_refine_steps", 0)) > 0
 
-        class Composed(nn.Module):
+        class Goal(nn.Module):
+            """``obs -> q_goal``: the learned IK on ``p_des`` (and its refinement)."""
+
             def __init__(self) -> None:
                 super().__init__()
                 self.gate = sequential("ik_gate_", ik_act)
                 self.heads = nn.ModuleList(sequential(f"ik_head{k}_", ik_act) for k in range(heads))
-                self.policy = sequential("", str(arrays["activation"]))
-                self.clamp = Clamp()
                 self.register_buffer("ik_lower", t["ik_lower"])
                 self.register_buffer("ik_upper", t["ik_upper"])
+                self.refine = torch_refine(arrays) if refine else None
 
             def forward(self, obs: torch.Tensor) -> torch.Tensor:
                 n = len(cols)
-                q, qd, p = obs[:, :n], obs[:, n : 2 * n], obs[:, 2 * n : 2 * n + 3]
+                p = obs[:, 2 * n : 2 * n + 3]
                 branch = self.gate(p).argmax(1, keepdim=True)
                 ys = torch.stack([h(p) for h in self.heads], 1)
                 y = torch.gather(ys, 1, branch.unsqueeze(2).expand(-1, 1, ys.shape[2])).squeeze(1)
                 angles = [torch.atan2(y[:, c], y[:, c + 1]) if w else y[:, c] for c, w in zip(cols, wrap, strict=True)]
                 q_hat = torch.maximum(torch.minimum(torch.stack(angles, 1), self.ik_upper), self.ik_lower)
-                goal = q_hat - q if joint_error else q_hat
+                return self.refine(q_hat, p) if self.refine is not None else q_hat
+
+        class Act(nn.Module):
+            """``(obs, q_goal) -> action``: the joint policy on ``[q, qd, q_goal - q]`` (or ``q_goal``)."""
+
+            def __init__(self) -> None:
+                super().__init__()
+                self.policy = policy_net()
+                self.clamp = Clamp()
+
+            def forward(self, obs: torch.Tensor, q_goal: torch.Tensor) -> torch.Tensor:
+                n = len(cols)
+                q, qd = obs[:, :n], obs[:, n : 2 * n]
+                goal = q_goal - q if joint_error else q_goal
                 return self.clamp(self.policy(torch.cat([q, qd, goal], 1)))
 
-        return Composed().eval()
+        return Goal().eval(), Act().eval()
 
     layers = _n_layers(arrays, kind)
     hid, d = t["gru0_w_hh"].shape[0], t["gru0_w_ih"].shape[0]
@@ -338,14 +433,21 @@ def write_formats(arrays: dict[str, Any], out: Path, formats: tuple[str, ...] = 
         module = torch_module(arrays)
         kind = str(arrays["kind"])
         if kind == "composed":
-            d = 2 * len(np.asarray(arrays["ik_cols"])) + 3
+            n = len(np.asarray(arrays["ik_cols"]))
+            obs = torch.zeros(1, 2 * n + 3)
+            with torch.inference_mode(), quiet_torchscript():
+                goal, act = module
+                goal_traced = torch.jit.trace(goal, (obs,))
+                act_traced = torch.jit.trace(act, (obs, torch.zeros(1, n)))
+            with quiet_torchscript():  # scripted (the branch on reuse), its two parts traced
+                traced = torch.jit.freeze(torch.jit.script(_goal_state_class()(goal_traced, act_traced)).eval())
         else:
             d = int(np.asarray(arrays["w0" if kind == "mlp" else "gru0_w_ih"]).shape[0])
-        example: tuple = (torch.zeros(1, d),)
-        if str(arrays["kind"]) == "gru":
-            example += (torch.zeros(_n_layers(arrays, "gru"), 1, int(np.asarray(arrays["gru0_w_hh"]).shape[0])),)
-        with torch.inference_mode(), quiet_torchscript():
-            traced = torch.jit.freeze(torch.jit.trace(module, example))
+            example: tuple = (torch.zeros(1, d),)
+            if kind == "gru":
+                example += (torch.zeros(_n_layers(arrays, "gru"), 1, int(np.asarray(arrays["gru0_w_hh"]).shape[0])),)
+            with torch.inference_mode(), quiet_torchscript():
+                traced = torch.jit.freeze(torch.jit.trace(module, example))
         traced.save(str(out / FILES["torchscript"]))
         paths["torchscript"] = out / FILES["torchscript"]
     return paths

@@ -99,8 +99,22 @@ class ExportedPolicy:
 
     def reset(self, batch_size: int = 1) -> None:
         self._batch = batch_size
+        self._goal: tuple[np.ndarray, np.ndarray] | None = None  # a composed policy's (p_des, goal_out)
         if self.recurrent:
             self._h = np.zeros((self.manifest["layers"], batch_size, self.manifest["hidden"]), np.float32)
+
+    def _goal_state(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
+        """A composed graph's ``(goal_in, reuse)``: the last call's ``goal_out`` while ``p_des`` is
+        the same (bit for bit, as the NumPy runtime keeps its learned IK's answer)."""
+        n = self.output_dim
+        p = x[:, 2 * n : 2 * n + 3]
+        if self._goal is not None and self._goal[0].shape == p.shape and np.array_equal(self._goal[0], p):
+            return self._goal[1], True
+        return np.zeros((len(x), n), np.float32), False
+
+    def _keep_goal(self, x: np.ndarray, goal: np.ndarray) -> None:
+        n = self.output_dim
+        self._goal = (x[:, 2 * n : 2 * n + 3].copy(), goal)
 
 
 class NumpyRuntime(ExportedPolicy):
@@ -133,10 +147,17 @@ class OnnxRuntime(ExportedPolicy):
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
         self.session = ort.InferenceSession(str(folder / FILES["onnx"]), opts, providers=["CPUExecutionProvider"])
+        # a composed graph (GOAL_STATE in export_writers): the goal's angles once per goal; older ones take obs only
+        self.goal_inputs = "goal_in" in {i.name for i in self.session.get_inputs()}
         self.reset(1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(obs, dtype=np.float32)
+        if self.goal_inputs:
+            goal_in, reuse = self._goal_state(x)
+            action, goal = self.session.run(None, {"obs": x, "goal_in": goal_in, "reuse": np.array(reuse)})
+            self._keep_goal(x, goal)
+            return action
         if not self.recurrent:
             return self.session.run(None, {"obs": x})[0]
         if self._h.shape[1] != len(x):
@@ -155,12 +176,18 @@ class TorchScriptRuntime(ExportedPolicy):
         self._torch = torch
         with quiet_torchscript():
             self.module = torch.jit.load(str(folder / FILES["torchscript"]), map_location="cpu").eval()
+        self.goal_inputs = manifest["kind"] == "composed" and len(self.module.forward.schema.arguments) == 4
         self.reset(1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         torch = self._torch
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
+            if self.goal_inputs:
+                goal_in, reuse = self._goal_state(x.numpy())
+                action, goal = self.module(x, torch.from_numpy(goal_in), reuse)
+                self._keep_goal(x.numpy(), goal.numpy())
+                return action.numpy()
             if not self.recurrent:
                 return self.module(x).numpy()
             if self._h.shape[1] != len(x):

@@ -120,6 +120,8 @@ def module_arrays(module: BCPolicy) -> dict[str, Any]:
         arrays.update(kind=np.array("mlp"), activation=np.array(str(getattr(net, "activation", "relu"))))
         for i, (w, b) in enumerate(fold_layers(linear_layers(net), m, s, am, ast)):
             arrays[f"w{i}"], arrays[f"b{i}"] = w, b
+        if module.goal_anchor:  # y = mlp(x) - mlp(x * keep): the folded layers give both passes in raw units
+            arrays["anchor_keep"] = to_numpy(module.anchor_keep).astype(np.float32)
     return float32(arrays)
 
 
@@ -249,6 +251,11 @@ def base_manifest(
             k: [float(v) if np.isfinite(v) else None for v in arrays[f"action_{k}"]] for k in ("low", "high")
         },
         "clamp": "y = max(min(y, high), low), the same in every runtime and in BCPolicy.step",
+        **(
+            {"goal_anchor": "y = mlp(x) - mlp(x * anchor_keep): the MLP again on [q, 0, 0], before the clamp"}
+            if "anchor_keep" in arrays
+            else {}
+        ),
         "files": {f: FILES[f] for f in formats}
         | ({"numpy_loader": "numpy_policy.py"} if "numpy" in formats else {})
         | {"robot": ROBOT_FILE},
