@@ -12,8 +12,9 @@ from mpc_clone.core.evaluation import EvalConfig, evaluate
 from mpc_clone.core.exported import load_exported
 from mpc_clone.core.generation import PROFILES, generate
 from mpc_clone.core.ik_data import ik_pairs
+from mpc_clone.core.numpy_policy import chain_fk
 from mpc_clone.lightning_modules.components.ik_head import discover_branches, fit_branch_ik
-from mpc_clone.workflows.compose import compose
+from mpc_clone.workflows.compose import compose, fk_arrays
 from mpc_clone.workflows.train import cli_main, config_path
 
 
@@ -78,6 +79,19 @@ def test_compose_exports_one_cartesian_policy_on_a_second_arm(two_link_checkpoin
     finals = [[e.final_error for e in r.episodes] for r in results]
     np.testing.assert_allclose(finals[0], finals[1], atol=1e-5)
     np.testing.assert_allclose(finals[0], finals[2], atol=1e-5)
+    # the refinement by default; ONNX and TorchScript compute the goal's angles once per goal
+    assert manifest["ik"]["refine"]["steps"] == 10 and manifest["ik"]["refine"]["posture"] == "home"
+    obs = np.zeros((2, 7), np.float32)
+    obs[:, 4:] = [[0.3, 0.1, 0.2], [0.2, -0.2, 0.2]]
+    for fmt in ("onnx", "torchscript"):
+        policy = load_exported(tmp_path / "c", fmt)
+        policy.reset(2)
+        first, _ = policy(obs), policy._goal[1].copy()
+        assert policy._goal_state(obs)[1]  # the same goal: reused
+        obs[:, :2] += 0.1  # the arm moved, the goal did not
+        np.testing.assert_allclose(policy(obs), load_exported(tmp_path / "c", fmt)(obs), atol=1e-6)
+        obs[:, :2] -= 0.1
+        np.testing.assert_allclose(policy(obs), first, atol=1e-6)
 
 
 def test_compose_refuses_a_cartesian_policy(tmp_path, fitted_checkpoint):
@@ -141,6 +155,37 @@ def test_the_differentiable_forward_kinematics_is_mujocos_on_every_shipped_arm()
         x = torch.as_tensor(q[0], dtype=torch.float64).requires_grad_(True)
         jac = torch.autograd.functional.jacobian(lambda v, fk=fk: fk(v[None])[0], x).numpy()
         np.testing.assert_allclose(jac, robot.jacobian(q[0])[1], atol=1e-9)
+        # the exported NumPy form (chain_fk on fk_arrays: what refine_ik steps on), batched
+        p_np, jac_np = chain_fk(q, fk_arrays(robot.chain()))
+        np.testing.assert_allclose(p_np, ours, atol=1e-12)
+        np.testing.assert_allclose(jac_np, [robot.jacobian(x)[1] for x in q], atol=1e-12)
+
+
+def test_the_refinement_lands_the_hand_and_keeps_the_plain_answer_where_the_pull_misses():
+    """refine_ik on the 7-DOF arm from guesses 0.1 rad off a solution: plain steps put the hand on
+    the target; with the pull toward home the answer is the pull's where it lands within tol of
+    the plain one, and the plain one otherwise (tol -1: always plain; tol inf: always the pull's)."""
+    from mpc_clone.core.numpy_policy import refine_ik
+    from mpc_clone.core.robot import Robot
+    from mpc_clone.core.robot.mjcf import asset_path
+
+    robot = Robot(asset_path("arm7dof_table.xml"))
+    a = fk_arrays(robot.chain()) | {"ik_lower": robot.lower, "ik_upper": robot.upper, "ik_posture": robot.home}
+    rng = np.random.default_rng(0)
+    solution = rng.uniform(0.7 * robot.lower, 0.7 * robot.upper, (30, robot.n))
+    p = chain_fk(solution, a)[0]
+    guess = solution + rng.normal(0, 0.1, solution.shape)
+    plain = refine_ik(guess, p, a, 10, 0.01)
+    assert np.linalg.norm(chain_fk(plain, a)[0] - p, axis=1).max() < 1e-6
+    assert not np.allclose(plain, solution, atol=1e-3)  # a redundant arm: another posture, the same hand
+    pulled = refine_ik(guess, p, a, 10, 0.01, 0.3, polish=3, tol=np.inf)
+    home_gap = np.linalg.norm(pulled - robot.home, axis=1) - np.linalg.norm(plain - robot.home, axis=1)
+    assert np.median(home_gap) < 0  # nearer home
+    np.testing.assert_array_equal(refine_ik(guess, p, a, 10, 0.01, 0.3, polish=3, tol=-1.0), plain)
+    guarded = refine_ik(guess, p, a, 10, 0.01, 0.3, polish=3, tol=1e-4)
+    miss = np.linalg.norm(chain_fk(guarded, a)[0] - p, axis=1)
+    assert miss.max() <= 1e-4 + 1e-6
+    assert all(np.array_equal(g, pl) or np.array_equal(g, pu) for g, pl, pu in zip(guarded, plain, pulled, strict=True))
 
 
 def test_the_learned_ik_with_the_hand_position_loss_puts_the_hand_closer():

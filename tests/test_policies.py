@@ -474,3 +474,47 @@ def test_cosine_to_end_follows_the_trainers_length():
     expected = [1e-3 * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * t / 5))) for t in range(5)]
     np.testing.assert_allclose(lrs, expected, rtol=1e-9)
     assert trainer.lr_scheduler_configs[0].scheduler.length == 5
+
+
+def test_a_goal_anchored_policy_commands_zero_at_rest_on_the_goal_in_training_and_every_runtime(tmp_path):
+    """goal_anchor: u = f(q, qd, e) - f(q, 0, 0) for any weights and statistics, in the loss the
+    fit optimises (model_step), in step, and in the NumPy, ONNX and TorchScript exports; refused
+    where rest on the goal is not [q, 0, 0] (another observation, a GRU, a window)."""
+    import json
+
+    import numpy as np
+
+    from mpc_clone.core.exported import load_exported
+    from mpc_clone.export_writers import write_formats
+    from mpc_clone.workflows.export import module_arrays
+
+    torch.manual_seed(0)
+    d = 3 * N
+    model = mlp_policy((16, 16), d=d, observation="joint_error", goal_anchor=True)
+    stats = _stats(d, N)
+    model.set_normalization(**stats)
+    x = torch.randn(6, d)
+    rest = x.clone()
+    rest[:, N:] = 0.0  # any posture, at rest on its goal
+    assert model.step(rest).abs().max() < 1e-5 and model.step(x).abs().min() > 0
+    plain = mlp_policy((16, 16), d=d, observation="joint_error")
+    plain.load_state_dict(model.state_dict())
+    plain.set_normalization(**stats)
+    assert torch.allclose(model(x), plain(x) - plain(rest), atol=1e-5)  # one net, two passes
+    loss, preds, _ = model.model_step({"obs": x, "act": torch.randn(6, N)})
+    assert torch.isfinite(loss) and torch.allclose(preds, model(x), atol=1e-5)
+    write_formats(module_arrays(model), tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps(
+        {"observation": "joint_error", "window": 1, "input_dim": d, "output_dim": N, "kind": "mlp"}
+    ))  # fmt: skip
+    for fmt in ("numpy", "onnx", "torchscript"):
+        policy = load_exported(tmp_path, fmt)
+        policy.reset(6)
+        np.testing.assert_allclose(policy(x.numpy()), model.step(x).numpy(), atol=1e-5)
+        assert np.abs(policy(rest.numpy())).max() < 1e-5
+    with pytest.raises(MpcCloneError, match="goal_anchor needs a flat joint_error policy, not 'cartesian'"):
+        mlp_policy(observation="cartesian", goal_anchor=True)
+    with pytest.raises(MpcCloneError, match="goal_anchor.*window 5"):
+        mlp_policy(d=5 * 2 * N + N, observation="joint_error", input_window=5, goal_anchor=True)
+    with pytest.raises(MpcCloneError, match="goal_anchor.*recurrent"):
+        BCPolicy(GRUNet(d, N), observation="joint_error", goal_anchor=True)
