@@ -316,8 +316,10 @@ class MLflowSaveConfigCallback(SaveConfigCallback):
                 client.log_batch(run_id, params=params[i : i + 100])
         else:
             client.log_text(run_id, text, f"config_{stage}.yaml")
-        hp = dict(pl_module.hparams)
         dm = trainer.datamodule
+        resolve = getattr(pl_module, "resolve_goal_anchor", None)  # the default decided now: the run states it
+        anchor = resolve(dm) if callable(resolve) else None
+        hp = dict(pl_module.hparams)
         if stage == "fit" and getattr(dm, "info", None) is not None:
             retry(client.log_inputs, run_id, datasets=[dataset_input(dm)])  # trials at once: the same row
         tags = {
@@ -325,6 +327,7 @@ class MLflowSaveConfigCallback(SaveConfigCallback):
             "model": getattr(pl_module, "arch", type(pl_module).__name__),
             "loss": hp.get("loss"),
             "observation": hp.get("observation"),
+            "goal_anchor": anchor,
             "view": getattr(dm, "view", None),
             "dataset": getattr(dm, "fingerprint", None),
             "dataset_path": str(getattr(dm, "path", "")),

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from mpc_clone.core.dataset import EpisodeRecord, episodes_without, iter_episodes, resolve_paths, validate
 from mpc_clone.core.errors import InputError
-from mpc_clone.core.experts.registry import header_observer
+from mpc_clone.core.experts.registry import header_observer, rests_at_zero
 from mpc_clone.core.observation import OBS_MODES, OBSERVER_MODES, build_observations, obs_dim
 
 VIEWS = ("flat", "sequence", "window")
@@ -185,6 +185,8 @@ class MPCDataModule(L.LightningDataModule):
         self.state_dim = 2 * self.n_joints * window
         self.splits: dict[str, list[tuple[int, int]]] | None = None  # split -> groups (seed, index)
         self.fingerprint: str = self.info.fingerprint
+        # the expert commands 0 at rest on its goal: a joint_error policy is anchored there by default
+        self.expert_rests_at_zero = rests_at_zero(header)
         # the observer mode: the expert's observer, which the policy (checkpoint, export) must run
         self.observer_params: dict | None = None
         if observation in OBSERVER_MODES:

@@ -76,7 +76,10 @@ class BCPolicy(L.LightningModule):
             - q``), so that at rest on the goal it commands exactly the expert's 0 whatever the
             posture, instead of the small offset a regression leaves there (a steady-state error
             of millimetres at the hand on a long arm). Flat ``joint_error`` policies only; trained
-            and run anchored (two passes of the net), and exported so.
+            and run anchored (two passes of the net), and exported so. ``None`` (the default):
+            decided when fit attaches the data, anchored where it can be and the data's expert
+            rests at 0 (the linear MPC without a disturbance estimate), and recorded as true or
+            false in the checkpoint; a module never attached to data stays unanchored.
     """
 
     def __init__(
@@ -89,7 +92,7 @@ class BCPolicy(L.LightningModule):
         observation: str = "cartesian",
         input_window: int = 1,
         observer: dict | None = None,
-        goal_anchor: bool = False,
+        goal_anchor: bool | None = None,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
@@ -113,12 +116,13 @@ class BCPolicy(L.LightningModule):
         if self.recurrent and input_window != 1:
             raise InputError(f"a recurrent net takes the sequence view: input_window must be 1, got {input_window}")
         self.window = int(input_window)
-        if goal_anchor and (observation not in ANCHOR_MODES or self.recurrent or self.window != 1):
+        self.anchorable = observation in ANCHOR_MODES and not self.recurrent and self.window == 1
+        if goal_anchor and not self.anchorable:
             raise InputError(
                 f"--model.goal_anchor needs a flat {' or '.join(ANCHOR_MODES)} policy, not {observation!r}"
                 f" ({'recurrent' if self.recurrent else f'window {self.window}'})"
             )
-        self.goal_anchor = bool(goal_anchor)
+        self.goal_anchor = bool(goal_anchor)  # None: decided in setup, from the data
         self.view = "sequence" if self.recurrent else ("window" if self.window > 1 else "flat")
         self.net = net
         self._make_optimizer, self._make_scheduler = optimizer, lr_scheduler
@@ -197,6 +201,7 @@ class BCPolicy(L.LightningModule):
         trainer = self._attached_trainer()
         datamodule = getattr(trainer, "datamodule", None) if trainer is not None else None
         self._check_data(datamodule)
+        self.resolve_goal_anchor(datamodule)
         if bool(self.stats_set):
             return
         get_stats = getattr(datamodule, "normalization_stats", None)
@@ -212,6 +217,15 @@ class BCPolicy(L.LightningModule):
             raise KeyError(f"normalization_stats() is missing {missing}")
         bounds = {k: stats[k] for k in ("act_min", "act_max") if k in stats}
         self.set_normalization(**{k: stats[k] for k in _STAT_KEYS}, **bounds)
+
+    def resolve_goal_anchor(self, datamodule: Any) -> bool:
+        """Decide the default ``goal_anchor=None`` from the data (once: the answer is kept in the
+        hyperparameters, so the checkpoint records true or false): anchored where it can be and
+        the data's expert rests at 0 on its goal. Returns the anchor in force."""
+        if self.hparams.get("goal_anchor", False) is None and datamodule is not None:
+            self.goal_anchor = self.anchorable and bool(getattr(datamodule, "expert_rests_at_zero", False))
+            self.hparams["goal_anchor"] = self.goal_anchor
+        return self.goal_anchor
 
     def _check_data(self, datamodule: Any) -> None:
         """Refuse a datamodule whose view, window or observation this policy cannot consume."""

@@ -518,3 +518,29 @@ def test_a_goal_anchored_policy_commands_zero_at_rest_on_the_goal_in_training_an
         mlp_policy(d=5 * 2 * N + N, observation="joint_error", input_window=5, goal_anchor=True)
     with pytest.raises(MpcCloneError, match="goal_anchor.*recurrent"):
         BCPolicy(GRUNet(d, N), observation="joint_error", goal_anchor=True)
+
+
+def test_the_default_goal_anchor_is_decided_from_the_data_and_kept():
+    """goal_anchor None: unanchored until data is attached; then anchored for a flat joint_error
+    policy whose data's expert rests at 0 (the linear MPC, not the offset-free one or the NMPC),
+    and the answer replaces None in the hyperparameters (the checkpoint records it)."""
+    from types import SimpleNamespace
+
+    from mpc_clone.core.expert import ExpertSpec
+    from mpc_clone.core.experts.registry import rests_at_zero
+
+    def data(rests: bool) -> SimpleNamespace:
+        return SimpleNamespace(expert_rests_at_zero=rests)
+
+    d = 3 * N
+    assert mlp_policy(d=d, observation="joint_error").goal_anchor is False  # no data: not decided
+    for observation, rests, anchored in (("joint_error", True, True), ("joint_error", False, False),
+                                         ("cartesian", True, False)):  # fmt: skip
+        model = mlp_policy(d=d, observation=observation)
+        assert model.resolve_goal_anchor(data(rests)) is anchored and model.hparams.goal_anchor is anchored
+        assert model.resolve_goal_anchor(data(not rests)) is anchored  # decided once
+    explicit = mlp_policy(d=d, observation="joint_error", goal_anchor=False)
+    assert explicit.resolve_goal_anchor(data(True)) is False
+    assert rests_at_zero({"expert_params": ExpertSpec().to_json()})
+    assert not rests_at_zero({"expert_params": ExpertSpec(offset_free=True).to_json()})
+    assert not rests_at_zero({"expert_params": '{"kind": "nmpc"}'})

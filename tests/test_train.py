@@ -67,7 +67,7 @@ def test_fit_leaves_a_complete_mlflow_run(fitted):
     assert params["config/data.view"] == "flat"
     tags = run.data.tags
     assert tags["model"] == "MLP" and tags["view"] == "flat" and tags["loss"] == "mse"
-    assert tags["observation"] == "joint_error"
+    assert tags["observation"] == "joint_error" and tags["goal_anchor"] == "True"  # the default, decided from the data
     assert len(tags["dataset"]) == 16
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert "config.yaml" in artifacts
@@ -111,6 +111,8 @@ def test_checkpoint_carries_what_the_policy_expects(fitted):
     module = load_module(tmp / "checkpoints" / run.info.run_id / "last.ckpt")
     assert (module.input_dim, module.output_dim, module.window, module.view) == (9, 3, 1, "flat")
     assert module.hparams.observation == "joint_error" and module.arch == "MLP"
+    # the default goal anchor (None) was decided from the data (the linear expert rests at 0) and recorded
+    assert ckpt["hyper_parameters"]["goal_anchor"] is True and module.goal_anchor
     torch.testing.assert_close(module.state_dict()["obs_norm.std"], ckpt["state_dict"]["obs_norm.std"])
     # Lightning's own loader works too for a CLI checkpoint (its _instantiator record)
     from mpc_clone.lightning_modules import BCPolicy

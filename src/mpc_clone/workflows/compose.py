@@ -30,6 +30,7 @@ from mpc_clone.core.exported import FILES, ExportError
 from mpc_clone.core.ik_data import ik_pairs
 from mpc_clone.core.numpy_policy import refine_ik
 from mpc_clone.core.observation import JOINT_GOAL_MODES, OBSERVER_MODES
+from mpc_clone.export_writers import GOAL_STATE
 from mpc_clone.lightning_modules import BCPolicy
 from mpc_clone.lightning_modules.components.fk import ChainFK
 from mpc_clone.lightning_modules.components.ik_head import BranchIK, fit_branch_ik
@@ -252,6 +253,7 @@ def compose(
     manifest.update(
         composition=f"learned IK p_des -> q_hat, then the {observation} policy on [q, qd, "
         + ("q_hat - q]" if observation == "joint_error" else "q_hat]"),
+        goal_state=f"ONNX and TorchScript: {GOAL_STATE} (NumPy keeps it itself)",
         ik={
             "samples": int(ik_samples),
             "ik_solves": int(solves),

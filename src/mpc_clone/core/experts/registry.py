@@ -71,6 +71,18 @@ def expert_spec_from_header(header: dict[str, Any]) -> ExpertSpecProtocol:
     return spec
 
 
+def rests_at_zero(header: dict[str, Any]) -> bool:
+    """Whether the expert a dataset header records commands exactly 0 at rest on its goal, on the
+    nominal plant: the linear MPC without a disturbance estimate (both actuation modes compensate
+    gravity and bias, and its QP's optimum at zero error is zero). The offset-free one commands the
+    estimate's negative there; the NMPC's and a user's controller's rest are not known here."""
+    try:
+        params = json.loads(str(header.get("expert_params") or "{}"))
+    except json.JSONDecodeError:
+        return False
+    return params.get("kind", "linear") == "linear" and not params.get("offset_free", False)
+
+
 def header_observer(header: dict[str, Any], what: str) -> ObserverParams:
     """The disturbance observer (gain, assumed delay, control period) of the offset-free expert a
     dataset header (or a checkpoint's copy of it) records; any other expert is one
