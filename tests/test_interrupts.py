@@ -42,10 +42,14 @@ def test_ctrl_c_during_back_to_back_solves_always_ends_them(attempt):
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, "-c", SOLVE_LOOP], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env)  # fmt: skip
-    assert proc.stdout.readline().strip() == "ready"
-    time.sleep(0.5 + 0.3 * attempt)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)  # the old code could loop here forever
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.5 + 0.3 * attempt)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)  # the old code could loop here forever
+    finally:  # a lost signal must not leave the loop spinning after the test
+        proc.kill()
+        proc.wait()
     assert "KeyboardInterrupt after" in out and "Solver interrupted" not in out + err, out + err
 
 
