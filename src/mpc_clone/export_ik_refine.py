@@ -74,11 +74,24 @@ def torch_refine(arrays: dict[str, Any]):
     import torch
     from torch import nn
 
-    ops = chain_ops(arrays)
     steps, damping, gain, polish, tol = refine_settings(arrays)
 
     def d(v) -> torch.Tensor:
         return torch.as_tensor(np.asarray(v, float), dtype=torch.float64)
+
+    # the chain's constants as tensors once (the trace bakes them in): vectors as (3, 1) columns
+    ops: list[tuple] = []
+    for op in chain_ops(arrays):
+        if op[0] in ("offset", "site"):
+            ops.append((op[0], d(op[1]).view(3, 1)))
+        elif op[0] == "rotate":
+            ops.append((op[0], d(op[1])))
+        elif op[0] == "hinge":
+            k = _skew(op[2])
+            ops.append(("hinge", op[1], d(k), d(k @ k), d(op[3]).view(3, 1), op[4]))
+        else:
+            ops.append(("slide", op[1], d(op[2]).view(3, 1), op[3]))
+    eye = torch.eye(3, dtype=torch.float64)
 
     class Refine(nn.Module):
         def __init__(self) -> None:
@@ -93,25 +106,22 @@ def torch_refine(arrays: dict[str, Any]):
             x = torch.zeros(b, 3, 1, dtype=q.dtype)
             cols: list = [None] * n
             for op in ops:
-                if op[0] == "offset":
-                    x = x + rot @ d(op[1]).view(3, 1)
+                if op[0] in ("offset", "site"):
+                    x = x + rot @ op[1]
                 elif op[0] == "rotate":
-                    rot = rot @ d(op[1])
+                    rot = rot @ op[1]
                 elif op[0] == "hinge":
-                    _, arm, axis, anchor, qpos0 = op
-                    k = d(_skew(axis))
+                    _, arm, k, kk, anchor, qpos0 = op
                     angle = (q[:, arm] - qpos0).view(b, 1, 1)
-                    at = x + rot @ d(anchor).view(3, 1)
+                    at = x + rot @ anchor
                     cols[arm] = ("hinge", rot, at, k)
-                    rot = rot @ (torch.eye(3, dtype=q.dtype) + torch.sin(angle) * k + (1 - torch.cos(angle)) * (k @ k))
-                    x = at - rot @ d(anchor).view(3, 1)
-                elif op[0] == "slide":
+                    rot = rot @ (eye + torch.sin(angle) * k + (1 - torch.cos(angle)) * kk)
+                    x = at - rot @ anchor
+                else:  # slide
                     _, arm, axis, qpos0 = op
-                    w = rot @ d(axis).view(3, 1)
+                    w = rot @ axis
                     cols[arm] = ("slide", w)
                     x = x + w * (q[:, arm] - qpos0).view(b, 1, 1)
-                else:  # site
-                    x = x + rot @ d(op[1]).view(3, 1)
             jac = []
             for c in cols:
                 if c[0] == "hinge":
@@ -124,7 +134,7 @@ def torch_refine(arrays: dict[str, Any]):
         def step(self, q: torch.Tensor, target: torch.Tensor, pull: float) -> torch.Tensor:
             x, jac = self.fk(q)
             jt = jac.transpose(1, 2)
-            pinv = jt @ torch.linalg.inv(jac @ jt + damping**2 * torch.eye(3, dtype=torch.float64))
+            pinv = jt @ torch.linalg.inv(jac @ jt + damping**2 * eye)
             dq = pinv @ (target - x)
             if pull > 0:
                 to_posture = (self.posture - q).unsqueeze(2)

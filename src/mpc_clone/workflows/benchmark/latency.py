@@ -171,6 +171,7 @@ def _bench(
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
     states = expert_states(robot, cfg, decisions + warmup)
     impls: dict[str, Any] = {}
+    once_per_goal: dict[str, bool] = {}  # a composed policy's runtimes that keep the goal's angles
     labels = dict(ROWS)
     if batch == 1:  # the MPCs decide one state at a time: no rows (and no QPs to build) when batched
         problems = _problems(robot, spec, states)[: decisions + warmup]
@@ -202,6 +203,7 @@ def _bench(
         for name in [k for k in impls if k not in ("paper_mpc", "fast_mpc", "expert", "guarded")]:
             runtime = impls[name]
             runtime.reset(batch)
+            once_per_goal[name] = name == "numpy" or bool(getattr(runtime, "goal_inputs", False))
             impls[name] = (lambda r: lambda i: r(obs[i]))(runtime)
     composed = manifest is not None and manifest.get("kind") == "composed"
     total = decisions + warmup
@@ -239,7 +241,7 @@ def _bench(
         t = t[warmup:]
         row = percentiles(t) | {"label": labels[name]}
         if composed and name in ("numpy", "onnx", "torchscript"):  # not the same work per step
-            row["label"] += " [IK cached per goal]" if name == "numpy" else " [IK every step]"
+            row["label"] += " [IK once per goal]" if once_per_goal.get(name) else " [IK every step]"  # older graphs
         if samples:
             row |= {"std": float(t.std() * 1e6), "samples_us": (t * 1e6).round(2).tolist()}
         if batch > 1:
