@@ -92,6 +92,18 @@ def checkout_stays_clean():
 
 
 @pytest.fixture(scope="session", autouse=True)
+def python_handles_sigint():
+    """Ctrl-C as a terminal gives it, whatever started the suite: a shell's background job (`make
+    test &`) starts with SIGINT ignored, which every process it spawns inherits, and then the tests
+    of Ctrl-C (tests/test_interrupts.py, tests/test_nmpc.py) would see no signal at all."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # exec'd children get the default back
+    yield
+
+
+@pytest.fixture(scope="session", autouse=True)
 def expert_cache(tmp_path_factory):
     """One expert-evaluation cache for the run, in its temporary folder (subprocesses inherit it)."""
     path = _run_root(tmp_path_factory) / "expert-cache"
