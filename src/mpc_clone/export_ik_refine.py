@@ -20,15 +20,7 @@ from typing import Any
 
 import numpy as np
 
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    x, y, z = (float(c) for c in v)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    k = _skew(axis)
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+from mpc_clone.core.numpy_policy import rodrigues, skew
 
 
 def chain_ops(arrays: dict[str, Any]) -> list[tuple]:
@@ -52,7 +44,7 @@ def chain_ops(arrays: dict[str, Any]) -> list[tuple]:
                 moving = ("hinge", int(arm), axis, anchor) if hinge else ("slide", int(arm), axis)
                 ops.append((*moving, float(qpos0)))
             elif hinge:  # a held hinge: about its anchor by a constant angle
-                rot = _rotation(axis, float(value) - float(qpos0))
+                rot = rodrigues(axis, np.array([float(value) - float(qpos0)]))[0]
                 ops += [("offset", anchor), ("rotate", rot), ("offset", -(rot.T @ anchor))]
             else:
                 ops.append(("offset", axis * (float(value) - float(qpos0))))
@@ -87,7 +79,7 @@ def torch_refine(arrays: dict[str, Any]):
         elif op[0] == "rotate":
             ops.append((op[0], d(op[1])))
         elif op[0] == "hinge":
-            k = _skew(op[2])
+            k = skew(op[2])
             ops.append(("hinge", op[1], d(k), d(k @ k), d(op[3]).view(3, 1), op[4]))
         else:
             ops.append(("slide", op[1], d(op[2]).view(3, 1), op[3]))
@@ -213,7 +205,7 @@ def onnx_refine_nodes(
                 rot = mat(rot, op[1])
             elif op[0] == "hinge":
                 _, arm, axis, anchor, qpos0 = op
-                k = _skew(axis)
+                k = skew(axis)
                 angle = g.op("Sub", g.op("Gather", q, g.const(arm, np.int64), axis=1), g.const(qpos0))  # (B,)
                 angle = g.op("Unsqueeze", angle, axis12)  # (B, 1, 1)
                 turn = g.op(

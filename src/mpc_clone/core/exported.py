@@ -93,6 +93,9 @@ class ExportedPolicy:
         self.output_dim = int(manifest["output_dim"])
         self.observer = manifest.get("observer")  # the observer mode's {gain, delay, dt}
         self.recurrent = manifest["kind"] == "gru"
+        # a composed policy's ONNX and TorchScript graphs take and return the goal's angles
+        # (export_writers.GOAL_STATE, stated in the manifest); older ones take obs only
+        self.goal_inputs = "goal_state" in manifest
         bounds = manifest.get("action_bounds") or {}
         self.action_bounds = (np.asarray(bounds["low"]), np.asarray(bounds["high"])) if bounds else None
         self.name = name or f"{manifest.get('name', 'policy')} [{self.format}]"
@@ -147,8 +150,6 @@ class OnnxRuntime(ExportedPolicy):
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
         self.session = ort.InferenceSession(str(folder / FILES["onnx"]), opts, providers=["CPUExecutionProvider"])
-        # a composed graph (GOAL_STATE in export_writers): the goal's angles once per goal; older ones take obs only
-        self.goal_inputs = "goal_in" in {i.name for i in self.session.get_inputs()}
         self.reset(1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -176,7 +177,6 @@ class TorchScriptRuntime(ExportedPolicy):
         self._torch = torch
         with quiet_torchscript():
             self.module = torch.jit.load(str(folder / FILES["torchscript"]), map_location="cpu").eval()
-        self.goal_inputs = manifest["kind"] == "composed" and len(self.module.forward.schema.arguments) == 4
         self.reset(1)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -186,7 +186,7 @@ class TorchScriptRuntime(ExportedPolicy):
             if self.goal_inputs:
                 goal_in, reuse = self._goal_state(x.numpy())
                 action, goal = self.module(x, torch.from_numpy(goal_in), reuse)
-                self._keep_goal(x.numpy(), goal.numpy())
+                self._keep_goal(x.numpy(), goal.numpy())  # x.numpy(): a view, no copy
                 return action.numpy()
             if not self.recurrent:
                 return self.module(x).numpy()

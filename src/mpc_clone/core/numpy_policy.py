@@ -57,10 +57,15 @@ def _mlp(x: np.ndarray, layers: list, act) -> np.ndarray:
     return x @ w + b
 
 
-def _rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix of ``v (3,)``: ``skew(v) @ w = v x w``."""
+    x, y, z = (float(c) for c in v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(B, 3, 3)`` about the unit ``axis`` by ``angle (B,)``."""
-    x, y, z = axis
-    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    k = skew(axis)
     s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
     return np.eye(3) + s * k + (1.0 - c) * (k @ k)
 
@@ -86,7 +91,7 @@ def chain_fk(q: np.ndarray, a: dict) -> tuple[np.ndarray, np.ndarray]:
             w = rot @ axis
             if hinge:
                 at = x + rot @ anchor
-                rot = rot @ _rodrigues(axis, angle)
+                rot = rot @ rodrigues(axis, angle)
                 x = at - rot @ anchor
             else:
                 at = x
@@ -100,15 +105,15 @@ def chain_fk(q: np.ndarray, a: dict) -> tuple[np.ndarray, np.ndarray]:
     return p, jac
 
 
-def _gn_step(q: np.ndarray, p: np.ndarray, a: dict, damping: float, pull: float) -> np.ndarray:
+def _gn_step(q: np.ndarray, p: np.ndarray, a: dict, limits: tuple, damping: float, pull: float) -> np.ndarray:
     x, jac = chain_fk(q, a)
     jt = np.swapaxes(jac, 1, 2)
     pinv = jt @ np.linalg.inv(jac @ jt + damping**2 * np.eye(3))  # (B, n, 3)
     dq = (pinv @ (p - x)[:, :, None])[:, :, 0]
     if pull > 0:
-        to_posture = a["ik_posture"].astype(np.float64) - q
+        to_posture = a["ik_posture"] - q
         dq += pull * (to_posture - (pinv @ (jac @ to_posture[:, :, None]))[:, :, 0])
-    return np.minimum(np.maximum(q + dq, a["ik_lower"].astype(np.float64)), a["ik_upper"].astype(np.float64))
+    return np.minimum(np.maximum(q + dq, limits[0]), limits[1])
 
 
 def refine_ik(
@@ -122,11 +127,12 @@ def refine_ik(
     where that answer misses ``p`` by more than ``tol`` beyond what ``steps`` plain steps miss by
     (the pull can run a joint into its limit), the plain answer is taken."""
     start, p = q.astype(np.float64), p.astype(np.float64)
+    limits = (a["ik_lower"].astype(np.float64), a["ik_upper"].astype(np.float64))
     chains = []
     for pull in (posture_gain, 0.0) if posture_gain > 0 else (0.0,):
         q = start
         for k in range(steps):
-            q = _gn_step(q, p, a, damping, pull if k < steps - polish else 0.0)
+            q = _gn_step(q, p, a, limits, damping, pull if k < steps - polish else 0.0)
         chains.append(q)
     if posture_gain <= 0:
         return chains[0]

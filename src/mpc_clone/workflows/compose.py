@@ -274,7 +274,7 @@ def compose(
             "train_seconds": t_fit,
         },
     )
-    reference = Composition(ik, module, ChainFK(chain) if refine is not None else None, refine)
+    reference = Composition(ik, module, fk if refine is not None else None, refine)  # fk: float64 from here
     cfg = EvalConfig(episodes=1, seed=VALIDATION_SEED, expert=spec)
     episodes = expert_observations(expert_states(robot, cfg, parity_decisions), "cartesian")
     with torch.no_grad():  # not inference_mode: the refinement's Jacobians are autograd's
