@@ -200,6 +200,14 @@ class MPCDataModule(L.LightningDataModule):
                     " estimates were recorded, have none): regenerate with `mpc-clone generate --expert-option"
                     " offset_free=true`"
                 )
+            lacking, total = (episodes_without(path, "predicted") if self.observer_params["delay"] else ([], 0))
+            if lacking:
+                raise InputError(
+                    f"{what}: {len(lacking)} of {total} episodes store no predicted states (first: {lacking[0]}),"
+                    f" which an observer assuming {self.observer_params['delay']} period(s) of delay starts its MPC"
+                    " from (data written before they were recorded): regenerate with `mpc-clone generate"
+                    " --expert-option offset_free=true`"
+                )
         self._data: dict[str, dict[str, torch.Tensor]] = {}
         self._stats: dict[str, torch.Tensor] | None = None
 
@@ -239,7 +247,7 @@ class MPCDataModule(L.LightningDataModule):
         # the track modes read the episode's stored reference (reach episodes: the constant target)
         return build_observations(
             self.observation, rec.states, rec.targets, rec.ee_pos, rec.q_target, self.window,
-            reference=rec.reference, disturbance=rec.disturbance,
+            reference=rec.reference, disturbance=rec.disturbance, predicted=rec.predicted,
         )  # fmt: skip
 
     def _tensors(self, recs: list[EpisodeRecord]) -> dict[str, torch.Tensor]:

@@ -39,10 +39,24 @@ from .metrics import EpochAccumulator, make_metrics
 from .normalizer import Normalizer
 
 LOSSES = ("mse", "mae")
-# observations whose zero goal error at rest is the expert's equilibrium (action 0 on the nominal
-# plant: both actuation modes compensate gravity and bias), so a policy may be anchored there
-ANCHOR_MODES = ("joint_error",)
+# observations from which the expert's action at rest on its goal is known, so that a policy may be
+# anchored there: joint_error (0 on the nominal plant for the plain linear MPC: both actuation modes
+# compensate gravity and bias) and joint_error_observer (-d_hat: the offset-free MPC's steady-state
+# control, whatever the plant; its data are always the offset-free expert's)
+ANCHOR_MODES = ("joint_error", "joint_error_observer")
 _STAT_KEYS = ("obs_mean", "obs_std", "act_mean", "act_std")
+
+
+def anchor_arrays(observation: str, input_dim: int, output_dim: int) -> tuple[Tensor, Tensor]:
+    """The goal anchor's input mask (the columns the anchor keeps: the joint angles, and the
+    disturbance estimate in the observer mode) and its rest matrix ``R`` (raw action at rest on
+    the goal = raw observation @ R: 0, or ``-d_hat`` in the observer mode)."""
+    n, col = output_dim, torch.arange(input_dim)
+    rest = torch.zeros(input_dim, output_dim)
+    if observation in OBSERVER_MODES:
+        rest[input_dim - n :] = -torch.eye(n)
+        return (col < n) | (col >= input_dim - n), rest
+    return col < n, rest
 
 
 class BCPolicy(L.LightningModule):
@@ -75,11 +89,13 @@ class BCPolicy(L.LightningModule):
         goal_anchor: Anchor the policy at the goal: ``u = f(q, qd, e) - f(q, 0, 0)`` (``e = q_des
             - q``), so that at rest on the goal it commands exactly the expert's 0 whatever the
             posture, instead of the small offset a regression leaves there (a steady-state error
-            of millimetres at the hand on a long arm). Flat ``joint_error`` policies only; trained
-            and run anchored (two passes of the net), and exported so. ``None`` (the default):
-            decided when fit attaches the data, anchored where it can be and the data's expert
-            rests at 0 (the linear MPC without a disturbance estimate), and recorded as true or
-            false in the checkpoint; a module never attached to data stays unanchored.
+            of millimetres at the hand on a long arm); in the ``joint_error_observer`` mode
+            ``u = f(q, qd, e, d) - f(q, 0, 0, d) - d``, the offset-free expert's rest ``-d_hat``.
+            Flat policies of those two modes only; trained and run anchored (two passes of the
+            net), and exported so. ``None`` (the default): decided when fit attaches the data,
+            anchored where it can be and the data's expert's rest is known (``joint_error``: the
+            linear MPC without a disturbance estimate), and recorded as true or false in the
+            checkpoint; a module never attached to data stays unanchored.
     """
 
     def __init__(
@@ -143,8 +159,11 @@ class BCPolicy(L.LightningModule):
         # the expert's labels in the training split, which the MPC kept feasible for the actuators
         self.register_buffer("act_low", torch.full((self.output_dim,), -torch.inf))
         self.register_buffer("act_high", torch.full((self.output_dim,), torch.inf))
-        # the anchor's input [q, 0, 0]: the joint angles kept, velocity and goal error set to zero
-        self.register_buffer("anchor_keep", torch.arange(self.input_dim) < self.output_dim, persistent=False)
+        # the anchor's input [q, 0, 0] ([q, 0, 0, d_hat]): velocity and goal error set to zero, and
+        # the expert's rest at the goal, raw action = raw observation @ anchor_rest (0, or -d_hat)
+        keep, rest = anchor_arrays(observation, self.input_dim, self.output_dim)
+        self.register_buffer("anchor_keep", keep, persistent=False)
+        self.register_buffer("anchor_rest", rest, persistent=False)
         self.train_metrics = make_metrics(self.output_dim, prefix="train/")
         self.val_metrics = make_metrics(self.output_dim, prefix="val/")
         self.test_metrics = make_metrics(self.output_dim, prefix="test/")
@@ -223,7 +242,9 @@ class BCPolicy(L.LightningModule):
         hyperparameters, so the checkpoint records true or false): anchored where it can be and
         the data's expert rests at 0 on its goal. Returns the anchor in force."""
         if self.hparams.get("goal_anchor", False) is None and datamodule is not None:
-            self.goal_anchor = self.anchorable and bool(getattr(datamodule, "expert_rests_at_zero", False))
+            # the observer mode's data are the offset-free expert's, whose rest is -d_hat
+            observer = self.hparams.observation in OBSERVER_MODES
+            self.goal_anchor = self.anchorable and bool(observer or getattr(datamodule, "expert_rests_at_zero", False))
             self.hparams["goal_anchor"] = self.goal_anchor
         return self.goal_anchor
 
@@ -264,10 +285,11 @@ class BCPolicy(L.LightningModule):
         return self.net(obs_n)[0]
 
     def _anchored(self, obs_n: Tensor) -> Tensor:
-        """``f(x) - f(anchor(x))`` in raw action units, returned normalised: both passes in one call."""
-        zero_obs, zero_act = -self.obs_norm.mean / self.obs_norm.std, -self.act_norm.mean / self.act_norm.std
+        """``f(x) - f(anchor(x)) + rest(x)`` in raw action units, returned normalised: both passes in one call."""
+        zero_obs = -self.obs_norm.mean / self.obs_norm.std
         y = self.net(torch.cat([obs_n, torch.where(self.anchor_keep, obs_n, zero_obs)], 0))
-        return y[: len(obs_n)] - y[len(obs_n) :] + zero_act
+        rest = self.obs_norm.denormalize(obs_n) @ self.anchor_rest
+        return y[: len(obs_n)] - y[len(obs_n) :] + self.act_norm.normalize(rest)
 
     def forward(self, obs: Tensor) -> Tensor:
         """Map raw observations ``[..., d]`` to raw actions ``[..., n]``."""

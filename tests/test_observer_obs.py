@@ -83,6 +83,12 @@ def test_closed_loop_rows_equal_the_training_rows_on_an_offset_free_episode(pape
         ik=ep.target.ik, executed_noise=noise,
     )  # fmt: skip
     executed = traj.actions + noise[: len(traj)]
+    if delay:  # the state the MPC started from: the measured one carried through the command in flight
+        np.testing.assert_allclose(traj.predicted[0], traj.states[0])  # nothing in flight at the start
+        np.testing.assert_allclose(traj.predicted[1:, :3], traj.states[1:, :3] + 0.05 * traj.states[1:, 3:])
+        assert np.abs(traj.predicted[1:] - traj.states[1:]).max() > 1e-3
+    else:
+        assert traj.predicted is None  # it is the measured state: not stored
     for window in (1, 3):
         policy = Recorder(spec.observer_params().to_dict(), window)
         ctrl = PolicyController(policy, paper_robot)
@@ -92,8 +98,9 @@ def test_closed_loop_rows_equal_the_training_rows_on_an_offset_free_episode(pape
             ctrl.act(StepBatch(traj.states[t][None], traj.ee_pos[t][None], [sim], np.ones(1, bool)))
         live = np.concatenate(policy.seen)
         train = build_observations(
-            MODE, traj.states, traj.targets, traj.ee_pos, traj.ik.q, window, disturbance=traj.disturbance
-        )
+            MODE, traj.states, traj.targets, traj.ee_pos, traj.ik.q, window, disturbance=traj.disturbance,
+            predicted=traj.predicted,
+        )  # fmt: skip
         assert live.shape == (len(traj), obs_dim(MODE, 3, window)) == (len(traj), 6 * window + 6)
         np.testing.assert_array_equal(live, train)
         np.testing.assert_array_equal(live[:, -3:], traj.disturbance)

@@ -476,10 +476,15 @@ def test_cosine_to_end_follows_the_trainers_length():
     assert trainer.lr_scheduler_configs[0].scheduler.length == 5
 
 
-def test_a_goal_anchored_policy_commands_zero_at_rest_on_the_goal_in_training_and_every_runtime(tmp_path):
-    """goal_anchor: u = f(q, qd, e) - f(q, 0, 0) for any weights and statistics, in the loss the
-    fit optimises (model_step), in step, and in the NumPy, ONNX and TorchScript exports; refused
-    where rest on the goal is not [q, 0, 0] (another observation, a GRU, a window)."""
+@pytest.mark.parametrize("observation", ["joint_error", "joint_error_observer"])
+def test_a_goal_anchored_policy_commands_the_experts_rest_on_the_goal_in_training_and_every_runtime(
+    tmp_path, observation
+):
+    """goal_anchor: u = f(q, qd, e) - f(q, 0, 0) (0 at rest on the goal), and in the observer mode
+    u = f(q, qd, e, d) - f(q, 0, 0, d) - d (the offset-free expert's rest -d_hat), for any weights
+    and statistics, in the loss the fit optimises (model_step), in step, and in the NumPy, ONNX
+    and TorchScript exports; refused where rest on the goal is not known (another observation, a
+    GRU, a window)."""
     import json
 
     import numpy as np
@@ -489,30 +494,38 @@ def test_a_goal_anchored_policy_commands_zero_at_rest_on_the_goal_in_training_an
     from mpc_clone.workflows.export import module_arrays
 
     torch.manual_seed(0)
-    d = 3 * N
-    model = mlp_policy((16, 16), d=d, observation="joint_error", goal_anchor=True)
+    observer = observation == "joint_error_observer"
+    d = (4 if observer else 3) * N
+    extra = {"observer": {"gain": 0.3, "delay": 1, "dt": 0.05}} if observer else {}
+    model = mlp_policy((16, 16), d=d, observation=observation, goal_anchor=True, **extra)
     stats = _stats(d, N)
     model.set_normalization(**stats)
     x = torch.randn(6, d)
     rest = x.clone()
-    rest[:, N:] = 0.0  # any posture, at rest on its goal
-    assert model.step(rest).abs().max() < 1e-5 and model.step(x).abs().min() > 0
-    plain = mlp_policy((16, 16), d=d, observation="joint_error")
+    rest[:, N : 3 * N] = 0.0  # any posture (and disturbance estimate), at rest on its goal
+    expected = -rest[:, 3 * N :] if observer else torch.zeros(6, N)
+    assert (model.step(rest) - expected).abs().max() < 1e-5 and (model.step(x) - expected).abs().min() > 0
+    plain = mlp_policy((16, 16), d=d, observation=observation, **extra)
     plain.load_state_dict(model.state_dict())
     plain.set_normalization(**stats)
-    assert torch.allclose(model(x), plain(x) - plain(rest), atol=1e-5)  # one net, two passes
+    assert torch.allclose(model(x), plain(x) - plain(rest) + expected, atol=1e-5)  # one net, two passes
     loss, preds, _ = model.model_step({"obs": x, "act": torch.randn(6, N)})
     assert torch.isfinite(loss) and torch.allclose(preds, model(x), atol=1e-5)
-    write_formats(module_arrays(model), tmp_path)
+    arrays = module_arrays(model)
+    assert ("anchor_rest" in arrays) is observer  # a file with the joint_error anchor is as it was
+    write_formats(arrays, tmp_path)
     (tmp_path / "manifest.json").write_text(json.dumps(
-        {"observation": "joint_error", "window": 1, "input_dim": d, "output_dim": N, "kind": "mlp"}
+        {"observation": observation, "window": 1, "input_dim": d, "output_dim": N, "kind": "mlp",
+         **({"observer": extra["observer"]} if observer else {})}
     ))  # fmt: skip
     for fmt in ("numpy", "onnx", "torchscript"):
         policy = load_exported(tmp_path, fmt)
         policy.reset(6)
         np.testing.assert_allclose(policy(x.numpy()), model.step(x).numpy(), atol=1e-5)
-        assert np.abs(policy(rest.numpy())).max() < 1e-5
-    with pytest.raises(MpcCloneError, match="goal_anchor needs a flat joint_error policy, not 'cartesian'"):
+        np.testing.assert_allclose(policy(rest.numpy()), expected.numpy(), atol=1e-5)
+    if observer:
+        return
+    with pytest.raises(MpcCloneError, match="needs a flat joint_error or joint_error_observer policy, not 'cartesian'"):
         mlp_policy(observation="cartesian", goal_anchor=True)
     with pytest.raises(MpcCloneError, match="goal_anchor.*window 5"):
         mlp_policy(d=5 * 2 * N + N, observation="joint_error", input_window=5, goal_anchor=True)
@@ -522,7 +535,8 @@ def test_a_goal_anchored_policy_commands_zero_at_rest_on_the_goal_in_training_an
 
 def test_the_default_goal_anchor_is_decided_from_the_data_and_kept():
     """goal_anchor None: unanchored until data is attached; then anchored for a flat joint_error
-    policy whose data's expert rests at 0 (the linear MPC, not the offset-free one or the NMPC),
+    policy whose data's expert rests at 0 (the linear MPC, not the offset-free one or the NMPC)
+    and for a flat observer-input policy (its data are the offset-free expert's, resting at -d_hat),
     and the answer replaces None in the hyperparameters (the checkpoint records it)."""
     from types import SimpleNamespace
 
@@ -534,9 +548,12 @@ def test_the_default_goal_anchor_is_decided_from_the_data_and_kept():
 
     d = 3 * N
     assert mlp_policy(d=d, observation="joint_error").goal_anchor is False  # no data: not decided
-    for observation, rests, anchored in (("joint_error", True, True), ("joint_error", False, False),
-                                         ("cartesian", True, False)):  # fmt: skip
-        model = mlp_policy(d=d, observation=observation)
+    observer = {"observer": {"gain": 0.3, "delay": 1, "dt": 0.05}}
+    cases = (("joint_error", True, True), ("joint_error", False, False), ("cartesian", True, False),
+             ("joint_error_observer", False, True))  # fmt: skip
+    for observation, rests, anchored in cases:
+        extra = observer if observation == "joint_error_observer" else {}
+        model = mlp_policy(d=4 * N if extra else d, observation=observation, **extra)
         assert model.resolve_goal_anchor(data(rests)) is anchored and model.hparams.goal_anchor is anchored
         assert model.resolve_goal_anchor(data(not rests)) is anchored  # decided once
     explicit = mlp_policy(d=d, observation="joint_error", goal_anchor=False)

@@ -66,6 +66,10 @@ def onnx_model(arrays: dict[str, Any], opset: int = 17):
             y_anchor = _mlp_nodes(helper, nodes, const, arrays, "", "x_anchor", act, tag="anchor_")
             nodes.append(helper.make_node("Sub", [y, y_anchor], ["y_anchored"]))
             y = "y_anchored"
+            if "anchor_rest" in arrays:  # + x @ rest: the expert's rest on the goal (-d_hat)
+                nodes.append(helper.make_node("MatMul", [x, const("anchor_rest", arrays["anchor_rest"])], ["y_rest"]))
+                nodes.append(helper.make_node("Add", [y, "y_rest"], ["y_rested"]))
+                y = "y_rested"
         nodes += clamp_nodes(helper, y, low, high)
         inputs = [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["B", d])]
         outputs = [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["B", n_out])]

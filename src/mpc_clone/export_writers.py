@@ -92,15 +92,20 @@ def torch_module(arrays: dict[str, Any]):
         return nn.Sequential(*mods)
 
     class Anchored(nn.Module):
-        """``net(x) - net(x * keep)``: the policy anchored at the goal (``anchor_keep``)."""
+        """``net(x) - net(x * keep) + x @ rest``: the policy anchored at the goal (``anchor_keep``;
+        ``anchor_rest``, the expert's rest there, zeros where the file has none)."""
 
         def __init__(self, net: nn.Module) -> None:
             super().__init__()
             self.net = net
             self.register_buffer("keep", t["anchor_keep"])
+            rest = t.get("anchor_rest")
+            self.register_buffer("rest", torch.zeros(len(t["anchor_keep"]), 0) if rest is None else rest)
+            self.has_rest = rest is not None
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return self.net(x) - self.net(x * self.keep)
+            y = self.net(x) - self.net(x * self.keep)
+            return y + x @ self.rest if self.has_rest else y
 
     def policy_net() -> nn.Module:
         net = sequential("", str(arrays["activation"]))

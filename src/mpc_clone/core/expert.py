@@ -289,9 +289,11 @@ class Expert:
         else:
             sol = self.mpc.solve(x_start, x_ref, **shift)
         u = sol.u if sol.solved else np.zeros(self.robot.n)  # unsolved: hold (compensation only)
-        disturbance = None
+        disturbance = predicted = None
         if self.observer is not None:
             disturbance = self.observer.d.copy()  # the estimate this decision used (the data record it)
+            predicted = np.array(x_start, dtype=float) if self.observer.delay else None  # the MPC's start
             self.observer.record(x0, u)
         sim.last_solved = bool(sol.solved)  # what a stall diagnosis reads (mpc_infeasible)
-        return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s, disturbance=disturbance)
+        return Decision(u=u, solved=sol.solved, solve_time_s=sol.solve_time_s, disturbance=disturbance,
+                        predicted=predicted)  # fmt: skip

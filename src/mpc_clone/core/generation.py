@@ -181,6 +181,7 @@ class EpisodeMaker:
             q_target=traj.ik.q,
             reference=spec.target.reference,
             disturbance=traj.disturbance,  # the offset-free expert's estimates; None otherwise
+            predicted=traj.predicted,  # its MPC's start states when it assumes a delay; None otherwise
             attrs={
                 "seed": self.seed,
                 "ik_residual": traj.ik.residual,

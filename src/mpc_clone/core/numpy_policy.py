@@ -13,7 +13,8 @@ Keys: ``kind`` ("mlp", "gru" or "composed"), ``activation``; MLP: ``w0, b0, ...,
 ``x @ w + b``; GRU: ``gru{l}_w_ih (in, 3H)``, ``gru{l}_w_hh (H, 3H)``, ``gru{l}_b_ih``,
 ``gru{l}_b_hh`` (gates r, z, n as in PyTorch), ``head_w (H, n)``, ``head_b``; ``action_low``,
 ``action_high``; ``anchor_keep`` (an MLP anchored at the goal): the input's columns kept in the
-anchor, ``y = mlp(x) - mlp(x * anchor_keep)``, so that at rest on the goal the policy commands 0.
+anchor, ``y = mlp(x) - mlp(x * anchor_keep)``, so that at rest on the goal the policy commands 0;
+``anchor_rest`` (d, n), when the expert's rest is not 0 (the observer mode's ``-d_hat``): ``+ x @ anchor_rest``.
 A *composed* policy takes ``[q, qd, p_des]`` and needs no IK at run time: a
 learned IK (``ik_gate_w{i}/b{i}``, ``ik_head{k}_w{i}/b{i}``, ``ik_cols``, ``ik_wrap``,
 ``ik_lower``, ``ik_upper``, ``ik_activation``) turns ``p_des`` into ``q_hat`` (the gate picks a
@@ -156,6 +157,7 @@ class NumpyPolicy:
             self.act = _ACT[str(self.arrays["activation"])]
             self.layers = _layers(self.arrays, "")
             self.anchor_keep = self.arrays.get("anchor_keep")
+            self.anchor_rest = self.arrays.get("anchor_rest")
         if self.kind == "composed":
             a = self.arrays
             self.ik_act = _ACT[str(a["ik_activation"])]
@@ -224,6 +226,8 @@ class NumpyPolicy:
             else:  # both passes in one: at batch 1 a NumPy call costs more than its arithmetic
                 both = _mlp(np.concatenate([x, x * self.anchor_keep]), self.layers, self.act)
                 y = both[: len(x)] - both[len(x) :]
+                if self.anchor_rest is not None:
+                    y = y + x @ self.anchor_rest
         else:
             if self.h is None or self.h[0].shape[0] != len(x):
                 self.h = [np.zeros((len(x), self.hidden), np.float32) for _ in self.gru]

@@ -7,7 +7,9 @@ Modes (SPEC section 6), for an arm of n joints:
 * ``joint_target``    ``[q, qd, q_des]``, q_des from IK once per target (3n)
 * ``joint_error``     ``[q, qd, q_des - q]``, the joint-space error form of ``joint_target`` (3n)
 * ``joint_error_observer`` ``[q, qd, q_des - q, d_hat]`` (4n): ``joint_error`` and the
-  offset-free expert's disturbance estimate ``d_hat`` (:class:`~mpc_clone.core.observer.DisturbanceObserver`)
+  offset-free expert's disturbance estimate ``d_hat`` (:class:`~mpc_clone.core.observer.DisturbanceObserver`);
+  with an observer that assumes an actuation delay, ``[q, qd]`` is the state the expert's MPC starts
+  from, the measured one carried through the commands in flight (the data's ``predicted``)
 * ``joint_track``     ``[q, qd, q_ref(t) - q, qd_ref(t), q_ref(t+o) - q for o in PREVIEW_OFFSETS]``
   (2n + n(2 + K)): a moving reference (core/task.py) and a preview of K future points
 * ``cartesian_track`` ``[q, qd, p_ref(t) - p_ee, p_ref(t+o) - p_ee for o in PREVIEW_OFFSETS]``
@@ -171,13 +173,17 @@ def build_observations(
     reference=None,
     steps: np.ndarray | None = None,
     disturbance: np.ndarray | None = None,
+    predicted: np.ndarray | None = None,
 ) -> np.ndarray:
     """Observations ``(T, d)`` of one episode (or of a batch of single steps with ``window=1``).
 
     The track modes read ``reference`` (the episode's :class:`~mpc_clone.core.task.Reference`;
     ``None``: the constant target of each row, ``targets`` and ``q_target``) at the control steps
     ``steps`` (default ``0 .. T-1``: row ``t`` is step ``t`` of the episode). The observer mode
-    reads ``disturbance`` ``(T, n)``, the estimate of each step (the data's ``disturbance``)."""
+    reads ``disturbance`` ``(T, n)``, the estimate of each step (the data's ``disturbance``), and
+    ``predicted`` ``(T, 2n)`` in place of ``states`` where given (an observer assuming a delay)."""
+    if mode in OBSERVER_MODES and predicted is not None:
+        states = np.asarray(predicted)
     if mode in TRACK_MODES:
         t = len(states)
         steps = np.arange(t) if steps is None else np.asarray(steps)
@@ -257,6 +263,9 @@ class ObservationBuilder:
         in the last period, None before the first; not given: none, the estimates are held)."""
         t = np.full(len(states), self._count, dtype=np.int64) if steps is None else np.asarray(steps, np.int64)
         self._count += 1
+        d_hat = None
+        if self.mode in OBSERVER_MODES:  # the state the expert's MPC would start from, and the estimate
+            d_hat, states = self._estimate(states, executed)
         if self.window > 1:
             if self._history is None:
                 self._history = np.repeat(states[:, None], self.window, axis=1)
@@ -270,21 +279,21 @@ class ObservationBuilder:
                 raise ValueError("reset the builder with the episodes before the first step")
             goal = track_features(self.mode, states, ee_pos, self._tracks, np.arange(len(states)), t)
         else:
-            d_hat = self._estimate(states, executed)
             goal = goal_features(self.mode, states, self._targets, ee_pos, self._q_targets, d_hat)
         return np.concatenate([state_part, goal], axis=1)
 
-    def _estimate(self, states: np.ndarray, executed) -> np.ndarray | None:
-        """The observers' estimates ``(B, n)`` at ``states`` (the observer mode; None otherwise)."""
-        if self.observer is None:
-            return None
+    def _estimate(self, states: np.ndarray, executed) -> tuple[np.ndarray, np.ndarray]:
+        """The observers' estimates ``(B, n)`` at ``states``, and the states carried through the
+        commands in flight (``states`` itself unless the observer assumes a delay)."""
         if len(self._observers) != len(states):
             raise ValueError(f"{len(states)} states for {len(self._observers)} observers: reset the builder first")
         executed = [None] * len(states) if executed is None else list(executed)
         out = np.zeros((len(states), len(self._observers[0].d) if self._observers else 0))
+        predicted = np.array(states, dtype=float)
         with np.errstate(all="ignore"):  # a failed episode's NaN state must not warn or stop the batch
             for b, (obs, x, u) in enumerate(zip(self._observers, np.asarray(states, float), executed, strict=True)):
                 out[b] = obs.update(x, u)
+                predicted[b] = obs.predict(x)  # as the expert: after the update, before the decision
                 # the next update replaces this entry with the command the simulation executed
                 obs.record(x, np.zeros(obs.n) if u is None else u)
-        return out
+        return out, (predicted if self.observer.delay else np.asarray(states))

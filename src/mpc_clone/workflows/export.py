@@ -122,6 +122,9 @@ def module_arrays(module: BCPolicy) -> dict[str, Any]:
             arrays[f"w{i}"], arrays[f"b{i}"] = w, b
         if module.goal_anchor:  # y = mlp(x) - mlp(x * keep): the folded layers give both passes in raw units
             arrays["anchor_keep"] = to_numpy(module.anchor_keep).astype(np.float32)
+            rest = to_numpy(module.anchor_rest).astype(np.float32)
+            if rest.any():  # the expert's rest is not 0 (the observer mode's -d_hat): + x @ anchor_rest
+                arrays["anchor_rest"] = rest
     return float32(arrays)
 
 
@@ -163,8 +166,9 @@ def observer_observations(
     for ep in specs:
         traj = run_expert_episode(expert, sim, ep.target.position, ep.q0, ep.qd0, cfg.steps, ik=ep.target.ik)
         obs = build_observations(
-            observation, traj.states, traj.targets, traj.ee_pos, traj.ik.q, window, disturbance=traj.disturbance
-        )
+            observation, traj.states, traj.targets, traj.ee_pos, traj.ik.q, window, disturbance=traj.disturbance,
+            predicted=traj.predicted,
+        )  # fmt: skip
         out.append(obs.astype(np.float32))
     return out
 
@@ -252,7 +256,8 @@ def base_manifest(
         },
         "clamp": "y = max(min(y, high), low), the same in every runtime and in BCPolicy.step",
         **(
-            {"goal_anchor": "y = mlp(x) - mlp(x * anchor_keep): the MLP again on [q, 0, 0], before the clamp"}
+            {"goal_anchor": "y = mlp(x) - mlp(x * anchor_keep): the MLP again on [q, 0, 0], before the clamp"
+             + ("; + x @ anchor_rest (the expert's rest on the goal, -d_hat)" if "anchor_rest" in arrays else "")}
             if "anchor_keep" in arrays
             else {}
         ),

@@ -24,6 +24,9 @@ Schema (version 1), documented in ``docs/dataset.md``::
         q_target (n,)    float64   the IK joint target of the episode
         disturbance (T, n) float64 optional: the offset-free expert's disturbance estimate that
                            each decision used (its observer's d); absent for every other expert
+        predicted (T, 2n) float64 optional: the state that expert's MPC started from when it
+                           assumes an actuation delay (the measured state carried through the
+                           commands in flight); absent otherwise (it is the measured state)
         reference/       a moving task's reference (core/task.py; only in files with a task):
             positions (L, 3), joints (L, n), velocities (L, n), accelerations (L, n) float64
             per control step, L = T + 32 (read ahead by previews); attrs segments, lead_in, preview

@@ -45,6 +45,9 @@ STEP_FIELDS = {  # name -> (dtype, trailing shape as a function of n)
 OPTIONAL_STEP_FIELDS = {
     # the offset-free expert's disturbance estimate at each decision (float64: the exact numbers)
     "disturbance": ("float64", lambda n: (n,)),
+    # with an assumed actuation delay: the state its MPC started from (the measured one carried
+    # through the commands in flight); without one it is the measured state, and not stored
+    "predicted": ("float64", lambda n: (2 * n,)),
 }
 FILE_ATTRS = (
     "schema_version",
@@ -100,6 +103,8 @@ class EpisodeRecord:
     reference: Any = None
     # (T, n) the offset-free expert's disturbance estimate per step; None for every other expert
     disturbance: np.ndarray | None = None
+    # (T, 2n) the state the offset-free expert's MPC started from, when it assumes a delay; None otherwise
+    predicted: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.states)

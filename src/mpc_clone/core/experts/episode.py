@@ -42,6 +42,8 @@ class Trajectory:
     stop_step: int | None = None  # control step of the stall that ended the episode
     # (T, n) the disturbance estimate each decision used (an expert with an observer); None otherwise
     disturbance: np.ndarray | None = None
+    # (T, 2n) the state each decision's MPC started from (an observer assuming a delay); None otherwise
+    predicted: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.states)
@@ -103,6 +105,7 @@ def run_expert_episode(
     solve_time = np.zeros(steps)
     saturated = np.zeros(steps, dtype=np.int32)
     disturbance: np.ndarray | None = None
+    predicted: np.ndarray | None = None
     reached, unstable, stopped, t = False, False, False, 0
     monitor = EpisodeMonitor(expert.robot, ik.q, ik.converged, ik.residual, stall or StallParams(), sim.substeps)
     for t in range(steps):
@@ -120,6 +123,11 @@ def run_expert_episode(
             if disturbance is None:
                 disturbance = np.zeros((steps, n))
             disturbance[t] = d_hat
+        x_hat = getattr(dec, "predicted", None)
+        if x_hat is not None:
+            if predicted is None:
+                predicted = np.zeros((steps, 2 * n))
+            predicted[t] = x_hat
         info = sim.step(dec.u if executed_noise is None else dec.u + executed_noise[t])
         torques[t], saturated[t] = info.torque, info.saturated
         if info.unstable:
@@ -156,6 +164,7 @@ def run_expert_episode(
         stop_detail=why.detail,
         stop_step=why.step,
         disturbance=None if disturbance is None else disturbance[:t],
+        predicted=None if predicted is None else predicted[:t],
     )
 
 

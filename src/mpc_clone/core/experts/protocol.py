@@ -63,12 +63,15 @@ class Decision:
     """One decision: the action ``u`` (n,) in the dataset's units, whether the expert solved its
     problem (an unsolved step is a label the data marks invalid) and its wall time in s; an
     expert with a disturbance observer (the offset-free linear expert) also gives the estimate
-    ``disturbance`` (n,) this decision used (the data store it per step), others None."""
+    ``disturbance`` (n,) this decision used (the data store it per step), others None; with an
+    assumed actuation delay also ``predicted`` (2n,), the state its MPC started from (the measured
+    one carried through the commands in flight)."""
 
     u: np.ndarray
     solved: bool
     solve_time_s: float
     disturbance: np.ndarray | None = None
+    predicted: np.ndarray | None = None
 
 
 @runtime_checkable
