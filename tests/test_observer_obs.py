@@ -4,6 +4,7 @@ in closed loop, and a policy of that mode fits, exports and evaluates with the e
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import replace
 from functools import partial
 from types import SimpleNamespace
@@ -123,7 +124,7 @@ def test_the_evaluators_observers_follow_the_executed_commands(paper_robot):
         assert np.abs(policy.seen[-1][b, -3:]).max() > 0.0
 
 
-def test_the_mode_needs_an_observer_and_the_offset_free_data(offset_free_data, paper_robot):
+def test_the_mode_needs_an_observer_and_the_offset_free_data(offset_free_data, paper_robot, tmp_path_factory):
     from mpc_clone.datamodules import MPCDataModule
 
     of, plain = offset_free_data
@@ -136,7 +137,7 @@ def test_the_mode_needs_an_observer_and_the_offset_free_data(offset_free_data, p
     with pytest.raises(InputError, match="observer"):
         ObserverParams.from_dict({"gain": 0.5, "delay": 0})
     dm = MPCDataModule(str(of), observation=MODE, state_noise_std=0.0, action_noise_std=0.0, val_fraction=0.25)
-    assert dm.obs_dim == 12 and dm.observer_params == {"gain": 0.5, "delay": 0, "dt": 0.05}
+    assert dm.obs_dim == 12 and dm.observer_params == {"gain": 0.3, "delay": 1, "dt": 0.05}
     dm.setup()
     train = dm.split_tensors("train")["obs"].numpy()
     stored = np.concatenate(
@@ -145,6 +146,13 @@ def test_the_mode_needs_an_observer_and_the_offset_free_data(offset_free_data, p
     np.testing.assert_array_equal(train[:, -3:], stored.astype(np.float32))
     plain_dm = MPCDataModule(str(of), observation="joint_error")  # the other modes ignore the estimates
     assert plain_dm.obs_dim == 9 and plain_dm.observer_params is None
+    # an observer assuming a delay starts its MPC from the predicted state: data without it are refused
+    stale = tmp_path_factory.mktemp("stale") / "of.h5"
+    shutil.copy(of, stale)
+    with h5py.File(stale, "r+") as f:
+        del f["episodes"][sorted(f["episodes"])[2]]["predicted"]
+    with pytest.raises(InputError, match="1 of 8 episodes store no predicted states"):
+        MPCDataModule(str(stale), observation=MODE)
 
 
 def test_fit_export_and_evaluate_an_observer_policy(offset_free_data, tmp_path, paper_robot):
@@ -164,7 +172,7 @@ def test_fit_export_and_evaluate_an_observer_policy(offset_free_data, tmp_path, 
     args += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
     cli = cli_main(args + ["--checkpoint.monitor", "val/loss"])
     ckpt = cli.trainer.checkpoint_callback.last_model_path
-    observer = {"gain": 0.5, "delay": 0, "dt": 0.05}
+    observer = {"gain": 0.3, "delay": 1, "dt": 0.05}
     assert load_module(ckpt).hparams.observer == observer  # the checkpoint records the observer
     manifest = export(ckpt, tmp_path / "x", parity_decisions=60, log_to_mlflow=False)
     assert manifest["observer"] == observer and manifest["input_names"][-3:] == [

@@ -80,7 +80,7 @@ def test_offset_free_removes_the_offset_on_the_paper_arm(paper_robot, perturb):
 
 
 def test_the_observer_reads_the_executed_command_dart_noise_included(paper_robot):
-    spec = ExpertSpec(offset_free=True)
+    spec = ExpertSpec(offset_free=True, observer_gain=0.5, assumed_delay=0)
     expert, sim = spec.make_expert(paper_robot), spec.make_sim(paper_robot)
     sim.reset(np.zeros(3))
     assert sim.last_command is None
@@ -106,14 +106,21 @@ def test_an_assumed_delay_predicts_through_the_commands_in_flight_and_holds_two_
     q, qd = x[:3] + 0.05 * x[3:], x[3:] + 0.05 * 1.0
     q, qd = q + 0.05 * qd, qd + 0.05 * 2.0
     np.testing.assert_allclose(obs.predict(x), np.concatenate([q, qd]), atol=1e-15)
-    with pytest.raises(InputError, match="assumed_delay needs offset_free"):
-        ExpertSpec(assumed_delay=1)
-    assert "assumed_delay" not in ExpertSpec(offset_free=True).to_dict()
+    with pytest.raises(InputError, match="assumed_delay needs offset_free=true"):
+        expert_spec("linear", {"assumed_delay": 1})
+    with pytest.raises(InputError, match="observer_gain needs offset_free=true"):
+        expert_spec("linear", {"observer_gain": 0.2})
+    # the default assumes one period (recorded); none assumed is the record as before the option,
+    # and an offset-free record without the key (every file before the default) assumed none
+    assert ExpertSpec(offset_free=True).to_dict()["assumed_delay"] == 1
+    assert "assumed_delay" not in ExpertSpec(offset_free=True, assumed_delay=0).to_dict()
+    legacy = {"offset_free": True, "observer_gain": 0.5}
+    assert expert_spec_from_dict(legacy).observer_params().delay == 0
     late = PerturbationSpec.from_dict({"base": "realistic", "delay_steps": [2, 2]})
     cfg = EvalConfig(episodes=3, steps=150, seed=1000, workers=1, perturbation=late)
     finals = {}
     for delay in (0, 2):
-        spec = ExpertSpec(offset_free=True, assumed_delay=delay)
+        spec = ExpertSpec(offset_free=True, observer_gain=0.5, assumed_delay=delay)
         res = evaluate(paper_robot, expert_factory(spec), replace(cfg, expert=spec), latency_decisions=0)
         finals[delay] = np.array([e.final_error for e in res.episodes])
     assert np.all(finals[2] < 0.01) and np.all(finals[0] > 0.01)  # two periods late: the observer alone rings

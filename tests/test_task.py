@@ -159,6 +159,24 @@ def test_expert_tracks_a_circle_with_preview(paper_robot, sampler):
     assert errors["tracking"] < 0.005 and errors["tracking"] < 0.7 * errors["euler"]
 
 
+def test_an_expert_assuming_a_delay_reads_the_reference_where_its_plan_starts(paper_robot, sampler, monkeypatch):
+    """The offset-free expert's MPC starts from the state D periods ahead (the commands in flight):
+    its reference window and feed-forward start at step t + D, not t."""
+    from mpc_clone.core.task import Reference
+
+    _, ref = draw(sampler, "circle:radius=0.05,frequency=0.25", 0, 20)
+    starts = []
+    for name in ("joint_window", "accel_window"):
+        spy = lambda self, t, k, f=getattr(Reference, name), w=name: starts.append((w, t)) or f(self, t, k)  # noqa: E731
+        monkeypatch.setattr(Reference, name, spy)
+    for delay in (0, 2):
+        spec = ExpertSpec(mpc=MPCParams(discretization="zoh"), offset_free=True, assumed_delay=delay)
+        starts.clear()
+        run_expert_episode(spec.make_expert(paper_robot), spec.make_sim(paper_robot), ref.positions[0],
+                           paper_robot.home.copy(), steps=5, reference=ref)  # fmt: skip
+        assert starts == [(w, t + delay) for t in range(5) for w in ("joint_window", "accel_window")]
+
+
 def test_labels_at_recorded_states_follow_the_reference(paper_robot, sampler):
     """label_states puts each state at its own control step: the labels of an episode's states are
     the decisions the expert took there (the plain expert: no observer history)."""

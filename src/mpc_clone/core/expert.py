@@ -72,11 +72,14 @@ class ExpertSpec:
             unmodelled friction and model error leave. Recorded only when on, so the plain
             expert's record and fingerprint are what they were.
         observer_gain: the observer's gain per control step, in (0, 1] (1: the last step's
-            acceleration residual; smaller: a slower, less noisy estimate).
+            acceleration residual; smaller: a slower, less noisy estimate). 0.3 with
+            ``assumed_delay`` 1, the pair measured to hold 0, 1 and 2 periods of actual delay
+            (README "When the model is wrong"); records written before it state their 0.5.
         assumed_delay: control periods of actuation delay the offset-free expert compensates: its
             observer compares against the command executed that long ago and the MPC starts from
-            the state predicted through the commands still in flight (a Smith predictor). 0 (the
-            default): none; recorded only when set.
+            the state predicted through the commands still in flight (a Smith predictor). 1 (the
+            default): the middle of 0 to 2 periods, which it then holds; 0: none, and a record
+            without the key (every file written before this default) means 0. Offset-free only.
     """
 
     actuation: str = DEFAULT_ACTUATION
@@ -88,8 +91,8 @@ class ExpertSpec:
     torque_constraint: bool = True
     mpc_impl: str = "fast"
     offset_free: bool = False
-    observer_gain: float = 0.5
-    assumed_delay: int = 0
+    observer_gain: float = 0.3
+    assumed_delay: int = 1
 
     kind: ClassVar[str] = "linear"
 
@@ -109,8 +112,6 @@ class ExpertSpec:
         delay = self.assumed_delay
         if isinstance(delay, bool) or not isinstance(delay, (int, float)) or delay != int(delay) or delay < 0:
             raise InputError(f"assumed_delay must be whole control periods >= 0, got {self.assumed_delay!r}")
-        if self.assumed_delay and not self.offset_free:
-            raise InputError("assumed_delay needs offset_free: true (the offset-free expert's observer and predictor)")
         object.__setattr__(self, "assumed_delay", int(self.assumed_delay))
         if self.mpc.dt != self.control_period:
             object.__setattr__(self, "mpc", replace(self.mpc, dt=float(self.control_period)))
@@ -155,9 +156,9 @@ class ExpertSpec:
         d = asdict(self)
         d["mpc"] = self.mpc.to_dict()  # the default Euler model unrecorded: fingerprints as before
         if not self.offset_free:  # the plain expert's record (and fingerprint) as before the option
-            d.pop("offset_free")
-            d.pop("observer_gain")
-        if not self.assumed_delay:
+            for key in ("offset_free", "observer_gain", "assumed_delay"):
+                d.pop(key)
+        elif not self.assumed_delay:  # no delay assumed: the record as before the option
             d.pop("assumed_delay")
         return d
 
@@ -173,6 +174,8 @@ class ExpertSpec:
         ik = IKParams(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.pop("ik", {}).items()})
         mpc = MPCParams(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.pop("mpc", {}).items()})
         known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
+        if known.get("offset_free"):  # an offset-free record without the key assumed no delay
+            known.setdefault("assumed_delay", 0)
         return cls(ik=ik, mpc=mpc, **known)
 
     @classmethod
@@ -273,13 +276,16 @@ class Expert:
         if self.q_des is None:
             raise RuntimeError("Expert.act called before reset")
         x0 = sim.state()
+        # the MPC plans from the state the commands in flight lead to: D periods ahead with an
+        # assumed delay of D, so a moving reference is read from that step on as well
+        ahead = sim.step_index + (self.observer.delay if self.observer is not None else 0)
         if self.reference is None:
             x_ref = np.concatenate([self.q_des, np.zeros(self.robot.n)])
-        else:  # the reference over the horizon, from the control step the simulation is at
-            x_ref = self.reference.joint_window(sim.step_index, self.mpc_params.horizon + 1)
+        else:  # the reference over the horizon, from the control step the plan starts at
+            x_ref = self.reference.joint_window(ahead, self.mpc_params.horizon + 1)
         shift, x_start = {}, x0
         if self.reference is not None:
-            shift["u_ref"] = self.reference.accel_window(sim.step_index, self.mpc_params.horizon)
+            shift["u_ref"] = self.reference.accel_window(ahead, self.mpc_params.horizon)
         if self.observer is not None:
             shift["u_shift"] = -self.observer.update(x0, sim.last_command)
             x_start = self.observer.predict(x0)  # x0 itself unless a delay is assumed

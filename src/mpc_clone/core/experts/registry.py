@@ -182,6 +182,12 @@ def expert_spec(
                       "ik": _names(IKParams)}  # fmt: skip
             s = _settings(options, name, groups)
             spec = replace(base, mpc=replace(base.mpc, **s["mpc"]), ik=replace(base.ik, **s["ik"]), **s["spec"])
+            observer = [k for k in ("observer_gain", "assumed_delay") if k in s["spec"]]
+            if observer and not spec.offset_free:
+                raise ExpertError(
+                    f"--expert-option {observer[0]} needs offset_free=true (the offset-free expert's observer and"
+                    " predictor; the plain expert has none)"
+                )
             return spec.with_actuation(actuation) if actuation else spec
         if name == "nmpc":
             groups = {"spec": _names(NMPCExpertSpec, ("nmpc",)), "nmpc": _names(NMPCParams, ("dt",))}
