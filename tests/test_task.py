@@ -166,9 +166,18 @@ def test_an_expert_assuming_a_delay_reads_the_reference_where_its_plan_starts(pa
 
     _, ref = draw(sampler, "circle:radius=0.05,frequency=0.25", 0, 20)
     starts = []
+
+    def spy(name: str):
+        original = getattr(Reference, name)
+
+        def window(self, t: int, k: int) -> np.ndarray:
+            starts.append((name, t))
+            return original(self, t, k)
+
+        return window
+
     for name in ("joint_window", "accel_window"):
-        spy = lambda self, t, k, f=getattr(Reference, name), w=name: starts.append((w, t)) or f(self, t, k)  # noqa: E731
-        monkeypatch.setattr(Reference, name, spy)
+        monkeypatch.setattr(Reference, name, spy(name))
     for delay in (0, 2):
         spec = ExpertSpec(mpc=MPCParams(discretization="zoh"), offset_free=True, assumed_delay=delay)
         starts.clear()
