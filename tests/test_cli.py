@@ -37,7 +37,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch, capsys):
     assert main(args) == 0
     assert torch.get_num_threads() == threads  # the fit's one thread (--fit-threads) is not left behind
     out = capsys.readouterr().out
-    assert "paper: MPC expert" in out and "MLP (joint_error)" in out and "expert (same episodes)" in out
+    assert "paper: MPC expert" in out and "MLP (joint_error_observer)" in out and "expert (same episodes)" in out
     assert (tmp_path / "demo.h5").is_file() and list((tmp_path / "checkpoints").glob("*/best*.ckpt"))
     # the expert the demo computed ahead (before its data existed) is the one the callback reads
     import inspect

@@ -93,8 +93,17 @@ def test_existing_file_is_never_overwritten(one_worker_file, paper_robot):
 
 
 def test_resume_refuses_a_different_run(one_worker_file, paper_robot):
+    before = one_worker_file.read_bytes()
     with pytest.raises(DatasetError, match="its seed is 5 but this run asks for 6"):
         generate(one_worker_file, 6, seed=6, robot=paper_robot, profile=SHORT, resume=True)
+    from mpc_clone.core.expert import ExpertSpec
+
+    # another expert: the fields that differ, not two records in full
+    with pytest.raises(DatasetError, match=r"expert_params differ from this run's in assumed_delay: \"\(absent\)\""
+                       r" -> 1, observer_gain: \"\(absent\)\" -> 0.2, offset_free: \"\(absent\)\" -> true \(write"):
+        generate(one_worker_file, 6, seed=5, robot=paper_robot, profile=SHORT, resume=True,
+                 expert=ExpertSpec(offset_free=True))  # fmt: skip
+    assert one_worker_file.read_bytes() == before
 
 
 def test_kill_9_then_resume(tmp_path, one_worker_file, paper_robot):

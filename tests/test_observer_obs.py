@@ -137,7 +137,7 @@ def test_the_mode_needs_an_observer_and_the_offset_free_data(offset_free_data, p
     with pytest.raises(InputError, match="observer"):
         ObserverParams.from_dict({"gain": 0.5, "delay": 0})
     dm = MPCDataModule(str(of), observation=MODE, state_noise_std=0.0, action_noise_std=0.0, val_fraction=0.25)
-    assert dm.obs_dim == 12 and dm.observer_params == {"gain": 0.3, "delay": 1, "dt": 0.05}
+    assert dm.obs_dim == 12 and dm.observer_params == {"gain": 0.2, "delay": 1, "dt": 0.05}
     dm.setup()
     train = dm.split_tensors("train")["obs"].numpy()
     stored = np.concatenate(
@@ -172,7 +172,7 @@ def test_fit_export_and_evaluate_an_observer_policy(offset_free_data, tmp_path, 
     args += ["--trainer.callbacks.workers", "1", "--trainer.callbacks.latency_decisions", "0"]
     cli = cli_main(args + ["--checkpoint.monitor", "val/loss"])
     ckpt = cli.trainer.checkpoint_callback.last_model_path
-    observer = {"gain": 0.3, "delay": 1, "dt": 0.05}
+    observer = {"gain": 0.2, "delay": 1, "dt": 0.05}
     assert load_module(ckpt).hparams.observer == observer  # the checkpoint records the observer
     manifest = export(ckpt, tmp_path / "x", parity_decisions=60, log_to_mlflow=False)
     assert manifest["observer"] == observer and manifest["input_names"][-3:] == [

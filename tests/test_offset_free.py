@@ -75,7 +75,9 @@ def test_offset_free_removes_the_offset_on_the_paper_arm(paper_robot, perturb):
         spec = ExpertSpec(offset_free=of)
         res = evaluate(paper_robot, expert_factory(spec), replace(cfg, expert=spec), latency_decisions=0)
         finals[of] = np.array([e.final_error for e in res.episodes])
-    assert np.all(finals[True] < 0.0025) and finals[True].mean() < 0.001
+    # on realistic plants (noise, a delay) the default observer's slower gain, the price of holding
+    # two periods of delay, leaves a little more in 150 steps: 1.2 mm mean on these three
+    assert np.all(finals[True] < 0.0025) and finals[True].mean() < (0.001 if perturb == "none" else 0.0015)
     assert finals[False].mean() > 0.0025  # the plain expert's residual: friction and model error
 
 

@@ -496,7 +496,7 @@ def test_a_goal_anchored_policy_commands_the_experts_rest_on_the_goal_in_trainin
     torch.manual_seed(0)
     observer = observation == "joint_error_observer"
     d = (4 if observer else 3) * N
-    extra = {"observer": {"gain": 0.3, "delay": 1, "dt": 0.05}} if observer else {}
+    extra = {"observer": {"gain": 0.2, "delay": 1, "dt": 0.05}} if observer else {}
     model = mlp_policy((16, 16), d=d, observation=observation, goal_anchor=True, **extra)
     stats = _stats(d, N)
     model.set_normalization(**stats)
@@ -548,7 +548,7 @@ def test_the_default_goal_anchor_is_decided_from_the_data_and_kept():
 
     d = 3 * N
     assert mlp_policy(d=d, observation="joint_error").goal_anchor is False  # no data: not decided
-    observer = {"observer": {"gain": 0.3, "delay": 1, "dt": 0.05}}
+    observer = {"observer": {"gain": 0.2, "delay": 1, "dt": 0.05}}
     cases = (("joint_error", True, True), ("joint_error", False, False), ("cartesian", True, False),
              ("joint_error_observer", False, True))  # fmt: skip
     for observation, rests, anchored in cases:

@@ -72,9 +72,10 @@ class ExpertSpec:
             unmodelled friction and model error leave. Recorded only when on, so the plain
             expert's record and fingerprint are what they were.
         observer_gain: the observer's gain per control step, in (0, 1] (1: the last step's
-            acceleration residual; smaller: a slower, less noisy estimate). 0.3 with
-            ``assumed_delay`` 1, the pair measured to hold 0, 1 and 2 periods of actual delay
-            (README "When the model is wrong"); records written before it state their 0.5.
+            acceleration residual; smaller: a slower, less noisy estimate). 0.2 with
+            ``assumed_delay`` 1: the pair measured to hold 0, 1 and 2 periods of actual delay
+            without a limit cycle (0.3 chatters at 0 and 2; README "When the model is wrong",
+            ``tools/observer_settings.py``); records written before it state their 0.5.
         assumed_delay: control periods of actuation delay the offset-free expert compensates: its
             observer compares against the command executed that long ago and the MPC starts from
             the state predicted through the commands still in flight (a Smith predictor). 1 (the
@@ -91,7 +92,7 @@ class ExpertSpec:
     torque_constraint: bool = True
     mpc_impl: str = "fast"
     offset_free: bool = False
-    observer_gain: float = 0.3
+    observer_gain: float = 0.2
     assumed_delay: int = 1
 
     kind: ClassVar[str] = "linear"

@@ -49,14 +49,17 @@ class DemoSettings:
             core meanwhile; with that core busy, 3 epochs took 18-23 s on 1 thread and 57-63 s on
             2 on the 2-core machine the recipe was measured on).
         eval_episodes: closed-loop episodes of the final evaluation (report seed 0).
-        observation: the policy's input; ``auto``: joint_error ([q, qd, q_des - q], IK once per
-            target; the recipe measured best in closed loop, README "Fidelity") on reach, joint_track
-            (the reference and its preview) on a moving task; cartesian is the paper's.
+        observation: the policy's input; ``auto``: on reach joint_error_observer ([q, qd, q_des - q,
+            d_hat], IK once per target, the offset-free expert's disturbance estimate) with that
+            expert, joint_error ([q, qd, q_des - q], the recipe measured best in closed loop for the
+            plain one, README "Fidelity") with any other; joint_track (the reference and its
+            preview) on a moving task; cartesian is the paper's.
         task: what the arm follows (``reach``, the paper's task, or a moving one: ``circle``,
             ``spline``, ``jump``, ``waypoints``, ``figure8`` with parameters, see ``--task``).
-        expert_options: JSON settings of the linear expert; on a moving task the tracking expert
-            (TRACKING_EXPERT: the exact-hold model and stiffer weights, README "Moving references")
-            unless given.
+        expert_options: JSON settings of the linear expert; unless given, on reach the offset-free
+            expert (REACH_EXPERT; ``'{"offset_free": false}'`` is the plain one), on a moving task
+            the tracking expert (TRACKING_EXPERT: the exact-hold model and stiffer weights, README
+            "Moving references").
         experiment: MLflow experiment.
         tracking_uri: MLflow store (default sqlite:///mlruns/mlflow.db).
         robot: MJCF arm (default: the paper's 3-DOF arm).
@@ -119,7 +122,9 @@ class DemoSettings:
     def obs_mode(self) -> str:
         if self.observation != "auto":
             return self.observation
-        return "joint_error" if self.task_spec.is_reach else "joint_track"
+        if not self.task_spec.is_reach:
+            return "joint_track"
+        return "joint_error_observer" if getattr(self.expert_spec(), "offset_free", False) else "joint_error"
 
     @property
     def data_path(self) -> str:
@@ -129,15 +134,18 @@ class DemoSettings:
         return self.data
 
     def expert_spec(self):
-        """The linear expert of the data (the default one on reach, the tracking expert on a moving task)."""
+        """The linear expert of the data (the offset-free one on reach, the tracking expert on a moving task)."""
         from mpc_clone.core.experts.registry import expert_spec, parse_options
 
         text = self.expert_options
-        if text is None and not self.task_spec.is_reach:
-            text = json.dumps(TRACKING_EXPERT)
+        if text is None:
+            text = json.dumps(REACH_EXPERT if self.task_spec.is_reach else TRACKING_EXPERT)
         return expert_spec("linear", parse_options(text, []))
 
 
+# the linear expert of a reach demo: the offset-free one, its observer's defaults (README "When the
+# model is wrong": 0.2 mm from the target on the nominal plant, where the plain expert stops 3.3 mm off)
+REACH_EXPERT = {"offset_free": True}
 # the linear expert of a tracking demo: the exact-hold double integrator (Euler lags a moving
 # reference) and 10x the position weights (README "Moving references" measures both)
 TRACKING_EXPERT = {"discretization": "zoh", "q_weight": [2000.0, 20.0], "qn_weight": [10000.0, 100.0]}

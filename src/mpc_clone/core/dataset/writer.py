@@ -8,6 +8,7 @@ episodes and, at worst, a ``/_partial`` group that readers ignore and ``--resume
 
 from __future__ import annotations
 
+import json
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,13 +45,32 @@ RESUME_KEYS += ("task",)
 
 
 def resume_mismatch(attrs, header: dict) -> str | None:
-    """Why a file with header ``attrs`` cannot be resumed by a run writing ``header`` (None: it can)."""
+    """Why a file with header ``attrs`` cannot be resumed by a run writing ``header`` (None: it can);
+    a JSON record (the expert's, the profile's...) by the fields that differ."""
     for key in RESUME_KEYS:
         have = attrs.get(key, OPTIONAL_FILE_ATTRS.get(key))
         want = header.get(key, OPTIONAL_FILE_ATTRS.get(key))
         if have is None or str(have) != str(want):
+            fields = _record_diff(have, want)
+            if fields:
+                return (f"its {key} differ from this run's in {fields} (write to another file, or remove this"
+                        " one to start it again)")  # fmt: skip
             return f"its {key} is {have} but this run asks for {want}"
     return None
+
+
+def _record_diff(have: Any, want: Any, most: int = 4) -> str | None:
+    """``field: file's -> this run's`` for the top-level fields two JSON objects differ in; None when
+    either is not one."""
+    try:
+        a, b = json.loads(str(have)), json.loads(str(want))
+    except (TypeError, ValueError):
+        return None
+    if not isinstance(a, dict) or not isinstance(b, dict):
+        return None
+    keys = [k for k in sorted(set(a) | set(b)) if a.get(k, "(absent)") != b.get(k, "(absent)")]
+    shown = [f"{k}: {json.dumps(a.get(k, '(absent)'))} -> {json.dumps(b.get(k, '(absent)'))}" for k in keys[:most]]
+    return ", ".join(shown) + (f" and {len(keys) - most} more" if len(keys) > most else "") if keys else None
 
 
 def dataset_header(
