@@ -240,7 +240,8 @@ class BCPolicy(L.LightningModule):
     def resolve_goal_anchor(self, datamodule: Any) -> bool:
         """Decide the default ``goal_anchor=None`` from the data (once: the answer is kept in the
         hyperparameters, so the checkpoint records true or false): anchored where it can be and
-        the data's expert rests at 0 on its goal. Returns the anchor in force."""
+        the data's expert's rest on its goal is known (0, or the observer mode's -d_hat). Returns
+        the anchor in force."""
         if self.hparams.get("goal_anchor", False) is None and datamodule is not None:
             # the observer mode's data are the offset-free expert's, whose rest is -d_hat
             observer = self.hparams.observation in OBSERVER_MODES
