@@ -219,7 +219,9 @@ def observer_entry(observer: dict | None) -> dict[str, Any]:
         "observer_rule": "per episode: d = 0 at its start; before each decision, after the first, with the measured"
         " qd, the qd measured at the previous decision and u_delay = the command sent `delay` periods before the"
         " last one (the last one when delay is 0; zeros before the first):"
-        " d += gain * ((qd - qd_prev) / dt - u_delay - d); d_hat = d",
+        " d += gain * ((qd - qd_prev) / dt - u_delay - d); d_hat = d. With delay > 0 the columns q, qd and"
+        " q_des - q use the predicted state: from the measured q, qd, for each of the `delay` commands u sent"
+        " last (oldest first; zeros before the first): q += dt * qd, then qd += dt * (u + d)",
     }
 
 
