@@ -200,11 +200,12 @@ class MPCDataModule(L.LightningDataModule):
                     " estimates were recorded, have none): regenerate with `mpc-clone generate --expert-option"
                     " offset_free=true`"
                 )
-            lacking, total = (episodes_without(path, "predicted") if self.observer_params["delay"] else ([], 0))
+            delay = self.observer_params["delay"]
+            lacking, total = episodes_without(path, "predicted") if delay else ([], 0)
             if lacking:
                 raise InputError(
                     f"{what}: {len(lacking)} of {total} episodes store no predicted states (first: {lacking[0]}),"
-                    f" which an observer assuming {self.observer_params['delay']} period(s) of delay starts its MPC"
+                    f" which an observer assuming {delay} period(s) of delay starts its MPC"
                     " from (data written before they were recorded): regenerate with `mpc-clone generate"
                     " --expert-option offset_free=true`"
                 )

@@ -164,6 +164,7 @@ class BCPolicy(L.LightningModule):
         keep, rest = anchor_arrays(observation, self.input_dim, self.output_dim)
         self.register_buffer("anchor_keep", keep, persistent=False)
         self.register_buffer("anchor_rest", rest, persistent=False)
+        self._rest_term = bool(rest.any())  # joint_error rests at 0: no term to add
         self.train_metrics = make_metrics(self.output_dim, prefix="train/")
         self.val_metrics = make_metrics(self.output_dim, prefix="val/")
         self.test_metrics = make_metrics(self.output_dim, prefix="test/")
@@ -289,6 +290,8 @@ class BCPolicy(L.LightningModule):
         """``f(x) - f(anchor(x)) + rest(x)`` in raw action units, returned normalised: both passes in one call."""
         zero_obs = -self.obs_norm.mean / self.obs_norm.std
         y = self.net(torch.cat([obs_n, torch.where(self.anchor_keep, obs_n, zero_obs)], 0))
+        if not self._rest_term:
+            return y[: len(obs_n)] - y[len(obs_n) :] - self.act_norm.mean / self.act_norm.std
         rest = self.obs_norm.denormalize(obs_n) @ self.anchor_rest
         return y[: len(obs_n)] - y[len(obs_n) :] + self.act_norm.normalize(rest)
 

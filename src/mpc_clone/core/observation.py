@@ -289,11 +289,12 @@ class ObservationBuilder:
             raise ValueError(f"{len(states)} states for {len(self._observers)} observers: reset the builder first")
         executed = [None] * len(states) if executed is None else list(executed)
         out = np.zeros((len(states), len(self._observers[0].d) if self._observers else 0))
-        predicted = np.array(states, dtype=float)
+        predicted = np.array(states, dtype=float) if self.observer.delay else np.asarray(states)
         with np.errstate(all="ignore"):  # a failed episode's NaN state must not warn or stop the batch
             for b, (obs, x, u) in enumerate(zip(self._observers, np.asarray(states, float), executed, strict=True)):
                 out[b] = obs.update(x, u)
-                predicted[b] = obs.predict(x)  # as the expert: after the update, before the decision
+                if self.observer.delay:  # as the expert: after the update, before the decision
+                    predicted[b] = obs.predict(x)
                 # the next update replaces this entry with the command the simulation executed
                 obs.record(x, np.zeros(obs.n) if u is None else u)
-        return out, (predicted if self.observer.delay else np.asarray(states))
+        return out, predicted

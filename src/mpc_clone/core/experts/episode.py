@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpc_clone.core.experts.protocol import ExpertProtocol, Target, joint_goal
+from mpc_clone.core.experts.protocol import DECISION_EXTRAS, ExpertProtocol, Target, joint_goal
 from mpc_clone.core.ik import IKResult, IKSolver
 from mpc_clone.core.sim import ArmSim
 from mpc_clone.core.stall import EpisodeMonitor, StallParams
@@ -104,8 +104,7 @@ def run_expert_episode(
     solved = np.zeros(steps, dtype=bool)
     solve_time = np.zeros(steps)
     saturated = np.zeros(steps, dtype=np.int32)
-    disturbance: np.ndarray | None = None
-    predicted: np.ndarray | None = None
+    extras: dict[str, np.ndarray] = {}  # a decision's optional records (DECISION_EXTRAS), when it gives them
     reached, unstable, stopped, t = False, False, False, 0
     monitor = EpisodeMonitor(expert.robot, ik.q, ik.converged, ik.residual, stall or StallParams(), sim.substeps)
     for t in range(steps):
@@ -118,16 +117,10 @@ def run_expert_episode(
             break
         dec = expert.act(sim)
         actions[t], solved[t], solve_time[t] = dec.u, dec.solved, dec.solve_time_s
-        d_hat = getattr(dec, "disturbance", None)
-        if d_hat is not None:
-            if disturbance is None:
-                disturbance = np.zeros((steps, n))
-            disturbance[t] = d_hat
-        x_hat = getattr(dec, "predicted", None)
-        if x_hat is not None:
-            if predicted is None:
-                predicted = np.zeros((steps, 2 * n))
-            predicted[t] = x_hat
+        for key in DECISION_EXTRAS:
+            value = getattr(dec, key, None)
+            if value is not None:
+                extras.setdefault(key, np.zeros((steps, len(value))))[t] = value
         info = sim.step(dec.u if executed_noise is None else dec.u + executed_noise[t])
         torques[t], saturated[t] = info.torque, info.saturated
         if info.unstable:
@@ -163,8 +156,7 @@ def run_expert_episode(
         stop_reason=why.reason,
         stop_detail=why.detail,
         stop_step=why.step,
-        disturbance=None if disturbance is None else disturbance[:t],
-        predicted=None if predicted is None else predicted[:t],
+        **{key: extras[key][:t] if key in extras else None for key in DECISION_EXTRAS},
     )
 
 

@@ -74,6 +74,11 @@ class Decision:
     predicted: np.ndarray | None = None
 
 
+# a Decision's optional records: kept per step by run_expert_episode (its Trajectory's fields of
+# the same names) and stored by the data (OPTIONAL_STEP_FIELDS)
+DECISION_EXTRAS = ("disturbance", "predicted")
+
+
 @runtime_checkable
 class ExpertProtocol(Protocol):
     robot: Robot
