@@ -106,8 +106,8 @@ def test_warm_start_keeps_the_optimum_and_saves_iterations(paper_robot, bias_exp
     for _ in range(5):
         sim.step(expert.act(sim).u)
     lo, hi = expert.torque_bounds(sim)
-    warm = expert.mpc.solve(sim.state(), FAR, lo, hi, warm=True)
-    cold = expert.mpc.solve(sim.state(), FAR, lo, hi, warm=False)
+    warm = expert.mpc.solve(sim.state(), FAR, lo, hi, warm=True, q_goal=expert.q_goal)
+    cold = expert.mpc.solve(sim.state(), FAR, lo, hi, warm=False, q_goal=expert.q_goal)
     assert warm.solved and cold.solved
     np.testing.assert_allclose(warm.u, cold.u, atol=1e-5)
     np.testing.assert_allclose(warm.plan, cold.plan, atol=1e-4)
@@ -226,3 +226,43 @@ def test_an_episode_depends_on_the_episode_alone(paper_robot):
     b = run_nmpc_episode(used, sim, first, steps=6).actions
     c = run_nmpc_episode(fresh, spec.make_sim(paper_robot), first, steps=6).actions
     assert np.array_equal(a, b) and np.array_equal(a, c)
+
+
+def test_the_goal_posture_term_takes_the_arm_to_the_goals_branch(paper_robot):
+    """At rest on the other elbow branch of its target, the Cartesian cost alone is already least
+    where the arm is: without the term the NMPC stays there; with it the arm moves to the goal's
+    joint configuration (the sampler's IK answer, the joint goal a policy is given) and still ends
+    at the target."""
+    q_goal = np.array([0.3, 0.6, 0.9])
+    p_des = paper_robot.fk(q_goal)
+    other = IKSolver(paper_robot).follow(p_des, np.array([0.3, 1.4, -0.9]))
+    assert other.converged and np.abs(other.q - q_goal).max() > 1.5
+    ends = {}
+    for w in (0.0, 1000.0):
+        spec = NMPCExpertSpec(nmpc=NMPCParams(goal_posture_weight=w))
+        expert, sim = spec.make_expert(paper_robot), spec.make_sim(paper_robot)
+        sim.reset(other.q)
+        expert.set_target(p_des, q_goal)
+        for _ in range(80):
+            sim.step(expert.act(sim).u)
+        ends[w] = sim.state()[:3]
+        assert np.linalg.norm(sim.ee_pos() - p_des) < 0.005, (w, sim.ee_pos())
+    assert np.abs(ends[0.0] - other.q).max() < 0.1  # stayed on the start's branch
+    assert np.abs(ends[1000.0] - q_goal).max() < 0.05  # moved to the goal's
+
+
+def test_the_goal_posture_needs_a_goal_and_old_records_have_none(paper_robot):
+    spec = NMPCExpertSpec()
+    assert spec.nmpc.goal_posture_weight == 1000.0
+    assert spec.to_dict()["nmpc"]["goal_posture_weight"] == 1000.0
+    # a record written before the term existed is the NMPC without it, fingerprint unchanged
+    plain = NMPCExpertSpec(nmpc=NMPCParams(goal_posture_weight=0.0))
+    legacy = plain.to_dict()
+    assert "goal_posture_weight" not in legacy["nmpc"]
+    assert NMPCExpertSpec.from_dict(legacy) == plain
+    expert = spec.make_expert(paper_robot)
+    with pytest.raises(ValueError, match="q_goal"):
+        expert.mpc.solve(np.zeros(6), FAR)
+    # a Cartesian goal alone: the expert's own IK finds the joint goal once
+    expert.set_target(FAR)
+    np.testing.assert_allclose(paper_robot.fk(expert.q_goal), FAR, atol=1e-4)

@@ -22,9 +22,11 @@ The optimal control problem, built once per arm in CasADi and solved every contr
   every constraint is a small function of a few variables and its derivatives stay cheap. (An
   explicit RK4 over the forward dynamics was measured first: its exact Hessian through four
   nested ``M^-1`` evaluations per interval cost 50 ms per IPOPT iteration on the 3-DOF arm.)
-* **Cost** ``sum_k w_p |p(q_k) - p_des|^2 + w_v |qd_k|^2 + w_u |u_k|^2 + w_post |q_k - q_home|^2``
-  for ``k = 1..N-1`` plus ``w_pN |p(q_N) - p_des|^2 + w_vN |qd_N|^2``, ``p`` the forward
-  kinematics in CasADi: the target is a Cartesian point, no IK runs.
+* **Cost** ``sum_k w_p |p(q_k) - p_des|^2 + w_v |qd_k|^2 + w_u |u_k|^2 + w_post |q_k - q_home|^2
+  + w_goal |q_k - q_goal|^2`` for ``k = 1..N-1`` plus ``w_pN |p(q_N) - p_des|^2 + w_vN |qd_N|^2``,
+  ``p`` the forward kinematics in CasADi: the target is a Cartesian point, no IK runs. ``q_goal``
+  (the goal's joint configuration, which the target sampler's IK found once per target) only
+  picks the branch: ``fk(q_goal) = p_des``, so both terms are least at the same posture.
 * **Constraints** joint position limits (the model's ranges) and ``|qd| <= velocity_limit`` on
   every node ``1..N``; the applied joint torque at every node ``0..N-1`` (``u + bias(x)`` or
   ``M(q) u + bias + D qd``, the dynamics in CasADi) inside the actuator interval at the current
@@ -37,8 +39,9 @@ Solvers (``solver`` x ``hessian``): ``ipopt`` (interior point, MUMPS) or ``sqp``
 ``sqpmethod`` on its active-set QP solver ``qrqp``), each with the ``exact`` Hessian of the
 Lagrangian (``sqp`` convexifies it by eigenvalue reflection) or the ``cost`` Hessian alone (a
 Gauss-Newton-like positive semidefinite matrix: convex QPs, cheaper evaluations). Measured on 20
-paper-protocol episodes of the paper arm (``python -m mpc_clone.core.nmpc_benchmark --episodes
-20 --no-linear --solver S --set hessian=H``, CPU time per decision at p50, one process):
+paper-protocol episodes of the paper arm before the goal-posture term existed (``python -m
+mpc_clone.core.nmpc_benchmark --episodes 20 --no-linear --solver S --set hessian=H --set
+goal_posture_weight=0``, CPU time per decision at p50, one process):
 
 =================  =========  ==========  =========  ======
 solver / Hessian   < 0.5 cm   mean error  CPU p50    iters
@@ -180,6 +183,7 @@ class NMPC:
         tau_lo: np.ndarray | None = None,
         tau_hi: np.ndarray | None = None,
         warm: bool = True,
+        q_goal: np.ndarray | None = None,
     ) -> NMPCSolution:
         """Solve from ``x0 = [q, qd]`` towards the Cartesian point ``p_des``.
 
@@ -190,6 +194,8 @@ class NMPC:
                 :meth:`torque_interval`); the robot's static limits when ``None``.
             tau_hi: highest.
             warm: start from the previous solution shifted (when there is one).
+            q_goal: the goal's joint configuration (n,) the ``goal_posture_weight`` term pulls
+                towards; needed when that weight is not 0.
         """
         n, p = self.n, self.params
         t0 = time.perf_counter()
@@ -197,12 +203,16 @@ class NMPC:
         if tau_lo is None or tau_hi is None:
             lim = self.robot.torque_limit
             tau_lo, tau_hi = self.torque_interval(-lim, lim, self.robot.frictionloss)
+        if q_goal is None:
+            if p.goal_posture_weight:
+                raise ValueError("this NMPC pulls towards the goal's joint configuration: pass q_goal")
+            q_goal = np.zeros(n)
         ocp = self.ocp
         lbg, ubg = ocp.lbg.copy(), ocp.ubg.copy()
         lbg[ocp.torque_rows] = np.tile(tau_lo, ocp.torque_reps)
         ubg[ocp.torque_rows] = np.tile(tau_hi, ocp.torque_reps)
         args = {
-            "p": np.concatenate([x0, np.asarray(p_des, dtype=float)]),
+            "p": np.concatenate([x0, np.asarray(p_des, dtype=float), np.asarray(q_goal, dtype=float)]),
             "lbx": ocp.lbw,
             "ubx": ocp.ubw,
             "lbg": lbg,

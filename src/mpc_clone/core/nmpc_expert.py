@@ -26,7 +26,7 @@ from mpc_clone.core.episodes import EpisodeSpec
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.experts.episode import Trajectory, run_expert_episode
 from mpc_clone.core.experts.protocol import Decision, Target
-from mpc_clone.core.ik import IKParams
+from mpc_clone.core.ik import IKParams, IKSolver
 from mpc_clone.core.nmpc import NMPC, NMPC_ACTUATIONS, NMPCParams, NMPCSolution
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.sim import ArmSim
@@ -93,7 +93,10 @@ class NMPCExpertSpec:
         return NMPCExpert(robot, self)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": EXPERT_KIND, **asdict(self)}
+        d = {"kind": EXPERT_KIND, **asdict(self)}
+        if not self.nmpc.goal_posture_weight:  # records (and fingerprints) from before the term
+            del d["nmpc"]["goal_posture_weight"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NMPCExpertSpec:
@@ -102,7 +105,9 @@ class NMPCExpertSpec:
         kind = d.pop("kind", EXPERT_KIND)
         if kind != EXPERT_KIND:
             raise InputError(f"not an NMPC expert (kind {kind!r})")
-        nmpc = NMPCParams(**d.pop("nmpc", {}))
+        nmpc_d = dict(d.pop("nmpc", {}))
+        nmpc_d.setdefault("goal_posture_weight", 0.0)  # a record from before the term had none
+        nmpc = NMPCParams(**nmpc_d)
         known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
         return cls(nmpc=nmpc, **known)
 
@@ -119,10 +124,14 @@ class NMPCExpertSpec:
 class NMPCCost:
     """The NMPC's own objective on a closed-loop episode (:func:`mpc_clone.core.nmpc_ocp.transcribe`'s
     ``stage_cost`` and ``terminal_cost``, in NumPy with the measured end-effector position):
-    ``w_p |p - p_des|^2 + w_v |qd|^2 + w_post |q - q_home|^2 + w_u |u|^2`` per step and
-    ``w_pN |p - p_des|^2 + w_vN |qd|^2`` at the end, ``p_des`` the target's position."""
+    ``w_p |p - p_des|^2 + w_v |qd|^2 + w_post |q - q_home|^2 + w_goal |q - q_goal|^2 + w_u |u|^2``
+    per step and ``w_pN |p - p_des|^2 + w_vN |qd|^2`` at the end, ``p_des`` the target's position
+    and ``q_goal`` its IK answer."""
 
-    name = "NMPC: Cartesian w_p |p - p_des|^2 + w_v |qd|^2 + w_post |q - q_home|^2 + w_u |u|^2, terminal w_pN, w_vN"
+    name = (
+        "NMPC: Cartesian w_p |p - p_des|^2 + w_v |qd|^2 + w_post |q - q_home|^2 + w_goal |q - q_goal|^2"
+        " + w_u |u|^2, terminal w_pN, w_vN"
+    )
 
     def __init__(self, robot: Robot, params: NMPCParams):
         self.n, self.home, self.p = robot.n, robot.home.copy(), params
@@ -133,6 +142,8 @@ class NMPCCost:
         value = p.position_weight * float(e @ e) + p.velocity_weight * float(x[n:] @ x[n:])
         if p.posture_weight:
             value += p.posture_weight * float(np.sum((x[:n] - self.home) ** 2))
+        if p.goal_posture_weight:
+            value += p.goal_posture_weight * float(np.sum((x[:n] - target.ik.q) ** 2))
         return value + p.effort_weight * float(u @ u)
 
     def terminal(self, x: np.ndarray, ee: np.ndarray, target: Target) -> float:
@@ -153,6 +164,7 @@ class NMPCExpert:
         self.spec = spec or NMPCExpertSpec()
         self.mpc = NMPC(robot, self.spec.nmpc)
         self.p_des: np.ndarray | None = None
+        self.q_goal: np.ndarray | None = None  # the goal's joint configuration (goal_posture_weight)
         self.last: NMPCSolution | None = None  # the last solve (plan, predicted states, status)
 
     def reset(self, target: Target) -> None:
@@ -161,20 +173,32 @@ class NMPCExpert:
             raise InputError(
                 "the NMPC expert holds one Cartesian target; a moving reference (--task) needs the linear expert"
             )
-        self.set_target(target.position)
+        self.set_target(target.position, target.ik.q)
 
-    def set_target(self, p_des: np.ndarray) -> None:
-        """Aim at the Cartesian point ``p_des`` (3,); a new episode (the next solve starts cold)."""
+    def set_target(self, p_des: np.ndarray, q_goal: np.ndarray | None = None) -> None:
+        """Aim at the Cartesian point ``p_des`` (3,); a new episode (the next solve starts cold).
+
+        ``q_goal`` is the goal's joint configuration the ``goal_posture_weight`` term pulls
+        towards (the pipeline passes the target sampler's IK answer); without it, and with that
+        weight on, the expert's own IK finds one."""
         p_des = np.asarray(p_des, dtype=float)
         if p_des.shape != (3,) or not np.all(np.isfinite(p_des)):
             raise InputError(f"an NMPC target is a finite 3-vector, got {p_des!r}")
+        if q_goal is None and self.spec.nmpc.goal_posture_weight:
+            res = IKSolver(self.robot, self.spec.ik).solve(p_des)
+            if not res.converged:
+                where = f"{p_des.tolist()} (residual {res.residual:.3g} m)"
+                raise InputError(f"no IK solution for the NMPC's target {where}")
+            q_goal = res.q
         self.p_des = p_des
+        self.q_goal = None if q_goal is None else np.asarray(q_goal, dtype=float).copy()
         self.mpc.reset()
 
     def set_joint_target(self, q_des: np.ndarray) -> None:
         """A joint goal, as the pipeline passes the sampler's IK answer: aim at its end-effector
-        position ``fk(q_des)`` (the NMPC chooses its own joint path and final posture)."""
-        self.set_target(self.robot.fk(np.asarray(q_des, dtype=float)))
+        position ``fk(q_des)``, on ``q_des``'s branch when ``goal_posture_weight`` is on."""
+        q_des = np.asarray(q_des, dtype=float)
+        self.set_target(self.robot.fk(q_des), q_des)
 
     def torque_bounds(self, sim: ArmSim) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) of the applied joint torque the NMPC may plan with, from the actuators' interval
@@ -191,7 +215,7 @@ class NMPCExpert:
                 f"the NMPC models the {self.spec.actuation!r} plant but the simulation runs {sim.actuation!r}"
             )
         lo, hi = self.torque_bounds(sim)
-        sol = self.mpc.solve(sim.state(), self.p_des, lo, hi)
+        sol = self.mpc.solve(sim.state(), self.p_des, lo, hi, q_goal=self.q_goal)
         self.last = sol
         u = sol.u if sol.solved else np.zeros(self.robot.n)
         sim.last_solved = bool(sol.solved)

@@ -49,6 +49,11 @@ class NMPCParams:
         terminal_position_weight: w_pN.
         terminal_velocity_weight: w_vN.
         posture_weight: w_post, pull towards the home pose (resolves redundancy; 0: off).
+        goal_posture_weight: w_goal, stage weight of ``|q - q_goal|^2``, ``q_goal`` the goal's joint
+            configuration (the sampler's IK answer, the joint goal every policy is given). It
+            chooses the IK branch the arm ends on: both terms are least at ``q_goal``, so it adds
+            no offset; without it (0) the local solver ends on whichever branch is nearest the
+            start, which for half the paper arm's targets is not the goal's.
         velocity_limit: ``|qd|`` bound in rad/s on every node.
         torque_margin: fraction of each torque interval's half-width left unused.
         solver: ``ipopt`` or ``sqp`` (see :mod:`mpc_clone.core.nmpc` for the measured choice).
@@ -69,6 +74,7 @@ class NMPCParams:
     terminal_position_weight: float = 10000.0
     terminal_velocity_weight: float = 10.0
     posture_weight: float = 0.0
+    goal_posture_weight: float = 1000.0
     velocity_limit: float = 3.0
     torque_margin: float = 0.1
     solver: str = "ipopt"
@@ -96,7 +102,7 @@ class NMPCParams:
 class Transcription:
     """The NLP and everything the solve needs to fill in and read out."""
 
-    nlp: dict  # x, p = [x0, p_des], f, g
+    nlp: dict  # x, p = [x0, p_des, q_goal], f, g
     lbw: np.ndarray
     ubw: np.ndarray
     lbg: np.ndarray
@@ -107,7 +113,7 @@ class Transcription:
     gblock: int  # constraints per stage (after the 2n rows pinning x_0)
     points: int  # collocation points per period (0: the exact linear map)
     applied_torque: ca.Function  # (x, u) -> the joint torque the plant applies
-    stage_cost: ca.Function  # (x, u, p_des) -> stage cost
+    stage_cost: ca.Function  # (x, u, p_des, q_goal) -> stage cost
     terminal_cost: ca.Function  # (x, p_des) -> terminal cost
 
 
@@ -160,6 +166,7 @@ def transcribe(robot: Robot, dyn: ArmDynamics, p: NMPCParams) -> Transcription:
     h = p.dt
     x0 = ca.SX.sym("x0", 2 * n)
     p_des = ca.SX.sym("p_des", 3)
+    q_goal = ca.SX.sym("q_goal", n)
     q_home = ca.DM(robot.home)
     x_sym, u_sym = ca.SX.sym("x", 2 * n), ca.SX.sym("u", n)
     err = dyn.fk(x_sym[:n]) - p_des
@@ -168,8 +175,12 @@ def transcribe(robot: Robot, dyn: ArmDynamics, p: NMPCParams) -> Transcription:
         + p.velocity_weight * ca.sumsqr(x_sym[n:])
         + p.posture_weight * ca.sumsqr(x_sym[:n] - q_home)
     )
+    if p.goal_posture_weight:
+        stage = stage + p.goal_posture_weight * ca.sumsqr(x_sym[:n] - q_goal)
     terminal = p.terminal_position_weight * ca.sumsqr(err) + p.terminal_velocity_weight * ca.sumsqr(x_sym[n:])
-    stage_cost = ca.Function("stage_cost", [x_sym, u_sym, p_des], [stage + p.effort_weight * ca.sumsqr(u_sym)])
+    stage_cost = ca.Function(
+        "stage_cost", [x_sym, u_sym, p_des, q_goal], [stage + p.effort_weight * ca.sumsqr(u_sym)]
+    )
     terminal_cost = ca.Function("terminal_cost", [x_sym, p_des], [terminal])
     w, lbw, ubw, g, lbg, ubg = [], [], [], [], [], []
     torque_rows: list[int] = []
@@ -213,14 +224,14 @@ def transcribe(robot: Robot, dyn: ArmDynamics, p: NMPCParams) -> Transcription:
             g.append(residual(pts[r], ac[r - 1], uk))
             lbg += [0.0] * (3 * n)
             ubg += [0.0] * (3 * n)
-        cost += stage_cost(xk, uk, p_des)
+        cost += stage_cost(xk, uk, p_des, q_goal)
     w.append(xs[-1])
     lbw += list(x_lo)
     ubw += list(x_hi)
     cost += terminal_cost(xs[-1], p_des)
     rows = np.array(torque_rows)
     return Transcription(
-        nlp={"x": ca.vertcat(*w), "p": ca.vertcat(x0, p_des), "f": cost, "g": ca.vertcat(*g)},
+        nlp={"x": ca.vertcat(*w), "p": ca.vertcat(x0, p_des, q_goal), "f": cost, "g": ca.vertcat(*g)},
         lbw=np.array(lbw),
         ubw=np.array(ubw),
         lbg=np.array(lbg),
