@@ -535,7 +535,8 @@ def test_a_goal_anchored_policy_commands_the_experts_rest_on_the_goal_in_trainin
 
 def test_the_default_goal_anchor_is_decided_from_the_data_and_kept():
     """goal_anchor None: unanchored until data is attached; then anchored for a flat joint_error
-    policy whose data's expert rests at 0 (the linear MPC, not the offset-free one or the NMPC)
+    policy whose data's expert rests at 0 (the linear MPC, the NMPC without joint springs; not the
+    offset-free one)
     and for a flat observer-input policy (its data are the offset-free expert's, resting at -d_hat),
     and the answer replaces None in the hyperparameters (the checkpoint records it)."""
     from types import SimpleNamespace
@@ -560,4 +561,13 @@ def test_the_default_goal_anchor_is_decided_from_the_data_and_kept():
     assert explicit.resolve_goal_anchor(data(True)) is False
     assert rests_at_zero({"expert_params": ExpertSpec().to_json()})
     assert not rests_at_zero({"expert_params": ExpertSpec(offset_free=True).to_json()})
-    assert not rests_at_zero({"expert_params": '{"kind": "nmpc"}'})
+    # the NMPC rests at 0 on an arm without joint springs, not on one with them
+    from mpc_clone.core.nmpc_expert import NMPCExpertSpec
+    from mpc_clone.core.robot import Robot
+
+    nmpc = {"expert_params": NMPCExpertSpec().to_json()}
+    paper = Robot()
+    assert rests_at_zero({**nmpc, **paper.header_attrs()})
+    sprung = Robot(xml=paper.xml.replace('<joint name="joint2"', '<joint name="joint2" stiffness="2"', 1))
+    assert sprung.xml != paper.xml
+    assert not rests_at_zero({**nmpc, **sprung.header_attrs()})

@@ -21,6 +21,8 @@ import json
 from dataclasses import fields, replace
 from typing import Any
 
+import numpy as np
+
 from mpc_clone.core.errors import InputError
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts.protocol import ExpertError, ExpertSpecProtocol
@@ -31,6 +33,7 @@ from mpc_clone.core.mpc import MPCParams
 from mpc_clone.core.nmpc import NMPCParams
 from mpc_clone.core.nmpc_expert import NMPCExpertSpec
 from mpc_clone.core.observer import ObserverParams
+from mpc_clone.core.robot import Robot
 
 BUILT_IN = ("linear", "nmpc")
 KINDS = (*BUILT_IN, USER_KIND)
@@ -74,13 +77,20 @@ def expert_spec_from_header(header: dict[str, Any]) -> ExpertSpecProtocol:
 def rests_at_zero(header: dict[str, Any]) -> bool:
     """Whether the expert a dataset header records commands exactly 0 at rest on its goal, on the
     nominal plant: the linear MPC without a disturbance estimate (both actuation modes compensate
-    gravity and bias, and its QP's optimum at zero error is zero). The offset-free one commands the
-    estimate's negative there; the NMPC's and a user's controller's rest are not known here."""
+    gravity and bias, and its QP's optimum at zero error is zero), and the NMPC on an arm without
+    joint springs (at rest on its goal every term of its cost is least with ``u = 0``, which keeps
+    the arm there in both its actuation modes; a spring's force would need ``u`` against it). The
+    offset-free one commands the estimate's negative there; a user's controller's rest is not
+    known here."""
     try:
         params = json.loads(str(header.get("expert_params") or "{}"))
     except json.JSONDecodeError:
         return False
-    return params.get("kind", "linear") == "linear" and not params.get("offset_free", False)
+    kind = params.get("kind", "linear")
+    if kind == NMPCExpertSpec.kind:
+        robot = Robot.from_header(header)
+        return not np.any(robot.model.jnt_stiffness[[j.joint_id for j in robot.joints]])
+    return kind == "linear" and not params.get("offset_free", False)
 
 
 def header_observer(header: dict[str, Any], what: str) -> ObserverParams:
