@@ -151,7 +151,8 @@ def test_the_nmpc_cost_is_its_own_stage_and_terminal_cost(paper_robot, episode):
     for _ in range(5):
         x, u = np.concatenate([rng.uniform(-1, 1, 3), rng.normal(size=3)]), rng.normal(size=3)
         ee = paper_robot.fk(x[:3])
-        assert cost.stage(x, ee, u, episode.target) == pytest.approx(float(ocp.stage_cost(x, u, p)), rel=1e-9)
+        stage = float(ocp.stage_cost(x, u, p, episode.target.ik.q))  # the goal-posture term included
+        assert cost.stage(x, ee, u, episode.target) == pytest.approx(stage, rel=1e-9)
         assert cost.terminal(x, ee, episode.target) == pytest.approx(float(ocp.terminal_cost(x, p)), rel=1e-9)
 
 
