@@ -141,7 +141,8 @@ def test_spec_round_trip_and_fingerprint():
 
 @pytest.mark.parametrize(
     "kwargs,match",
-    [({"solver": "snopt"}, "solver"), ({"actuation": "torque"}, "actuation"), ({"horizon": 0}, "horizon")],
+    [({"solver": "snopt"}, "solver"), ({"actuation": "torque"}, "actuation"), ({"horizon": 0}, "horizon"),
+     ({"goal_posture_weight": -1.0}, "goal_posture_weight")],  # fmt: skip
 )
 def test_bad_parameters_are_input_errors(kwargs, match):
     with pytest.raises(InputError, match=match):

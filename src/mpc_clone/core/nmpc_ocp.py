@@ -91,6 +91,8 @@ class NMPCParams:
             raise InputError(f"NMPC hessian must be one of {NMPC_HESSIANS}, got {self.hessian!r}")
         if self.horizon < 1 or self.degree < 1 or self.max_iter < 1:
             raise InputError("NMPC horizon, degree and max_iter must be >= 1")
+        if not (np.isfinite(self.goal_posture_weight) and self.goal_posture_weight >= 0):
+            raise InputError(f"NMPC goal_posture_weight must be a finite number >= 0, got {self.goal_posture_weight}")
         if not (self.dt > 0 and self.velocity_limit > 0 and 0 <= self.torque_margin < 1):
             raise InputError("NMPC dt and velocity_limit must be > 0 and torque_margin in [0, 1)")
 
