@@ -267,3 +267,5 @@ def test_the_goal_posture_needs_a_goal_and_old_records_have_none(paper_robot):
     # a Cartesian goal alone: the expert's own IK finds the joint goal once
     expert.set_target(FAR)
     np.testing.assert_allclose(paper_robot.fk(expert.q_goal), FAR, atol=1e-4)
+    with pytest.raises(InputError, match="no IK solution"):
+        expert.set_target(np.array([3.0, 0.0, 0.5]))  # beyond the arm's reach
