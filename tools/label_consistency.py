@@ -27,6 +27,7 @@ import h5py
 import numpy as np
 
 from mpc_clone.core.experts import target_of
+from mpc_clone.core.experts.episode import label_states
 from mpc_clone.core.experts.registry import expert_spec_from_header
 from mpc_clone.core.robot import Robot
 
@@ -60,9 +61,8 @@ def main() -> None:
         states, actions = e["states"].astype(float), e["actions"].astype(float)
         target = target_of(e["targets"][0].astype(float), e["q_target"])
         for t in np.flatnonzero(e["valid"])[:: a.every]:
-            expert.reset(target)  # cold: nothing of the episode before this state
-            sim.reset(states[t, :n], states[t, n:])
-            u = np.asarray(expert.act(sim).u, dtype=float)
+            # one state per call: the expert is reset with it, so nothing of the episode before counts
+            (u,), _ = label_states(expert, sim, target, states[t : t + 1], first_step=int(t))
             rel.append(float(np.abs(u - actions[t]).max() / max(np.abs(actions[t]).max(), 1e-9)))
     print(f"history: {len(rel)} stored states re-decided cold; |u_cold - label| / |label| (max norm):"
           f" median {np.median(rel):.3%}, p90 {np.percentile(rel, 90):.3%}, max {max(rel):.3%}")
