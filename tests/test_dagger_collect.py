@@ -97,6 +97,46 @@ def test_rounds_aggregate_with_the_expert_data(tmp_path, paper_robot):
     assert info.episodes == 6 and info.origins == {"expert": 3, "dagger round 1": 3}
 
 
+def test_a_round_of_the_offset_free_expert_on_perturbed_plants_follows_its_loop(tmp_path, paper_robot):
+    """On perturbed plants (the data stream's draws) with beta = 1 a round is the expert's own closed
+    loop: its labels and stored estimates are what the expert computed running it; with beta = 0 the
+    stored estimates are its observer replayed over the states and the commands the policy sent
+    (what a policy's observer computes in closed loop), and the round trains the observer input."""
+    from mpc_clone.core.episodes import DATA_STREAM
+    from mpc_clone.core.experts.episode import run_expert_episode
+    from mpc_clone.core.perturbation import parse_perturbation
+    from mpc_clone.core.plant import make_plant
+    from mpc_clone.datamodules import MPCDataModule
+
+    spec, pert = ExpertSpec(offset_free=True), parse_perturbation("realistic")
+    cfg = CollectConfig(round=1, episodes=2, seed=3, beta=1.0, steps=10, protocol="random-start", expert=spec,
+                        perturbation=pert)  # fmt: skip
+    collect_round(paper_robot, _factory, cfg, tmp_path / "own.h5")
+    assert validate(tmp_path / "own.h5").header["perturbation"] == pert.to_json()
+    for rec in iter_episodes(tmp_path / "own.h5"):
+        plant = make_plant(spec, paper_robot, pert, 3, rec.index, DATA_STREAM)
+        traj = run_expert_episode(spec.make_expert(paper_robot), plant, rec.targets[0], rec.attrs["q0"],
+                                  rec.attrs["qd0"], steps=10, ik=None, stall=None)  # fmt: skip
+        np.testing.assert_allclose(rec.states, traj.states, atol=1e-5)
+        np.testing.assert_allclose(rec.actions, traj.actions, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(rec.disturbance, traj.disturbance, atol=1e-6)
+        np.testing.assert_allclose(rec.predicted, traj.predicted, atol=1e-6)
+        assert np.abs(rec.disturbance[-1]).max() > 0.05  # the observer did estimate something
+
+    collect_round(paper_robot, _factory, replace(cfg, beta=0.0), tmp_path / "policy.h5")
+    for rec in iter_episodes(tmp_path / "policy.h5"):
+        observer = spec.observer_params().make(3)
+        x = rec.states.astype(float)
+        sent = 3.0 * (rec.q_target - x[:, :3]) - 2.0 * x[:, 3:]  # what Sluggish sent at each measured state
+        for t in range(len(rec)):
+            d = observer.update(x[t], sent[t - 1] if t else None)
+            np.testing.assert_allclose(rec.disturbance[t], d, atol=1e-4)
+            observer.record(x[t], sent[t])
+        assert np.abs(rec.disturbance[-1]).max() > 0.05
+    dm = MPCDataModule(str(tmp_path / "policy.h5"), observation="joint_error_observer", val_fraction=0.5, test_fraction=0.0)
+    assert dm.obs_dim == 12
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [({"round": 0}, "round number"), ({"episodes": 0}, "episodes per round"), ({"beta": 1.5}, "beta")],

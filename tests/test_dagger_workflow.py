@@ -59,3 +59,14 @@ def test_dagger_cli_refuses_bad_input(tmp_path, capsys):
     args = ["dagger", "--checkpoint", str(tmp_path / "none.ckpt"), "--data", str(tmp_path / "x.h5")]
     assert main(args + ["--config", CONFIG]) == 2
     assert "checkpoint not found" in capsys.readouterr().out
+
+
+def test_dagger_refuses_a_bad_perturbation_before_any_work(tmp_path, capsys):
+    ckpt, data = tmp_path / "a.ckpt", tmp_path / "x.h5"
+    ckpt.write_bytes(b"x")
+    data.write_bytes(b"x")
+    args = ["dagger", "--checkpoint", str(ckpt), "--data", str(data), "--config", CONFIG, "--out", str(tmp_path / "r")]
+    assert main(args + ["--perturb", "realistic,payload_rel=-1"]) == 2
+    out = capsys.readouterr().out
+    assert "--perturb" in out and "payload_rel" in out
+    assert not (tmp_path / "r").exists()

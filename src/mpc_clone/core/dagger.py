@@ -2,6 +2,14 @@
 with the expert (the oracle, any kind: the episode's target and its IK answer are known), write the labelled
 episodes as a dataset file of origin ``dagger`` and round ``r``.
 
+The rollouts run on the data's plant: nominal, or each episode's draw of a perturbation (domain
+randomisation; the draw of the episode's index in the data stream, as ``generate --perturb``
+draws it). An expert with an observer (the offset-free one) labels each rollout as one closed
+loop: its observer follows the states visited and the commands the mixture sent
+(:func:`~mpc_clone.core.experts.episode.label_trajectory`), and its estimate at each step is
+stored with the label, as a policy's own observer computes it in closed loop; so rounds of that
+expert train the observer input too.
+
 Episode ``i`` of a round depends only on ``(seed, round, i)`` and the policy: its target and
 start come from the data stream of ``seed`` (never an evaluation stream), the mixture's draws
 from the mixture stream, and the labels from an expert reset per episode. Files are written
@@ -26,9 +34,10 @@ from mpc_clone.core.evaluation.controllers import ExpertController, MixtureContr
 from mpc_clone.core.evaluation.rollout import chunks, run_batch
 from mpc_clone.core.expert import ExpertSpec
 from mpc_clone.core.experts import ExpertSpecProtocol
-from mpc_clone.core.experts.episode import label_states
+from mpc_clone.core.experts.episode import label_trajectory
 from mpc_clone.core.ik import IKSolver
 from mpc_clone.core.parallel import check_picklable, make_pool
+from mpc_clone.core.perturbation import NONE, PerturbationSpec
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.targets import make_sampler
 from mpc_clone.core.task import REACH, TaskSpec
@@ -54,6 +63,8 @@ class CollectConfig:
         batch: rollouts run in lockstep per batch.
         task: what the rollouts follow (the data's task; core/task.py): a moving task's rollouts
             follow their references and the expert labels each visited state at its step.
+        perturbation: the plants of the rollouts, drawn per episode (core/perturbation.py); none:
+            the nominal plant.
     """
 
     round: int
@@ -69,6 +80,7 @@ class CollectConfig:
     workers: int = 1
     batch: int = 50
     task: TaskSpec = REACH
+    perturbation: PerturbationSpec = NONE
 
     def __post_init__(self) -> None:
         if self.round < 1:
@@ -83,7 +95,8 @@ class CollectConfig:
             raise InputError(f"steps and workers must be >= 1, got {self.steps} and {self.workers}")
 
     def header(self, robot: Robot) -> dict[str, Any]:
-        params = {k: v for k, v in asdict(self).items() if k not in ("expert", "workers", "batch", "task")}
+        skip = ("expert", "workers", "batch", "task", "perturbation")
+        params = {k: v for k, v in asdict(self).items() if k not in skip}
         return dataset_header(
             robot,
             self.expert,
@@ -94,6 +107,7 @@ class CollectConfig:
             profile_params=header_json(params),
             episodes_planned=self.episodes,
             task=None if self.task.is_reach else self.task,
+            perturbation=self.perturbation,
         )
 
 
@@ -119,7 +133,7 @@ def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[i
     )
     eval_cfg = EvalConfig(
         episodes=len(specs), steps=cfg.steps, seed=cfg.seed, expert=cfg.expert, record_trajectories=True,
-        task=cfg.task,
+        task=cfg.task, perturbation=cfg.perturbation, stream=DATA_STREAM,  # the plants of the data's episodes
     )
     results, _ = run_batch(robot, mixture, specs, eval_cfg, ik_time=0.0)
     expert, sim = cfg.expert.make_expert(robot), cfg.expert.make_sim(robot)
@@ -130,7 +144,7 @@ def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[i
             continue
         states = res.states[:steps]
         t0 = time.perf_counter()
-        labels, solved = label_states(expert, sim, spec.target, states)
+        labels = label_trajectory(expert, sim, spec.target, states, executed=res.actions[:steps])
         per_step = (time.perf_counter() - t0) / steps
         final = res.final_error
         ref = spec.target.reference  # a moving task's: stored with the episode, its point per step the target
@@ -139,14 +153,16 @@ def collect_chunk(robot: Robot, policy: Any, cfg: CollectConfig, indices: list[i
                 index=spec.index,
                 states=states,
                 targets=np.tile(spec.target.position, (steps, 1)) if ref is None else ref.positions[:steps],
-                actions=labels,
+                actions=labels.actions,
                 torques=res.torques[:steps],
                 ee_pos=res.ee_pos[:steps],
-                valid=solved,
+                valid=labels.solved,
                 solve_time=np.full(steps, per_step),
                 saturated=res.saturated_steps[:steps],
                 q_target=spec.target.ik.q,
                 reference=ref,
+                disturbance=labels.disturbance,  # the offset-free expert's estimates along the loop; None otherwise
+                predicted=labels.predicted,
                 attrs={
                     "seed": cfg.seed,
                     "origin": "dagger",

@@ -36,6 +36,7 @@ from mpc_clone.core.errors import InputError, Interrupted
 from mpc_clone.core.evaluation import VALIDATION_SEED, EvalConfig, evaluate
 from mpc_clone.core.experts import ExpertSpecProtocol
 from mpc_clone.core.experts.registry import expert_spec_from_header
+from mpc_clone.core.perturbation import NONE, PerturbationSpec, parse_perturbation, perturbation_from_record
 from mpc_clone.core.robot import Robot
 from mpc_clone.core.task import REACH, TaskSpec
 from mpc_clone.lightning_modules.checkpoint_io import checkpoint_meta
@@ -61,6 +62,9 @@ class DaggerSettings:
         episodes: rollouts per round.
         betas: the expert's share of each round's mixture (the last repeats), each in [0, 1].
         seed: seed of the rollouts' targets, starts and mixture.
+        perturb: the plants of the rollouts and of the validation, a perturbation SPEC (a preset,
+            a file or inline fields, as ``generate --perturb``); default: the data's own (its
+            header's perturbation, the nominal plant for nominal data).
         max_epochs: epochs of each round's fit.
         warm_start: start each round from the selected weights.
         val_episodes: validation episodes per protocol and round.
@@ -84,6 +88,7 @@ class DaggerSettings:
     episodes: int = 400
     betas: list[float] = field(default_factory=lambda: [0.5, 0.25, 0.0])
     seed: int = 0
+    perturb: str | None = None
     max_epochs: int = 15
     warm_start: bool = False
     val_episodes: int = 100
@@ -123,18 +128,28 @@ class DaggerSettings:
         except yaml.YAMLError as exc:
             raise InputError(f"--config {self.config}: not valid YAML ({' '.join(str(exc).split())[:200]})") from exc
         options.writable_dir(self.out, "--out")
+        if self.perturb is not None:
+            parse_perturbation(self.perturb)
+
+    def perturbation(self, header: dict[str, Any]) -> PerturbationSpec:
+        """The plants of the rounds: ``--perturb``, else the data's own."""
+        if self.perturb is not None:
+            return parse_perturbation(self.perturb)
+        return perturbation_from_record(header.get("perturbation"))
 
 
 def validation_score(
-    robot: Robot, ckpt: str, spec: ExpertSpecProtocol, s: DaggerSettings, task: TaskSpec = REACH
+    robot: Robot, ckpt: str, spec: ExpertSpecProtocol, s: DaggerSettings, task: TaskSpec = REACH,
+    perturbation: PerturbationSpec = NONE,
 ) -> dict[str, Any]:
-    """Closed loop on the validation seed, each protocol: success per tolerance and the score; a
-    moving task's error is its tracking RMSE after the transient (the final error on reach)."""
+    """Closed loop on the validation seed (on the rounds' plants), each protocol: success per
+    tolerance and the score; a moving task's error is its tracking RMSE after the transient (the
+    final error on reach)."""
     per = {}
     for protocol in s.protocols:
         cfg = EvalConfig(
             episodes=s.val_episodes, seed=VALIDATION_SEED, protocol=protocol, expert=spec, workers=s.workers,
-            task=task,
+            task=task, perturbation=perturbation,
         )  # fmt: skip
         per[protocol] = evaluate(robot, partial(load_checkpoint_policy, ckpt), cfg, latency_decisions=0).summary
     tol = str(float(s.select_tolerance))
@@ -165,7 +180,7 @@ def _fit(s: DaggerSettings, paths: list[str], r: int, parent: str | None, observ
 class ParentRun:
     """The MLflow parent run of a DAgger session (rounds are its children)."""
 
-    def __init__(self, s: DaggerSettings):
+    def __init__(self, s: DaggerSettings, perturbation: PerturbationSpec = NONE):
         import mlflow
 
         from mpc_clone.tracking import artifact_location_for, default_tracking_uri, ensure_experiment
@@ -186,6 +201,7 @@ class ParentRun:
             "select_tolerance": s.select_tolerance,
             "validation_seed": VALIDATION_SEED,
             "max_epochs": s.max_epochs,
+            "perturbation": "none" if perturbation.is_none else perturbation.to_json(),
         }.items():
             self.client.log_param(self.run_id, key, str(value))
 
@@ -229,9 +245,10 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
                          f" {what})")  # fmt: skip
     spec = expert_spec_from_header(head)  # the oracle: the data's expert, any kind
     observation = str(meta.get("observation", "cartesian"))
-    parent = ParentRun(s)
+    perturbation = s.perturbation(head)
+    parent = ParentRun(s, perturbation)
     try:
-        result = _rounds(console, s, robot, spec, observation, info.valid_samples, parent, task)
+        result = _rounds(console, s, robot, spec, observation, info.valid_samples, parent, task, perturbation)
     except BaseException as exc:
         parent.fail(exc)
         if isinstance(exc, KeyboardInterrupt):
@@ -251,10 +268,11 @@ def run_dagger(console: Console, s: DaggerSettings) -> dict[str, Any]:
 def _rounds(
     console: Console, s: DaggerSettings, robot: Robot, spec: ExpertSpecProtocol, observation: str, labels: int, parent,
     task: TaskSpec = REACH,
+    perturbation: PerturbationSpec = NONE,
 ) -> dict[str, Any]:
     out = Path(s.out)
     selected = {"round": 0, "checkpoint": s.checkpoint, "labels": labels}
-    selected["val"] = validation_score(robot, s.checkpoint, spec, s, task)
+    selected["val"] = validation_score(robot, s.checkpoint, spec, s, task, perturbation)
     history = [{"round": 0, "labels": labels, "val": _brief(selected["val"]), "kept": True, "checkpoint": s.checkpoint}]
     parent.log_round(0, labels, selected["val"], True)
     _print_round(console, history[-1], s)
@@ -262,7 +280,8 @@ def _rounds(
     stale = 0
     for r in range(1, s.rounds + 1):
         cfg = CollectConfig(
-            round=r, episodes=s.episodes, seed=s.seed, beta=s.beta(r), expert=spec, workers=s.workers, task=task
+            round=r, episodes=s.episodes, seed=s.seed, beta=s.beta(r), expert=spec, workers=s.workers, task=task,
+            perturbation=perturbation,
         )
         path = out / f"round-{r}.h5"
         with console.status(f"round {r}: {s.episodes} rollouts at beta {cfg.beta:g}, labelled by the expert"):
@@ -273,7 +292,7 @@ def _rounds(
         labels += res.labels
         init = selected["checkpoint"] if s.warm_start else None
         ckpt = _fit(s, [*s.data, *rounds], r, parent.run_id, observation, init)
-        val = validation_score(robot, ckpt, spec, s, task)
+        val = validation_score(robot, ckpt, spec, s, task, perturbation)
         kept = val["score"] > selected["val"]["score"]
         if kept:
             selected = {"round": r, "checkpoint": ckpt, "labels": labels, "val": val}

@@ -158,6 +158,10 @@ class MixtureController:
             raise ValueError(f"beta must be in [0, 1], got {beta}")
         self.expert, self.policy, self.beta, self.seed = expert, policy, float(beta), int(seed)
         self.observation = policy.observation
+        # an expert with an observer decides at every step, so its estimate follows the loop (the
+        # steps the policy executes included); any other is asked only where its action is executed
+        observer = getattr(getattr(expert, "spec", None), "observer_params", None)
+        self._every_step = callable(observer) and observer() is not None
         self.name = f"mixture(beta={beta:g}, {policy.name})"
         self._rngs: list[np.random.Generator] = []
 
@@ -170,7 +174,8 @@ class MixtureController:
         use_expert = np.array([rng.random() < self.beta for rng in self._rngs])
         actions = self.policy.act(step) if self.beta < 1.0 else np.zeros((len(step.sims), step.states.shape[1] // 2))
         if use_expert.any():
-            sub = StepBatch(step.states, step.ee_pos, step.sims, step.active & use_expert)
+            ask = step.active if self._every_step else step.active & use_expert
+            sub = StepBatch(step.states, step.ee_pos, step.sims, ask)
             expert_actions = self.expert.act(sub)
             actions = np.where(use_expert[:, None], expert_actions, actions)
         return actions

@@ -2,7 +2,7 @@
 
 :func:`run_expert_episode` is what data generation (plain and DART) runs, for every kind of expert
 (:mod:`.protocol`); :func:`label_states` labels states the expert did not visit (relabelled noise,
-DART and DAgger rollouts).
+DART), :func:`label_trajectory` the states of a closed loop the expert did not run (DAgger).
 """
 
 from __future__ import annotations
@@ -160,29 +160,68 @@ def run_expert_episode(
     )
 
 
+@dataclass
+class Labels:
+    """The expert's decisions at given states (:func:`label_trajectory`)."""
+
+    actions: np.ndarray  # (T, n); 0 where unsolved
+    solved: np.ndarray  # (T,) bool
+    disturbance: np.ndarray | None = None  # (T, n) an observer's estimate each decision used; None without one
+    predicted: np.ndarray | None = None  # (T, 2n) the state each decision's MPC started from (a delay assumed)
+
+
 def label_states(
     expert: ExpertProtocol, sim: ArmSim, target: Target | np.ndarray, states: np.ndarray, first_step: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """The expert's action at each of ``states (T, 2n)`` of one episode aiming at ``target`` (a
     :class:`~mpc_clone.core.targets.Target`, or an IK joint goal ``(n,)``, whose position is its FK).
 
-    Used wherever a state the expert did not visit needs a label: DAgger (states the policy
-    visited), DART and relabelled noise (perturbed states). The expert is reset once, with the
-    target, then the states are labelled in order (an MPC's warm starts from the previous state's
-    plan change iterations, not the optimum), so the labels are a function of the episode alone.
-    State ``t`` is at control step ``first_step + t`` of the episode (where a moving reference is):
-    a window of an episode that does not start at its first step says where it starts.
+    Used wherever a state the expert did not visit needs a label: relabelled noise and DART
+    (perturbed states). The expert is reset once, with the target, then the states are labelled in
+    order (an MPC's warm starts from the previous state's plan change iterations, not the optimum),
+    so the labels are a function of the episode alone; an observer's estimate is held (no period
+    elapses between the states). State ``t`` is at control step ``first_step + t`` of the episode
+    (where a moving reference is): a window of an episode that does not start at its first step
+    says where it starts.
 
     Returns:
         ``(actions (T, n), solved (T,) bool)``; an unsolved step has action 0 and ``solved=False``.
     """
+    labels = label_trajectory(expert, sim, target, states, first_step=first_step)
+    return labels.actions, labels.solved
+
+
+def label_trajectory(
+    expert: ExpertProtocol,
+    sim: ArmSim,
+    target: Target | np.ndarray,
+    states: np.ndarray,
+    executed: np.ndarray | None = None,
+    first_step: int = 0,
+) -> Labels:
+    """:func:`label_states`, and with ``executed`` (``(T, n)``, the command sent at each state) the
+    states are one closed loop: before state ``t`` the simulation reports ``executed[t - 1]`` as
+    its last command, so an expert's observer follows the loop that visited the states (DAgger:
+    the mixture's commands), as it would have running it, and as a policy's observer does in
+    closed loop. The records each decision gives (the estimate, the MPC's start state) are kept.
+    """
     n = expert.robot.n
+    states = np.asarray(states, dtype=float)
+    if executed is not None and np.shape(executed) != (len(states), n):
+        raise ValueError(f"executed commands of shape {np.shape(executed)}, expected {(len(states), n)}")
     expert.reset(target if isinstance(target, Target) else joint_goal(expert.robot, target))
     actions = np.zeros((len(states), n))
     solved = np.zeros(len(states), dtype=bool)
-    for t, x in enumerate(np.asarray(states, dtype=float)):
+    extras: dict[str, np.ndarray] = {}
+    for t, x in enumerate(states):
         sim.reset(x[:n], x[n:])
         sim.step_index = first_step + t  # the control step of the state (where a moving reference is)
+        if executed is not None and t > 0:
+            sim.last_command = np.array(executed[t - 1], dtype=float)  # the period that led here
         dec = expert.act(sim)
         actions[t], solved[t] = dec.u, dec.solved
-    return actions, solved
+        for key in DECISION_EXTRAS:
+            value = getattr(dec, key, None)
+            if value is not None:
+                extras.setdefault(key, np.zeros((len(states), len(value))))[t] = value
+    return Labels(actions, solved, **{key: extras.get(key) for key in DECISION_EXTRAS})
