@@ -55,6 +55,20 @@ class HalfNaN(JointPD):
         return out
 
 
+class Shaky(JointPD):
+    """JointPD plus a command alternating +-A every control step: a limit cycle at rest."""
+
+    A = 0.5
+
+    def __init__(self, robot=None):
+        super().__init__(robot)
+        self.calls = 0
+
+    def __call__(self, obs):
+        self.calls += 1
+        return super().__call__(obs) + self.A * (-1.0) ** self.calls
+
+
 class WindowProbe:
     """Records what a window policy is given."""
 
@@ -89,6 +103,21 @@ def test_a_plain_policy_reaches_and_batching_changes_nothing(paper_robot):
     assert one.summary["success_rate"]["0.02"] == 1.0
     for a, b in zip(one.episodes, many.episodes, strict=True):
         np.testing.assert_allclose(a.errors, b.errors, rtol=0, atol=1e-12)
+
+
+def test_chatter_measures_a_command_that_alternates_at_rest(paper_robot, tmp_path):
+    cfg = EvalConfig(episodes=3, steps=80)
+    calm = evaluate(paper_robot, JointPD, cfg, latency_decisions=0)
+    shaky = evaluate(paper_robot, Shaky, cfg, latency_decisions=0)
+    assert calm.summary["success_rate"]["0.02"] == shaky.summary["success_rate"]["0.02"] == 1.0  # tiers do not see it
+    assert calm.summary["chatter"]["max"] < 0.05 * Shaky.A
+    # the largest joint's std over the last 30 steps: the alternation's amplitude, and the PD's answer to it
+    assert Shaky.A < shaky.summary["chatter"]["median"] < 2 * Shaky.A
+    assert shaky.summary["chatter"]["steps"] == 30 and shaky.summary["chatter"]["episodes"] == 3
+    per = json.loads(shaky.to_json())["per_episode"]
+    assert [e["chatter"] for e in per] == [e.chatter for e in shaky.episodes]
+    nan = evaluate(paper_robot, HalfNaN, EvalConfig(episodes=2, steps=40, batch_per_worker=1), latency_decisions=0)
+    assert nan.episodes[0].chatter != nan.episodes[0].chatter  # a failed episode measures none (NaN)
 
 
 def test_workers_give_the_same_result(two_link_robot):

@@ -181,6 +181,7 @@ def test_the_command_writes_both_controllers_per_cell_the_figure_and_a_run(polic
         got = cell["results"]["expert"]
         assert got["final_error_m"] == [e["final_error"] for e in direct["per_episode"]]
         assert got["success_rate"] == direct["success_rate"] and got["episodes"] == 3
+        assert got["chatter"] == direct["chatter"]
         lo, hi = got["success_wilson95"]["0.01"]
         assert 0 <= lo <= got["success_rate"]["0.01"] <= hi <= 1
     # the policy's cells are its own evaluation, not the expert's
@@ -280,3 +281,28 @@ def test_ctrl_c_ends_the_sweep_with_one_line_and_writes_nothing(tmp_path, capsys
     assert seen == ["delay_steps=1"]
     assert "interrupted: robustness stopped after 3 of 6 episodes; nothing written" in text
     assert not out.exists() and not fig.exists()
+
+
+def test_chatter_is_kept_per_cell_tabled_and_logged(paper_robot, capsys):
+    """A cell keeps its evaluation's chatter; the table shows its p95 and the run logs it (a result
+    cached before chatter was measured shows a dash and logs none)."""
+    from rich.console import Console
+
+    from mpc_clone.core.robustness import cell_result
+    from mpc_clone.workflows.robustness_report import metrics, render_table
+
+    cfg = EvalConfig(episodes=2, steps=40, seed=3, workers=1)
+    summary = json.loads(evaluate(paper_robot, expert_factory(ExpertSpec()), cfg, "expert", 0).to_json())
+    assert summary["chatter"]["episodes"] == 2
+    kept = cell_result(summary)
+    old = cell_result({k: v for k, v in summary.items() if k != "chatter"})
+    assert kept["chatter"] == summary["chatter"] and old["chatter"] is None
+    old["controller"] = "cached"
+    payload = {"settings": {"episodes": 2, "steps": 40, "protocol": "paper", "seed": 3,
+                            "controllers": [{"name": "expert"}, {"name": "cached"}]},
+               "cells": [{"name": "none", "results": {"expert": kept, "cached": old}}]}  # fmt: skip
+    render_table(Console(width=250, force_terminal=False), payload)
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.strip("│ ").startswith("none"))
+    assert f"{summary['chatter']['p95']:.3f}" in row and "—" in row
+    logged = metrics(payload)
+    assert logged["none/expert/chatter_p95"] == summary["chatter"]["p95"] and "none/cached/chatter_p95" not in logged

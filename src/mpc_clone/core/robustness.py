@@ -228,7 +228,8 @@ def wilson_interval(successes: int, n: int, z: float = Z_95_TWO_SIDED) -> tuple[
 
 def cell_result(summary: dict[str, Any]) -> dict[str, Any]:
     """What the sweep keeps of one evaluation JSON (with ``per_episode``): success per tolerance
-    with its Wilson interval, first passage, final errors (mean, median, per episode), failures."""
+    with its Wilson interval, first passage, final errors (mean, median, per episode), failures,
+    chatter (None in results cached before it was measured)."""
     finals = [e["final_error"] for e in summary["per_episode"]]
     n = len(finals)
     wilson = {}
@@ -237,7 +238,8 @@ def cell_result(summary: dict[str, Any]) -> dict[str, Any]:
         wilson[tol] = list(wilson_interval(k, n))
     keep = ("controller", "observation", "episodes", "success_rate", "success_lower95", "first_passage_rate",
             "mean_final_error_m", "median_final_error_m", "failed_episodes", "failure_reasons", "stop_reasons",
-            "saturated_substeps", "perturbation_fingerprint", "expert_fingerprint", "wall_time_s")  # fmt: skip
+            "saturated_substeps", "chatter", "perturbation_fingerprint", "expert_fingerprint",
+            "wall_time_s")  # fmt: skip
     out = {k: summary.get(k) for k in keep}
     out["success_wilson95"] = wilson
     out["final_error_m"] = finals  # per episode, in episode order (None: a failed episode)

@@ -355,6 +355,12 @@ def render_stops(console: Console, summary: dict[str, Any]) -> None:
     elif reasons is not None:
         text = ", ".join(f"{k} {v}" for k, v in reasons.items()) if reasons else "none"
         console.print(f"{who}: episodes ending >= 1 cm from their target, by reason: {text}")
+    chatter = summary.get("chatter")
+    if chatter:
+        console.print(
+            f"{who}: chatter (the largest joint's std of the command over the last {chatter['steps']} steps):"
+            f" median {chatter['median']:.3g}, p95 {chatter['p95']:.3g}, max {chatter['max']:.3g}"
+        )
     rej = summary.get("target_rejection")
     if rej and rej.get("draws"):
         by = reason_text(rej.get("by_reason") or {}, rej.get("by_pair"))

@@ -43,6 +43,10 @@ def _mm(v: float | None) -> str:
     return "—" if v is None else f"{1000 * v:.2f}"
 
 
+def _chatter(c: dict[str, Any] | None) -> str:
+    return "—" if not c else f"{c['p95']:.3f}"
+
+
 def render_table(console: Console, payload: dict[str, Any]) -> None:
     """Rows: cells; per controller: success at 1 cm with its Wilson interval, mean final error."""
     s = payload["settings"]
@@ -52,6 +56,8 @@ def render_table(console: Console, payload: dict[str, Any]) -> None:
         caption=escape(
             "success at 1 cm: final error < 1 cm, in % [two-sided 95 % Wilson interval]; every controller on the"
             " same episodes and the same plant draws per row. Mean final error over the episodes that did not fail."
+            " Chatter: the 95th percentile over episodes of the command's largest per-joint standard deviation over"
+            " the last 30 steps (a limit cycle at rest; the command's unit)."
         ),
     )
     table.add_column("plant", no_wrap=True)
@@ -59,6 +65,7 @@ def render_table(console: Console, payload: dict[str, Any]) -> None:
     for name in names:
         table.add_column(f"{escape(name)} 1 cm %", justify="right", no_wrap=True)
         table.add_column(f"{escape(name)} mean mm", justify="right", no_wrap=True)
+        table.add_column(f"{escape(name)} chatter", justify="right", no_wrap=True)
     for cell in payload["cells"]:
         row = [escape(cell["name"])]
         for name in names:
@@ -66,7 +73,7 @@ def render_table(console: Console, payload: dict[str, Any]) -> None:
             lo, hi = r["success_wilson95"][TABLE_TOL]
             fails = f" ({r['failed_episodes']} failed)" if r.get("failed_episodes") else ""
             row += [escape(f"{100 * r['success_rate'][TABLE_TOL]:.1f} [{100 * lo:.1f}–{100 * hi:.1f}]"),
-                    _mm(finite_or_null(r["mean_final_error_m"])) + fails]  # fmt: skip
+                    _mm(finite_or_null(r["mean_final_error_m"])) + fails, _chatter(r.get("chatter"))]  # fmt: skip
         table.add_row(*row)
     console.print(table)
 
@@ -168,6 +175,8 @@ def metrics(payload: dict[str, Any]) -> dict[str, float]:
                 out[f"{key}/lower95_{tol}"] = r["success_wilson95"][tol][0]
             out[f"{key}/mean_final_error_m"] = r["mean_final_error_m"]
             out[f"{key}/failed_episodes"] = r["failed_episodes"]
+            if r.get("chatter"):
+                out[f"{key}/chatter_p95"] = r["chatter"]["p95"]
     return out
 
 

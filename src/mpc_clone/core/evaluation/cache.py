@@ -20,7 +20,8 @@ from mpc_clone.core.robot import Robot
 
 # bumped whenever what a cached result holds changes within one package version
 # (a moving task's results carry tracking metrics: their keys are new, so reach's format stays 3)
-CACHE_FORMAT = 3  # 2: per-episode costs, stop reasons and target rejections; 3: paper_success_rate
+CACHE_FORMAT = 4  # 2: per-episode costs, stop reasons and target rejections; 3: paper_success_rate;
+# 4: chatter
 
 
 def expert_cache_key(robot: Robot, cfg: EvalConfig) -> str:

@@ -27,6 +27,9 @@ from mpc_clone.core.task import REACH, TaskSpec
 # and 1 mm / 2.5 mm what 0.5 cm hides once the expert is sub-millimetre (offset-free, the 7-DOF arm)
 TOLERANCES = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.03, 0.05)
 SETTLE_STEPS = 10  # "settled at eps": inside eps for the last SETTLE_STEPS steps
+# chatter: the largest joint's standard deviation of the command over an episode's last CHATTER_STEPS
+# steps (an arm at rest on its target commands a constant; a limit cycle alternates it)
+CHATTER_STEPS = 30
 # success under the paper's own definition (SPEC section 5.9): its episodes stopped at the first
 # entry into PAPER_STOP_M, so an episode counts at every tier once it entered PAPER_STOP_M, and
 # otherwise when its final error is below the tier

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc_clone.core.evaluation.config import PAPER_STOP_M, PAPER_TIERS, SETTLE_STEPS, EvalConfig
+from mpc_clone.core.evaluation.config import CHATTER_STEPS, PAPER_STOP_M, PAPER_TIERS, SETTLE_STEPS, EvalConfig
 from mpc_clone.core.evaluation.latency import LATENCY_KEYS
 from mpc_clone.core.evaluation.tracking import EPISODE_FIELDS, summarize_tracking
 from mpc_clone.core.robot import Robot
@@ -38,6 +38,9 @@ class EpisodeResult:
     # MPC's: sum of |x - x_ref|_Q^2 + |u|_R^2 over the steps plus |x_T - x_ref|_QN^2, x_ref =
     # [q_des, 0]; the NMPC's: its Cartesian stage and terminal costs), u the applied action; inf when failed
     cost: float = math.nan
+    # the largest joint's standard deviation of the command over the last CHATTER_STEPS steps (the
+    # command's unit: rad/s^2 for an acceleration policy); NaN when the episode failed or was shorter
+    chatter: float = math.nan
     qpos: list[list[float]] | None = None  # (steps + 1, nq) when recorded
     # why the episode ended 1 cm or more from its target ('' otherwise; see core/stall.py), the
     # control step of its stall, and the target draws its sampler rejected (by reason)
@@ -195,6 +198,9 @@ def summarize(
             (r.target_draws, r.target_rejected, r.target_rejected_pairs) for r in results
         ),
         "median_cost": float(np.median(costs)) if n else math.nan,
+        # the command's spread over each episode's last CHATTER_STEPS steps (largest joint's standard
+        # deviation): a limit cycle at rest, which success tiers do not show; None when not measured
+        "chatter": chatter_summary(results),
         "mujoco_warnings": int(warnings),
         "saturated_substeps": int(sum(r.saturated for r in results)),
         # control steps at which a policy's output clamp (the training labels' range) bound
@@ -221,6 +227,15 @@ def summarize(
             }
         summary["tracking"] = tracking
     return summary
+
+
+def chatter_summary(results: list[EpisodeResult]) -> dict[str, float] | None:
+    """Median, 95th percentile and largest per-episode chatter over the episodes that measured one."""
+    values = np.array([r.chatter for r in results if r.chatter is not None and math.isfinite(r.chatter)])
+    if not len(values):
+        return None
+    return {"median": float(np.median(values)), "p95": float(np.percentile(values, 95)), "max": float(values.max()),
+            "steps": CHATTER_STEPS, "episodes": len(values)}  # fmt: skip
 
 
 def cost_ratio(episodes: list[EpisodeResult], expert: dict[str, Any]) -> dict[str, float] | None:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from mpc_clone.core.episodes import EpisodeSpec
-from mpc_clone.core.evaluation.config import EvalConfig, specs_for
+from mpc_clone.core.evaluation.config import CHATTER_STEPS, EvalConfig, specs_for
 from mpc_clone.core.evaluation.controllers import Controller, StepBatch, as_controller
 from mpc_clone.core.evaluation.latency import measure_latency
 from mpc_clone.core.evaluation.results import EpisodeResult, EvalResult, summarize
@@ -66,6 +66,7 @@ def run_batch(
     saturated = np.zeros(batch, dtype=np.int64)
     bounds = getattr(controller, "action_bounds", None)  # a policy's output clamp: count where it binds
     bound_steps = np.zeros(batch, dtype=np.int64)
+    last_commands = np.full((batch, CHATTER_STEPS, n), np.nan)  # a ring of each episode's last commands (chatter)
     record = [b for b, spec in enumerate(specs) if spec.index < cfg.record_qpos]
     qpos: dict[int, list[list[float]]] = {b: [] for b in record}
     traj = None
@@ -106,6 +107,7 @@ def run_batch(
                 failed[b], active[b] = f"non-finite action at step {t}", False
                 continue
             cost[b] += cost_model.stage(states[b], ee[b], actions[b], _target(specs[b], refs[b], t))
+            last_commands[b, t % CHATTER_STEPS] = actions[b]
             info = sim.step(actions[b])
             saturated[b] += info.saturated
             sat_steps[b, t] = info.saturated
@@ -146,6 +148,7 @@ def run_batch(
                 fallback_steps=int(fallbacks[b]) if fallbacks is not None else 0,
                 ik_time_s=ik_time,
                 cost=float(cost[b]) if ok else math.inf,
+                chatter=_chatter(last_commands[b]) if ok else math.nan,
                 stop_reason=why.reason,
                 stop_detail=why.detail,
                 stop_step=why.step,
@@ -163,6 +166,11 @@ def run_batch(
             )
         )
     return results, warnings
+
+
+def _chatter(last: np.ndarray) -> float:
+    """The largest joint's standard deviation over the ring of last commands (NaN until it is full)."""
+    return float(last.std(axis=0).max()) if np.all(np.isfinite(last)) else math.nan
 
 
 def _target(spec: EpisodeSpec, ref, t: int):
