@@ -133,7 +133,9 @@ def test_a_round_of_the_offset_free_expert_on_perturbed_plants_follows_its_loop(
             np.testing.assert_allclose(rec.disturbance[t], d, atol=1e-4)
             observer.record(x[t], sent[t])
         assert np.abs(rec.disturbance[-1]).max() > 0.05
-    dm = MPCDataModule(str(tmp_path / "policy.h5"), observation="joint_error_observer", val_fraction=0.5, test_fraction=0.0)
+    dm = MPCDataModule(
+        str(tmp_path / "policy.h5"), observation="joint_error_observer", val_fraction=0.5, test_fraction=0.0
+    )
     assert dm.obs_dim == 12
 
 

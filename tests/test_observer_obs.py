@@ -208,3 +208,47 @@ def test_fit_on_plain_data_in_the_observer_mode_is_one_line_and_leaves_nothing(
     assert f"--data.observation {MODE} needs data of the offset-free expert" in text
     assert "offset_free=true" in text
     assert list(work.iterdir()) == []  # no MLflow store, no checkpoint
+
+
+def test_relabelled_copies_of_offset_free_data_replay_its_estimates(offset_free_data, tmp_path, paper_robot):
+    """A copy of an offset-free demonstration is labelled with the estimate the expert had at each
+    state (and its MPC starts from the stored start moved with the state), not with the zero
+    estimate a lone state gives; the copies store both and train the observer input."""
+    from mpc_clone.core.experts.episode import label_states
+    from mpc_clone.core.relabel import RelabelConfig, record_target, relabel
+    from mpc_clone.datamodules import MPCDataModule
+
+    of, _ = offset_free_data
+    src = {r.index: r for r in iter_episodes(of)}
+    relabel(of, tmp_path / "same.h5", RelabelConfig(q_noise=1e-9, qd_noise=0.0))  # the states, unmoved
+    for rec in iter_episodes(tmp_path / "same.h5"):
+        s = src[rec.index]
+        np.testing.assert_allclose(rec.actions, s.actions, atol=1e-3)  # what the expert decided there
+        np.testing.assert_array_equal(rec.disturbance, s.disturbance)
+        np.testing.assert_allclose(rec.predicted, s.predicted, atol=1e-6)
+    relabel(of, tmp_path / "moved.h5", RelabelConfig(q_noise=0.02, qd_noise=0.05))
+    expert, sim = OFFSET_FREE.make_expert(paper_robot), OFFSET_FREE.make_sim(paper_robot)
+    gaps = []
+    for rec in iter_episodes(tmp_path / "moved.h5"):
+        s = src[rec.index]
+        dx = rec.states.astype(float) - s.states.astype(float)
+        moved = s.predicted + np.concatenate([dx[:, :3] + 0.05 * dx[:, 3:], dx[:, 3:]], axis=1)  # one period assumed
+        np.testing.assert_allclose(rec.predicted, moved, atol=1e-5)
+        held, _ = label_states(expert, sim, record_target(rec), rec.states.astype(float))  # the zero estimate
+        gaps.append(np.abs(held - rec.actions).max())
+    assert max(gaps) > 0.05  # the replayed estimate changes the labels
+    dm = MPCDataModule([str(of), str(tmp_path / "moved.h5")], observation=MODE)
+    assert dm.obs_dim == 12
+
+
+def test_relabelling_offset_free_data_without_estimates_is_one_error(offset_free_data, tmp_path):
+    from mpc_clone.core.dataset import DatasetError
+    from mpc_clone.core.relabel import RelabelConfig, relabel
+
+    stale = tmp_path / "of.h5"
+    shutil.copy(offset_free_data[0], stale)
+    with h5py.File(stale, "r+") as f:
+        del f["episodes"][sorted(f["episodes"])[0]]["disturbance"]
+    with pytest.raises(DatasetError, match="1 of 8 episodes .* store no estimates"):
+        relabel(stale, tmp_path / "copies.h5", RelabelConfig())
+    assert not (tmp_path / "copies.h5").exists()

@@ -115,3 +115,50 @@ class DisturbanceObserver:
         self._last = np.array(x[self.n :], dtype=float)
         sent = np.array(u, dtype=float)
         self._sent = [*self._sent[-self.delay :], sent] if self.delay else [sent]
+
+
+class ReplayedObserver:
+    """A :class:`DisturbanceObserver`'s place where its estimates are known: the ``t``-th decision
+    after a reset uses the stored estimate ``disturbance[t]`` and, with a delay assumed, starts its
+    MPC from the stored start state ``predicted[t]`` moved by the state's offset from ``states[t]``
+    carried through the delay (``predict`` is linear in the state: ``q + D dt qd``, ``qd``).
+
+    What relabelling an offset-free expert's demonstration needs: a perturbed copy of state ``t``
+    is labelled with the estimate the expert had there, not one a lone state cannot give.
+
+    Args:
+        like: the observer it replaces (its joints, control period and assumed delay).
+        disturbance: ``(T, n)`` the estimate of each decision (the data's ``disturbance``).
+        states: ``(T, 2n)`` the states the estimates were made at.
+        predicted: ``(T, 2n)`` the MPC's start states there (the data's ``predicted``; needed with a delay).
+    """
+
+    def __init__(self, like: DisturbanceObserver, disturbance: np.ndarray, states: np.ndarray,
+                 predicted: np.ndarray | None = None):  # fmt: skip
+        self.n, self.dt, self.gain, self.delay = like.n, like.dt, like.gain, like.delay
+        if self.delay and predicted is None:
+            raise ValueError("replaying an observer that assumes a delay needs the stored start states (predicted)")
+        self._d, self._x = np.asarray(disturbance, dtype=float), np.asarray(states, dtype=float)
+        self._p = None if predicted is None else np.asarray(predicted, dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        self._t = 0
+        self.d = np.zeros(self.n)
+
+    def update(self, x: np.ndarray, executed: np.ndarray | None) -> np.ndarray:
+        self.d = self._d[self._t].copy()
+        return self.d
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        return self.start_state(self._t, x)
+
+    def start_state(self, t: int, x: np.ndarray) -> np.ndarray:
+        """The MPC's start at state ``x`` standing for stored state ``t`` (``x`` itself without a delay)."""
+        if not self.delay:
+            return np.asarray(x, dtype=float)
+        dx = np.asarray(x, dtype=float) - self._x[t]
+        return self._p[t] + np.concatenate([dx[: self.n] + self.delay * self.dt * dx[self.n :], dx[self.n :]])
+
+    def record(self, x: np.ndarray, u: np.ndarray) -> None:
+        self._t += 1

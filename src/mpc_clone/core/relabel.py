@@ -37,6 +37,7 @@ from mpc_clone.core.errors import InputError
 from mpc_clone.core.experts import ExpertSpecProtocol, check_action, target_of
 from mpc_clone.core.experts.episode import label_states
 from mpc_clone.core.experts.registry import expert_spec_from_header
+from mpc_clone.core.observer import ReplayedObserver
 from mpc_clone.core.parallel import make_pool
 from mpc_clone.core.robot import Robot
 
@@ -97,7 +98,15 @@ def relabel_episode(
     _, _, seed, index = rec.key
     states = perturb(robot, rec.states, cfg, seed, index, copy)
     t0 = time.perf_counter()
-    labels, solved = label_states(expert, sim, record_target(rec), states)
+    replayed = _replay_estimates(expert, rec)
+    try:
+        labels, solved = label_states(expert, sim, record_target(rec), states)
+        starts = None
+        if replayed is not None and replayed.delay:  # each copy's MPC start: the stored one, moved with the state
+            starts = np.array([replayed.start_state(t, x) for t, x in enumerate(states)])
+    finally:
+        if replayed is not None:
+            expert.observer = replayed.original
     per_step = (time.perf_counter() - t0) / len(states)
     ee = np.array([robot.fk(x[: robot.n]) for x in states])
     steps = len(states)
@@ -113,6 +122,8 @@ def relabel_episode(
         saturated=np.zeros(steps, dtype=np.int32),
         q_target=rec.q_target,
         reference=rec.reference,
+        disturbance=None if replayed is None else rec.disturbance,  # the source's estimates, replayed
+        predicted=starts,
         attrs={
             "seed": seed,
             "origin": "relabel",
@@ -124,6 +135,24 @@ def relabel_episode(
             "final_error": float(rec.attrs.get("final_error", -1.0)),
         },
     )
+
+
+def _replay_estimates(expert: Any, rec: EpisodeRecord):
+    """An expert with an observer (the offset-free one) labels the copies of ``rec`` with the
+    estimates it stored (:class:`~mpc_clone.core.observer.ReplayedObserver`, swapped in until the
+    copy is labelled; ``.original`` is the expert's own); None for every other expert."""
+    observer = getattr(expert, "observer", None)
+    if observer is None:
+        return None
+    if rec.disturbance is None:
+        raise DatasetError(
+            f"episode {rec.key}: its expert has a disturbance observer but the episode stores no estimates"
+            " (disturbance): its states cannot be relabelled with the estimate the expert had there"
+        )
+    replayed = ReplayedObserver(observer, rec.disturbance, rec.states, rec.predicted)
+    replayed.original = observer
+    expert.observer = replayed
+    return replayed
 
 
 _W: dict[str, Any] = {}
@@ -170,6 +199,12 @@ def relabel(
     if not recs:
         raise DatasetError(f"{source}: no episodes of origin {cfg.sources} to perturb")
     tools = (spec.make_expert(robot), spec.make_sim(robot))
+    lacking = [r.key for r in recs if r.disturbance is None]
+    if getattr(tools[0], "observer", None) is not None and lacking:  # refused before the file exists
+        raise DatasetError(
+            f"{source}: {len(lacking)} of {len(recs)} episodes of an expert with a disturbance observer store no"
+            f" estimates (first: {lacking[0]}): their states cannot be relabelled with the estimate the expert had"
+        )
     first = perturb(robot, recs[0].states[:1], cfg, recs[0].key[2], recs[0].key[3], 1)
     check_action(label_states(*tools, record_target(recs[0]), first)[0][0], robot.n, spec.label)
     params = {k: v for k, v in asdict(cfg).items() if k != "workers"}
