@@ -139,6 +139,31 @@ def test_a_round_of_the_offset_free_expert_on_perturbed_plants_follows_its_loop(
     assert dm.obs_dim == 12
 
 
+def test_the_mixtures_offset_free_expert_follows_the_loop_where_the_policy_acts(paper_robot):
+    """At beta 0.5 the mixture's offset-free expert decides at every step (its observer follows the
+    commands the policy executes too), so where its action is executed it is the label."""
+    from mpc_clone.core.dagger import _specs
+    from mpc_clone.core.episodes import DATA_STREAM, MIXTURE_STREAM, episode_rng
+    from mpc_clone.core.evaluation import EvalConfig
+    from mpc_clone.core.evaluation.controllers import ExpertController, MixtureController, as_controller
+    from mpc_clone.core.evaluation.rollout import run_batch
+    from mpc_clone.core.experts.episode import label_trajectory
+
+    spec, steps = ExpertSpec(offset_free=True), 14
+    cfg = CollectConfig(round=1, episodes=2, seed=5, beta=0.5, steps=steps, protocol="random-start", expert=spec)
+    specs = _specs(paper_robot, cfg, [0, 1])
+    mixture = MixtureController(ExpertController(paper_robot, spec), as_controller(Sluggish(), paper_robot), 0.5, 5)
+    run_cfg = EvalConfig(episodes=2, steps=steps, seed=5, expert=spec, record_trajectories=True, stream=DATA_STREAM)
+    results, _ = run_batch(paper_robot, mixture, specs, run_cfg, ik_time=0.0)
+    for ep, res in zip(specs, results, strict=True):
+        rng = episode_rng(5, ep.index, MIXTURE_STREAM)
+        used = np.array([rng.random() < 0.5 for _ in range(steps)])
+        assert used[1:].any() and (~used[:-1]).any()
+        labels = label_trajectory(spec.make_expert(paper_robot), spec.make_sim(paper_robot), ep.target,
+                                  res.states[:steps], executed=res.actions)  # fmt: skip
+        np.testing.assert_allclose(res.actions[used], labels.actions[used], atol=1e-6)
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [({"round": 0}, "round number"), ({"episodes": 0}, "episodes per round"), ({"beta": 1.5}, "beta")],

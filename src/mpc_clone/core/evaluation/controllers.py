@@ -173,7 +173,7 @@ class MixtureController:
     def act(self, step: StepBatch) -> np.ndarray:
         use_expert = np.array([rng.random() < self.beta for rng in self._rngs])
         actions = self.policy.act(step) if self.beta < 1.0 else np.zeros((len(step.sims), step.states.shape[1] // 2))
-        if use_expert.any():
+        if self._every_step or use_expert.any():
             ask = step.active if self._every_step else step.active & use_expert
             sub = StepBatch(step.states, step.ee_pos, step.sims, ask)
             expert_actions = self.expert.act(sub)
