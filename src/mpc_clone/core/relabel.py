@@ -16,7 +16,8 @@ only on ``(noise seed, source seed, index, k)``.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -98,15 +99,11 @@ def relabel_episode(
     _, _, seed, index = rec.key
     states = perturb(robot, rec.states, cfg, seed, index, copy)
     t0 = time.perf_counter()
-    replayed = _replay_estimates(expert, rec)
-    try:
+    with replayed_estimates(expert, rec) as replayed:
         labels, solved = label_states(expert, sim, record_target(rec), states)
         starts = None
         if replayed is not None and replayed.delay:  # each copy's MPC start: the stored one, moved with the state
             starts = np.array([replayed.start_state(t, x) for t, x in enumerate(states)])
-    finally:
-        if replayed is not None:
-            expert.observer = replayed.original
     per_step = (time.perf_counter() - t0) / len(states)
     ee = np.array([robot.fk(x[: robot.n]) for x in states])
     steps = len(states)
@@ -137,22 +134,22 @@ def relabel_episode(
     )
 
 
-def _replay_estimates(expert: Any, rec: EpisodeRecord):
-    """An expert with an observer (the offset-free one) labels the copies of ``rec`` with the
-    estimates it stored (:class:`~mpc_clone.core.observer.ReplayedObserver`, swapped in until the
-    copy is labelled; ``.original`` is the expert's own); None for every other expert."""
+@contextmanager
+def replayed_estimates(expert: Any, rec: EpisodeRecord) -> Iterator[ReplayedObserver | None]:
+    """While open, an expert with an observer (the offset-free one) decides with the estimates
+    ``rec`` stored (:class:`~mpc_clone.core.observer.ReplayedObserver` in its observer's place;
+    its own is put back on exit); every other expert is left as it is (None)."""
     observer = getattr(expert, "observer", None)
     if observer is None:
-        return None
+        yield None
+        return
     if rec.disturbance is None:
-        raise DatasetError(
-            f"episode {rec.key}: its expert has a disturbance observer but the episode stores no estimates"
-            " (disturbance): its states cannot be relabelled with the estimate the expert had there"
-        )
-    replayed = ReplayedObserver(observer, rec.disturbance, rec.states, rec.predicted)
-    replayed.original = observer
-    expert.observer = replayed
-    return replayed
+        raise DatasetError(f"episode {rec.key}: its expert has a disturbance observer but it stores no estimates")
+    expert.observer = ReplayedObserver(observer, rec.disturbance, rec.states, rec.predicted)
+    try:
+        yield expert.observer
+    finally:
+        expert.observer = observer
 
 
 _W: dict[str, Any] = {}
