@@ -70,3 +70,14 @@ def test_dagger_refuses_a_bad_perturbation_before_any_work(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "--perturb" in out and "payload_rel" in out
     assert not (tmp_path / "r").exists()
+
+
+def test_the_rounds_plants_default_to_the_datas_own():
+    from mpc_clone.core.perturbation import parse_perturbation
+
+    real = parse_perturbation("realistic,push_prob=0.02")
+    s = DaggerSettings(checkpoint="a.ckpt", data=["d.h5"], config=CONFIG)
+    assert s.perturbation({"perturbation": real.to_json()}) == real  # domain-randomised data: its plants
+    assert s.perturbation({}).is_none and s.perturbation({"perturbation": ""}).is_none  # nominal data
+    s.perturb = "mild"
+    assert s.perturbation({"perturbation": real.to_json()}) == parse_perturbation("mild")  # --perturb wins
