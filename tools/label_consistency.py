@@ -22,10 +22,11 @@ With the term (the default): 300 of 300 on the goal's branch, cold re-solves wit
 from __future__ import annotations
 
 import argparse
+from itertools import islice
 
-import h5py
 import numpy as np
 
+from mpc_clone.core.dataset import iter_episodes, validate
 from mpc_clone.core.experts import target_of
 from mpc_clone.core.experts.episode import label_states
 from mpc_clone.core.experts.registry import expert_spec_from_header
@@ -41,14 +42,11 @@ def main() -> None:
     ap.add_argument("--resolve", type=int, default=5, help="episodes whose states are re-decided cold (0: none)")
     ap.add_argument("--every", type=int, default=10, help="re-decide every k-th step of those episodes")
     a = ap.parse_args()
-    with h5py.File(a.data, "r") as f:
-        header = dict(f.attrs)
-        keys = sorted(f["episodes"])[: a.episodes]
-        episodes = [{k: f["episodes"][key][k][()] for k in ("states", "actions", "valid", "q_target", "targets")}
-                    for key in keys]  # fmt: skip
+    header = validate(a.data).header
+    episodes = list(islice(iter_episodes(a.data, check=False), a.episodes))
     robot = Robot.from_header(header)
     n = robot.n
-    off = [float(np.abs(e["states"][e["valid"]][-1, :n] - e["q_target"]).max()) for e in episodes]
+    off = [float(np.abs(e.states[e.valid][-1, :n] - e.q_target).max()) for e in episodes]
     others = [d for d in off if d >= BRANCH_TOL]
     print(f"goal branch: {len(off) - len(others)} of {len(off)} episodes end within {BRANCH_TOL} rad of q_target"
           + (f" (the other {len(others)} end {np.median(others):.2f} rad away, median)" if others else ""))
@@ -58,9 +56,9 @@ def main() -> None:
     expert, sim = spec.make_expert(robot), spec.make_sim(robot)
     rel = []
     for e in episodes[: a.resolve]:
-        states, actions = e["states"].astype(float), e["actions"].astype(float)
-        target = target_of(e["targets"][0].astype(float), e["q_target"])
-        for t in np.flatnonzero(e["valid"])[:: a.every]:
+        states, actions = e.states.astype(float), e.actions.astype(float)
+        target = target_of(e.targets[0].astype(float), e.q_target)
+        for t in np.flatnonzero(e.valid)[:: a.every]:
             # one state per call: the expert is reset with it, so nothing of the episode before counts
             (u,), _ = label_states(expert, sim, target, states[t : t + 1], first_step=int(t))
             rel.append(float(np.abs(u - actions[t]).max() / max(np.abs(actions[t]).max(), 1e-9)))

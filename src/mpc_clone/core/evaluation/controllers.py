@@ -64,6 +64,9 @@ class ExpertController:
         self.spec = spec or ExpertSpec()
         self.name = "expert"
         self._experts: list[ExpertProtocol] = []
+        # an expert with an observer must decide at every step for its estimate to follow the loop
+        observer = getattr(self.spec, "observer_params", None)
+        self.follows_loop = callable(observer) and observer() is not None
 
     def reset(self, episodes: Sequence[EpisodeSpec]) -> None:
         while len(self._experts) < len(episodes):
@@ -160,8 +163,7 @@ class MixtureController:
         self.observation = policy.observation
         # an expert with an observer decides at every step, so its estimate follows the loop (the
         # steps the policy executes included); any other is asked only where its action is executed
-        observer = getattr(getattr(expert, "spec", None), "observer_params", None)
-        self._every_step = callable(observer) and observer() is not None
+        self._every_step = bool(getattr(expert, "follows_loop", False))
         self.name = f"mixture(beta={beta:g}, {policy.name})"
         self._rngs: list[np.random.Generator] = []
 

@@ -49,6 +49,15 @@ class Trajectory:
         return len(self.states)
 
 
+def keep_extras(extras: dict[str, np.ndarray], dec, t: int, steps: int) -> None:
+    """Store decision ``t``'s optional records (:data:`DECISION_EXTRAS`, those it gives) in ``extras``
+    (one ``(steps, k)`` array per record, made at its first value)."""
+    for key in DECISION_EXTRAS:
+        value = getattr(dec, key, None)
+        if value is not None:
+            extras.setdefault(key, np.zeros((steps, len(value))))[t] = value
+
+
 def run_expert_episode(
     expert: ExpertProtocol,
     sim: ArmSim,
@@ -117,10 +126,7 @@ def run_expert_episode(
             break
         dec = expert.act(sim)
         actions[t], solved[t], solve_time[t] = dec.u, dec.solved, dec.solve_time_s
-        for key in DECISION_EXTRAS:
-            value = getattr(dec, key, None)
-            if value is not None:
-                extras.setdefault(key, np.zeros((steps, len(value))))[t] = value
+        keep_extras(extras, dec, t, steps)
         info = sim.step(dec.u if executed_noise is None else dec.u + executed_noise[t])
         torques[t], saturated[t] = info.torque, info.saturated
         if info.unstable:
@@ -220,8 +226,5 @@ def label_trajectory(
             sim.last_command = np.array(executed[t - 1], dtype=float)  # the period that led here
         dec = expert.act(sim)
         actions[t], solved[t] = dec.u, dec.solved
-        for key in DECISION_EXTRAS:
-            value = getattr(dec, key, None)
-            if value is not None:
-                extras.setdefault(key, np.zeros((len(states), len(value))))[t] = value
+        keep_extras(extras, dec, t, len(states))
     return Labels(actions, solved, **{key: extras.get(key) for key in DECISION_EXTRAS})
