@@ -69,6 +69,7 @@ import casadi as ca
 import numpy as np
 
 from mpc_clone.core.dynamics import ArmDynamics
+from mpc_clone.core.interrupts import deferred
 from mpc_clone.core.nmpc_ocp import NMPC_ACTUATIONS, NMPC_HESSIANS, NMPC_SOLVERS, NMPCParams, transcribe
 from mpc_clone.core.robot import Robot
 
@@ -239,19 +240,26 @@ class NMPC:
             if "KeyboardInterrupt" in str(exc):
                 raise KeyboardInterrupt from exc
             raise
-        stats = solver.stats()
-        status = str(stats.get("return_status", ""))
-        if status == INTERRUPTED:
-            # IPOPT catches CasADi's KeyboardInterruptException and returns this status; an
-            # interrupted solve must end the command, never become a label
-            raise KeyboardInterrupt(f"NMPC solve interrupted ({status})")
-        solved = bool(stats.get("success", False))
-        xs = np.array(sol["x"]).ravel()
+        except SystemError as exc:  # a Ctrl-C raised inside CasADi's own Python code (its DM conversions)
+            if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+                raise KeyboardInterrupt from exc
+            raise
+        with deferred():  # reading the answer out of CasADi: a Ctrl-C meanwhile arrives after it, as itself
+            stats = solver.stats()
+            status = str(stats.get("return_status", ""))
+            if status == INTERRUPTED:
+                # IPOPT catches CasADi's KeyboardInterruptException and returns this status; an
+                # interrupted solve must end the command, never become a label
+                raise KeyboardInterrupt(f"NMPC solve interrupted ({status})")
+            solved = bool(stats.get("success", False))
+            xs = np.array(sol["x"]).ravel()
+            lam_g, lam_x = np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel()
+            cost = float(sol["f"])
         elapsed = time.perf_counter() - t0
         if not solved or not np.all(np.isfinite(xs)):
             self._warm = None
             return self._failed(status, t0, int(stats.get("iter_count", 0)))
-        self._warm = (xs, np.array(sol["lam_g"]).ravel(), np.array(sol["lam_x"]).ravel())
+        self._warm = (xs, lam_g, lam_x)
         blocks = xs[: p.horizon * b].reshape(p.horizon, b)
         states = np.vstack([blocks[:, :nx], xs[-nx:]])
         return NMPCSolution(
@@ -262,7 +270,7 @@ class NMPC:
             iterations=int(stats.get("iter_count", 0)),
             plan=blocks[:, nx : nx + n].copy(),
             states=states,
-            cost=float(sol["f"]),
+            cost=cost,
         )
 
     @staticmethod
