@@ -5,9 +5,11 @@ is one line and exit 2 before any episode, leaving nothing behind."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import replace
 from functools import partial
+from pathlib import Path
 
 import mlflow
 import pytest
@@ -169,6 +171,8 @@ def test_the_command_writes_both_controllers_per_cell_the_figure_and_a_run(polic
     sweep = json.loads(out.read_text())
     names = [c["name"] for c in sweep["settings"]["controllers"]]
     assert names[0] == "expert" and len(names) == 2 and sweep["settings"]["controllers"][1]["observation"]
+    record = sweep["settings"]["controllers"][1]
+    assert record["sha256"] == hashlib.sha256(Path(policy).read_bytes()).hexdigest()  # robustness-merge compares it
     assert [c["name"] for c in sweep["cells"]] == ["none", "payload_rel=0.2", "realistic"]
     spec = ExpertSpec()
     cfg = EvalConfig(episodes=3, steps=12, seed=3, workers=1)

@@ -51,6 +51,7 @@ COMMANDS = (
     Command("relabel", "relabel", "perturbed copies of demonstration states, labelled by the expert at that state"),
     Command("evaluate", "evaluate", "closed-loop success and latency of the expert, a checkpoint or an export"),
     Command("robustness", "robustness", "the expert and policies on each perturbation axis alone and the presets"),
+    Command("robustness-merge", "robustness_merge", "one robustness sweep from sweeps run in parts (their JSON)"),
     Command("certify", "certify", "a certified failure rate and action-error bound of a policy, as a certificate"),
     Command("export", "export", "TorchScript, ONNX and NumPy files of a checkpoint, parity-checked"),
     Command("export-data", "export_data", "demonstrations in another library's dataset layout (LeRobot v3.0)"),

@@ -18,6 +18,7 @@ and the MLflow store of ``--tracking-uri``. Output: a table, the JSON, the figur
 from __future__ import annotations
 
 import argparse
+import hashlib
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -90,6 +91,18 @@ def plant_signature(spec: Any, robot: Any) -> dict[str, Any]:
             "ik": asdict(spec.ik)}  # fmt: skip
 
 
+def policy_sha256(path: str | Path) -> str:
+    """The checksum of a policy's file, or of an export folder's files (names and contents): what
+    tells two parts of one sweep (``robustness-merge``) that they ran the same policy."""
+    p = Path(path)
+    if p.is_file():
+        return hashlib.sha256(p.read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    for f in sorted(f for f in p.rglob("*") if f.is_file()):
+        h.update(str(f.relative_to(p)).encode() + b"\0" + hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()
+
+
 def resolve_controllers(args: argparse.Namespace, cfg: Any) -> tuple[Any, list[Any], list[dict[str, Any]]]:
     """(robot, sweep controllers, their records) of the flags: every policy loaded and checked."""
     from mpc_clone.core.evaluation import specs_for
@@ -149,8 +162,8 @@ def resolve_controllers(args: argparse.Namespace, cfg: Any) -> tuple[Any, list[A
         names.add(unique)
         observation = as_controller(factory(robot), robot).observation  # the policy fits this arm
         controllers.append(SweepController(unique, factory, spec))
-        records.append({"name": unique, "given": given, "path": str(path), "uri": uri, "observation": observation,
-                        "expert": spec.label, "expert_record": spec.to_dict()})  # fmt: skip
+        records.append({"name": unique, "given": given, "path": str(path), "uri": uri, "sha256": policy_sha256(path),
+                        "observation": observation, "expert": spec.label, "expert_record": spec.to_dict()})  # fmt: skip
     for c in controllers:  # a user's expert that cannot be built is one error before any episode
         preflight(c.expert, robot, specs_for(robot, replace(cfg, expert=c.expert), [0])[0][0])
     return robot, controllers, records
