@@ -47,6 +47,15 @@ def test_the_parts_merge_into_the_sweep_run_whole(parts, capsys):
     parts_wall = sum(json.loads(p.read_text())["wall_time_s"] for p in (a, b))
     assert merged["wall_time_s"] == pytest.approx(parts_wall)
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a merged sweep is a part too: its parts are listed, not the merged file
+    c = _sweep(d, "c", "--axes", "payload_rel", "--levels", "payload_rel=0.3", "--presets", "")
+    again = d / "again.json"
+    assert main(["robustness-merge", str(out), str(c), "--out", str(again)]) == 0
+    more = json.loads(again.read_text())
+    assert [p["file"] for p in more["settings"]["parts"]] == [str(a), str(b), str(c)]
+    assert [x["name"] for x in more["cells"]] == ["none", "delay_steps=1", "payload_rel=0.2", "payload_rel=0.3",
+                                                  "realistic"]  # fmt: skip
+    capsys.readouterr()
     # one saved sweep alone is shown again
     assert main(["robustness-merge", str(whole)]) == 0
     assert "4 plants from 1 parts" in capsys.readouterr().out

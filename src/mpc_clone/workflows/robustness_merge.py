@@ -83,6 +83,15 @@ def check_same_sweep(first: tuple[str, dict[str, Any]], other: tuple[str, dict[s
                              f" (sha256 {y['sha256'][:12]}… vs {x['sha256'][:12]}…)")  # fmt: skip
 
 
+def _parts_of(name: str, payload: dict[str, Any]) -> list[dict[str, Any]]:
+    """The parts a payload was made of: its own ``parts`` when it is a merged sweep, else itself."""
+    s = payload["settings"]
+    if s.get("parts"):
+        return list(s["parts"])
+    return [{"file": name, "axes": s.get("axes"), "levels": s.get("levels"), "presets": s.get("presets"),
+             "wall_time_s": payload.get("wall_time_s")}]  # fmt: skip
+
+
 def merge(parts: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     """One sweep payload of ``parts`` (``(file, payload)`` each, checked to be one sweep)."""
     first = parts[0]
@@ -102,9 +111,7 @@ def merge(parts: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     ordered = nominal + [c for a in axes for c in cells if c["axis"] == a]
     ordered += [c for c in cells if c["axis"] == "preset" and c["level"] != "none"]
     settings = dict(first[1]["settings"])
-    settings["parts"] = [{"file": n, "axes": p["settings"].get("axes"), "levels": p["settings"].get("levels"),
-                          "presets": p["settings"].get("presets"), "wall_time_s": p.get("wall_time_s")}
-                         for n, p in parts]  # fmt: skip
+    settings["parts"] = [part for n, p in parts for part in _parts_of(n, p)]
     for k in ("axes", "levels", "presets"):
         settings[k] = None  # per part, in settings["parts"]
     wall = sum(float(p.get("wall_time_s") or 0.0) for _n, p in parts)
