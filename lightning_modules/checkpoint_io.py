@@ -8,7 +8,9 @@ observation mode, view, window, dataset fingerprint, robot). Every failure to re
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import json
 from pathlib import Path
 
 import torch
@@ -47,6 +49,22 @@ def read_checkpoint(path: str | Path) -> dict:
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise CheckpointError(f"{path} is not a Lightning checkpoint")
     return ckpt
+
+
+def policy_fingerprint(path: str | Path) -> str:
+    """What decides a checkpoint's actions, hashed: its weights and buffers, hyperparameters and
+    ``mpc_clone`` section without the MLflow run it was logged to. Two fits of one recipe on one
+    dataset have the same fingerprint (the file's bytes differ: run ids, callback state)."""
+    ckpt = read_checkpoint(path)
+    h = hashlib.sha256()
+    for key, value in sorted(ckpt["state_dict"].items()):
+        t = value.detach().cpu().contiguous()
+        h.update(f"{key}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    meta = {k: v for k, v in ckpt.get(CKPT_KEY, {}).items() if not k.startswith("mlflow_")}
+    record = {"hyper_parameters": ckpt.get("hyper_parameters"), CKPT_KEY: meta}
+    h.update(json.dumps(record, sort_keys=True, default=str).encode())
+    return h.hexdigest()
 
 
 def checkpoint_meta(path: str | Path) -> dict:

@@ -5,11 +5,9 @@ is one line and exit 2 before any episode, leaving nothing behind."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import replace
 from functools import partial
-from pathlib import Path
 
 import mlflow
 import pytest
@@ -28,6 +26,7 @@ from mpc_clone.core.robustness import (
     run_sweep,
     wilson_interval,
 )
+from mpc_clone.lightning_modules.checkpoint_io import policy_fingerprint
 from mpc_clone.workflows.cli import main
 
 TINY = ["--episodes", "3", "--steps", "12", "--workers", "1"]
@@ -172,7 +171,7 @@ def test_the_command_writes_both_controllers_per_cell_the_figure_and_a_run(polic
     names = [c["name"] for c in sweep["settings"]["controllers"]]
     assert names[0] == "expert" and len(names) == 2 and sweep["settings"]["controllers"][1]["observation"]
     record = sweep["settings"]["controllers"][1]
-    assert record["sha256"] == hashlib.sha256(Path(policy).read_bytes()).hexdigest()  # robustness-merge compares it
+    assert record["fingerprint"] == policy_fingerprint(policy)  # robustness-merge compares it
     assert [c["name"] for c in sweep["cells"]] == ["none", "payload_rel=0.2", "realistic"]
     spec = ExpertSpec()
     cfg = EvalConfig(episodes=3, steps=12, seed=3, workers=1)
@@ -200,6 +199,22 @@ def test_the_command_writes_both_controllers_per_cell_the_figure_and_a_run(polic
     assert run.data.metrics[key] == sweep["cells"][1]["results"]["expert"]["success_rate"]["0.01"]
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "robustness")}
     assert artifacts == {"robustness/sweep.json", "robustness/sweep.png"}
+
+
+def test_a_checkpoints_fingerprint_is_its_weights_and_settings_not_its_run(policy, tmp_path):
+    """A refit of one recipe on one dataset differs from the first only in its MLflow run and callback
+    state: the same fingerprint; another weight is another policy."""
+    import torch
+
+    ckpt = torch.load(policy, map_location="cpu", weights_only=False)
+    ckpt["mpc_clone"]["mlflow_run_id"], ckpt["callbacks"] = "another-run", {}
+    torch.save(ckpt, tmp_path / "relogged.ckpt")
+    assert (tmp_path / "relogged.ckpt").read_bytes() != open(policy, "rb").read()
+    assert policy_fingerprint(tmp_path / "relogged.ckpt") == policy_fingerprint(policy)
+    key = next(iter(ckpt["state_dict"]))
+    ckpt["state_dict"][key] = ckpt["state_dict"][key] + 1e-6
+    torch.save(ckpt, tmp_path / "changed.ckpt")
+    assert policy_fingerprint(tmp_path / "changed.ckpt") != policy_fingerprint(policy)
 
 
 def test_the_expert_alone_and_a_policy_alone(policy, tmp_path, capsys):

@@ -82,7 +82,7 @@ def _edited(tmp_path, source, name, edit):
         (lambda d, a, b: [_edited(d, b, "lost.json", lambda p: p["cells"][0]["results"].clear())],
          "cell none has results of [], not of ['expert']"),
         (lambda d, a, b: [_edited(d, a, "sa.json", _sha("a")), _edited(d, b, "sb.json", _sha("b"))],
-         "controller expert is another file (sha256 bbbb"),
+         "controller expert is another policy (fingerprint bbbb"),
         (lambda d, a, b: [_edited(d, a, "sa.json", _sha("a")), b], None),  # one side without: location only
         (lambda d, a, b: [a, d / "missing.json"], "no such sweep file"),
         (lambda d, a, b: [_write(d, "bad.json", "{not json")], "not a sweep's JSON"),
@@ -104,7 +104,7 @@ def test_parts_of_other_sweeps_are_one_line_and_nothing_written(parts, make, mes
 
 def _sha(char):
     def edit(payload):
-        payload["settings"]["controllers"][0]["sha256"] = char * 64
+        payload["settings"]["controllers"][0]["fingerprint"] = char * 64
 
     return edit
 

@@ -91,10 +91,16 @@ def plant_signature(spec: Any, robot: Any) -> dict[str, Any]:
             "ik": asdict(spec.ik)}  # fmt: skip
 
 
-def policy_sha256(path: str | Path) -> str:
-    """The checksum of a policy's file, or of an export folder's files (names and contents): what
-    tells two parts of one sweep (``robustness-merge``) that they ran the same policy."""
+def policy_fingerprint(path: str | Path) -> str:
+    """What tells two parts of one sweep (``robustness-merge``) that they ran the same policy: a
+    checkpoint's weights and settings (:func:`~mpc_clone.lightning_modules.checkpoint_io.policy_fingerprint`:
+    a refit of the same recipe and data is the same policy), else the sha256 of an export's file
+    or of its folder's files (names and contents)."""
     p = Path(path)
+    if p.is_file() and p.suffix == ".ckpt":
+        from mpc_clone.lightning_modules.checkpoint_io import policy_fingerprint as of_checkpoint
+
+        return of_checkpoint(p)
     if p.is_file():
         return hashlib.sha256(p.read_bytes()).hexdigest()
     h = hashlib.sha256()
@@ -162,8 +168,9 @@ def resolve_controllers(args: argparse.Namespace, cfg: Any) -> tuple[Any, list[A
         names.add(unique)
         observation = as_controller(factory(robot), robot).observation  # the policy fits this arm
         controllers.append(SweepController(unique, factory, spec))
-        records.append({"name": unique, "given": given, "path": str(path), "uri": uri, "sha256": policy_sha256(path),
-                        "observation": observation, "expert": spec.label, "expert_record": spec.to_dict()})  # fmt: skip
+        records.append({"name": unique, "given": given, "path": str(path), "uri": uri,
+                        "fingerprint": policy_fingerprint(path), "observation": observation, "expert": spec.label,
+                        "expert_record": spec.to_dict()})  # fmt: skip
     for c in controllers:  # a user's expert that cannot be built is one error before any episode
         preflight(c.expert, robot, specs_for(robot, replace(cfg, expert=c.expert), [0])[0][0])
     return robot, controllers, records

@@ -7,7 +7,9 @@ sweep again: the table, and the JSON, figure and MLflow run ``robustness`` would
 
 Parts are one sweep when they ran the same episodes (count, steps, seed, protocol, stream, region,
 tolerances) on the same robot with the same controllers (name, observation, expert, and the
-policy file's checksum where both record it; where a file sat does not matter). A plant may be in
+policy's fingerprint where both record it: a checkpoint's weights and settings, an export's
+files; where a file sat does not matter, and a refit of one recipe on one dataset is the same
+policy). A plant may be in
 one part only. The merged cells are the nominal plant first, then the axes and presets in the
 order the parts first name them. One saved sweep alone is shown again (its table, and ``--figure``
 or ``--tracking-uri`` made from it).
@@ -26,7 +28,7 @@ from rich.markup import escape
 from mpc_clone.core.errors import InputError
 
 SAME_EPISODES = ("episodes", "steps", "seed", "protocol", "stream", "region", "tolerances", "robot_sha256")
-LOCATION = ("path", "given", "uri", "sha256")  # where a policy sat and its checksum (compared apart)
+LOCATION = ("path", "given", "uri", "fingerprint")  # where a policy sat, and its fingerprint (compared apart)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -78,9 +80,9 @@ def check_same_sweep(first: tuple[str, dict[str, Any]], other: tuple[str, dict[s
         if _controller_key(x) != _controller_key(y):
             differ = sorted(k for k in set(x) | set(y) if k not in LOCATION and x.get(k) != y.get(k))
             raise InputError(f"{fb} is not a part of the sweep of {fa}: controller {x['name']} differs in {differ[0]}")
-        if x.get("sha256") and y.get("sha256") and x["sha256"] != y["sha256"]:
-            raise InputError(f"{fb} is not a part of the sweep of {fa}: controller {x['name']} is another file"
-                             f" (sha256 {y['sha256'][:12]}… vs {x['sha256'][:12]}…)")  # fmt: skip
+        if x.get("fingerprint") and y.get("fingerprint") and x["fingerprint"] != y["fingerprint"]:
+            raise InputError(f"{fb} is not a part of the sweep of {fa}: controller {x['name']} is another policy"
+                             f" (fingerprint {y['fingerprint'][:12]}… vs {x['fingerprint'][:12]}…)")  # fmt: skip
 
 
 def _parts_of(name: str, payload: dict[str, Any]) -> list[dict[str, Any]]:
