@@ -11,8 +11,11 @@ from __future__ import annotations
 import hashlib
 import importlib
 import json
+import re
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
 from jsonargparse import ArgumentParser
 
@@ -51,20 +54,38 @@ def read_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
+def _tensor_digest(t: torch.Tensor) -> str:
+    t = t.detach().cpu().contiguous()
+    raw = t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b""  # every dtype, exactly
+    return f"{t.dtype}:{tuple(t.shape)}:{hashlib.sha256(raw).hexdigest()}"
+
+
+def _canonical(obj: Any) -> Any:
+    """A JSON-able form of a checkpoint's record in which equal contents are equal: tensors and
+    arrays by dtype, shape and bytes; mappings by their keys as text, sorted; an object by its repr
+    without memory addresses."""
+    if isinstance(obj, torch.Tensor):
+        return _tensor_digest(obj)
+    if isinstance(obj, np.ndarray):
+        return _tensor_digest(torch.from_numpy(np.ascontiguousarray(obj)))
+    if isinstance(obj, dict):
+        return [[str(k), _canonical(v)] for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))]
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    return re.sub(r" at 0x[0-9a-fA-F]+", "", repr(obj))
+
+
 def policy_fingerprint(path: str | Path) -> str:
     """What decides a checkpoint's actions, hashed: its weights and buffers, hyperparameters and
     ``mpc_clone`` section without the MLflow run it was logged to. Two fits of one recipe on one
-    dataset have the same fingerprint (the file's bytes differ: run ids, callback state)."""
+    dataset on one machine have the same fingerprint (the file's bytes differ: run ids, callback
+    state)."""
     ckpt = read_checkpoint(path)
-    h = hashlib.sha256()
-    for key, value in sorted(ckpt["state_dict"].items()):
-        t = value.detach().cpu().contiguous()
-        h.update(f"{key}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
-        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
-    meta = {k: v for k, v in ckpt.get(CKPT_KEY, {}).items() if not k.startswith("mlflow_")}
-    record = {"hyper_parameters": ckpt.get("hyper_parameters"), CKPT_KEY: meta}
-    h.update(json.dumps(record, sort_keys=True, default=str).encode())
-    return h.hexdigest()
+    meta = {k: v for k, v in ckpt.get(CKPT_KEY, {}).items() if not str(k).startswith("mlflow_")}
+    record = {"state_dict": ckpt["state_dict"], "hyper_parameters": ckpt.get("hyper_parameters"), CKPT_KEY: meta}
+    return hashlib.sha256(json.dumps(_canonical(record), allow_nan=True).encode()).hexdigest()
 
 
 def checkpoint_meta(path: str | Path) -> dict:

@@ -211,10 +211,18 @@ def test_a_checkpoints_fingerprint_is_its_weights_and_settings_not_its_run(polic
     torch.save(ckpt, tmp_path / "relogged.ckpt")
     assert (tmp_path / "relogged.ckpt").read_bytes() != open(policy, "rb").read()
     assert policy_fingerprint(tmp_path / "relogged.ckpt") == policy_fingerprint(policy)
-    key = next(iter(ckpt["state_dict"]))
-    ckpt["state_dict"][key] = ckpt["state_dict"][key] + 1e-6
-    torch.save(ckpt, tmp_path / "changed.ckpt")
-    assert policy_fingerprint(tmp_path / "changed.ckpt") != policy_fingerprint(policy)
+    ckpt["state_dict"]["extra"], ckpt["state_dict"]["half"] = None, torch.ones(2, dtype=torch.bfloat16)
+    torch.save(ckpt, tmp_path / "odd.ckpt")  # entries that are no float32 tensor are hashed too
+    assert policy_fingerprint(tmp_path / "odd.ckpt") != policy_fingerprint(policy)
+    for change in ("weights", "settings"):
+        changed = torch.load(policy, map_location="cpu", weights_only=False)
+        if change == "weights":
+            key = next(iter(changed["state_dict"]))
+            changed["state_dict"][key] = changed["state_dict"][key] + 1e-6
+        else:
+            changed["mpc_clone"]["observation"] = "joint_error_observer"
+        torch.save(changed, tmp_path / f"{change}.ckpt")
+        assert policy_fingerprint(tmp_path / f"{change}.ckpt") != policy_fingerprint(policy), change
 
 
 def test_the_expert_alone_and_a_policy_alone(policy, tmp_path, capsys):

@@ -91,21 +91,33 @@ def plant_signature(spec: Any, robot: Any) -> dict[str, Any]:
             "ik": asdict(spec.ik)}  # fmt: skip
 
 
+PROVENANCE = ("mlflow_run_id", "checkpoint", "package_version")  # where an export came from, not what it does
+
+
 def policy_fingerprint(path: str | Path) -> str:
     """What tells two parts of one sweep (``robustness-merge``) that they ran the same policy: a
     checkpoint's weights and settings (:func:`~mpc_clone.lightning_modules.checkpoint_io.policy_fingerprint`:
-    a refit of the same recipe and data is the same policy), else the sha256 of an export's file
-    or of its folder's files (names and contents)."""
+    a refit of the same recipe and data is the same policy); an export's manifest without its
+    provenance (:data:`PROVENANCE`) and the bytes of its policy file (the one given) or files (a
+    folder); any other file's bytes."""
+    import json
+
+    from mpc_clone.core.exported import MANIFEST, is_exported
+
     p = Path(path)
     if p.is_file() and p.suffix == ".ckpt":
         from mpc_clone.lightning_modules.checkpoint_io import policy_fingerprint as of_checkpoint
 
         return of_checkpoint(p)
-    if p.is_file():
+    if not is_exported(p):
         return hashlib.sha256(p.read_bytes()).hexdigest()
-    h = hashlib.sha256()
-    for f in sorted(f for f in p.rglob("*") if f.is_file()):
-        h.update(str(f.relative_to(p)).encode() + b"\0" + hashlib.sha256(f.read_bytes()).digest())
+    folder = p if p.is_dir() else p.parent
+    manifest = json.loads((folder / MANIFEST).read_text())
+    h = hashlib.sha256(json.dumps({k: v for k, v in manifest.items() if k not in PROVENANCE}, sort_keys=True,
+                                  default=str).encode())  # fmt: skip
+    files = [p] if p.is_file() else sorted({folder / f for f in manifest.get("files", {}).values()})
+    for f in files:
+        h.update(f.name.encode() + b"\0" + (hashlib.sha256(f.read_bytes()).digest() if f.is_file() else b""))
     return h.hexdigest()
 
 

@@ -3,8 +3,9 @@
 The figure (matplotlib's Agg backend, as the study's): one column per swept axis and one for the
 presets; the top row success at 1 cm (with its two-sided 95 % Wilson interval) and the bottom row
 the mean final error, against the level, one line per controller. The nominal cell is every
-axis's level 0. The MLflow run (experiment ``--experiment``, tag ``kind = robustness``) holds the
-settings as parameters, ``<cell>/<controller>/success_0.01`` (every tolerance), ``.../lower95``,
+axis's level 0. The MLflow run (experiment ``--experiment``, tag ``kind = robustness``, and
+``parts`` for a sweep merged from parts) holds the settings as parameters (lists as JSON),
+``<cell>/<controller>/success_0.01`` (every tolerance), ``.../lower95``,
 ``.../mean_final_error_m`` and ``.../failed_episodes`` as metrics, the JSON and the figure.
 """
 
@@ -193,15 +194,15 @@ def log_run(payload: dict[str, Any], uri: str, experiment: str) -> str:
     s = payload["settings"]
     flat = {k: v for k, v in s.items() if k != "controllers"}
     flat.update(controllers=",".join(c["name"] for c in s["controllers"]), cells=len(payload["cells"]))
-    ps = [Param(k, str(v)[:6000]) for k, v in flat.items()]
+    ps = [Param(k, (json.dumps(v) if isinstance(v, (list, dict)) else str(v))[:6000]) for k, v in flat.items()]
     fig = figure(payload)
     try:
         with tempfile.TemporaryDirectory() as tmp:
             local = Path(tmp) / Path(FIGURE_ARTIFACT).name
             fig.savefig(local, dpi=110)
             client = client_for(uri)
-            run = retry(client.create_run, experiment_id(uri, experiment), run_name="robustness",
-                        tags={"kind": "robustness"})  # fmt: skip
+            tags = {"kind": "robustness", **({"parts": str(len(s["parts"]))} if s.get("parts") else {})}
+            run = retry(client.create_run, experiment_id(uri, experiment), run_name="robustness", tags=tags)
             rid = run.info.run_id
             with run_status(client, rid):
                 for i in range(0, max(len(ms), len(ps)), 100):
