@@ -245,6 +245,13 @@ def run(args: argparse.Namespace, console: Console) -> None:
                "wall_time_s": wall}  # fmt: skip
     report.render_table(console, payload)
     console.print(f"wall time {wall:.1f} s", highlight=False)
+    write_outputs(args, payload, console)
+
+
+def write_outputs(args: argparse.Namespace, payload: dict[str, Any], console: Console) -> None:
+    """``--out``, ``--figure`` and ``--tracking-uri`` of a sweep's payload (checked by :func:`check_outputs`)."""
+    from mpc_clone.workflows import robustness_report as report
+
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(report.dumps(payload))

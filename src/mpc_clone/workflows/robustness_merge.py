@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.markup import escape
 
 from mpc_clone.core.errors import InputError
 
@@ -182,7 +181,7 @@ def merge(parts: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
 def run(args: argparse.Namespace, console: Console) -> None:
     from mpc_clone.workflows import options
     from mpc_clone.workflows import robustness_report as report
-    from mpc_clone.workflows.robustness import check_outputs
+    from mpc_clone.workflows.robustness import check_outputs, write_outputs
 
     for i, s in enumerate(args.sweeps):
         if any(options.same_file(s, t) for t in args.sweeps[:i]):
@@ -196,12 +195,4 @@ def run(args: argparse.Namespace, console: Console) -> None:
     n = len(payload["settings"].get("parts") or [None])
     console.print(f"{len(payload['cells'])} plants from {n} part{'s' if n != 1 else ''}; their wall time"
                   f" {payload.get('wall_time_s') or 0.0:.0f} s", highlight=False)  # fmt: skip
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(report.dumps(payload))
-        console.print(f"wrote {escape(str(args.out))}")
-    if args.figure:
-        report.save_figure(payload, Path(args.figure))
-        console.print(f"wrote {escape(str(args.figure))}")
-    if args.tracking_uri:
-        console.print(escape(report.log_run(payload, args.tracking_uri, args.experiment)), highlight=False)
+    write_outputs(args, payload, console)
