@@ -70,6 +70,16 @@ def test_the_parts_merge_into_the_sweep_run_whole(parts, capsys):
     assert [p["file"] for p in more["settings"]["parts"]] == [str(p.resolve()) for p in (a, b, c)]
     assert [x["name"] for x in more["cells"]] == names[:3] + ["payload_rel=0.2"] + names[3:]
     capsys.readouterr()
+    # without the episodes: every figure of the table, and it merges again
+    small = d / "small.json"
+    assert main(["robustness-merge", str(a), str(b), "--no-episodes", "--out", str(small)]) == 0
+    kept = json.loads(small.read_text())
+    for x, y in zip(kept["cells"], merged["cells"], strict=True):
+        for name, r in x["results"].items():
+            full = y["results"][name]
+            assert "final_error_m" not in r and r == {k: v for k, v in full.items() if k != "final_error_m"}
+    assert main(["robustness-merge", str(small), str(c), "--out", str(d / "small_again.json")]) == 0
+    capsys.readouterr()
     # one saved sweep alone is shown again, its JSON unchanged
     same = d / "same.json"
     assert main(["robustness-merge", str(whole), "--out", str(same)]) == 0

@@ -13,7 +13,8 @@ where a file sat does not matter). A plant may be in one part only. The merged c
 nominal plant first, then each axis's levels in level order (the axes in the order the parts first
 name them), then the presets; its settings name the axes, levels and presets the cells cover (the
 flags that run the same sweep whole) and list the parts. One saved sweep alone is shown again, its
-JSON unchanged.
+JSON unchanged. ``--no-episodes`` leaves the per-episode final errors out: the record a report
+keeps beside its tables (every figure they show; it merges again).
 """
 
 from __future__ import annotations
@@ -37,6 +38,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="the merged sweep's JSON (never written over: see --overwrite)")
     p.add_argument("--figure", default=None, help="the merged sweep's figure as a PNG file")
     p.add_argument("--overwrite", action="store_true", help="write --out and --figure over existing files")
+    p.add_argument(
+        "--no-episodes",
+        action="store_true",
+        help="leave the per-episode final errors out of --out: every figure the table and figure show, in a record"
+        " small enough to keep beside a report (about 5 KB per plant; it merges again)",
+    )
     p.add_argument("--tracking-uri", default=None, help="log the merged sweep as an MLflow run in this store")
     p.add_argument("--experiment", default="robustness", help="MLflow experiment of the run (with --tracking-uri)")
 
@@ -178,6 +185,12 @@ def merge(parts: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     return {"command": "robustness", "settings": settings, "cells": ordered, "wall_time_s": wall}
 
 
+def without_episodes(cell: dict[str, Any]) -> dict[str, Any]:
+    """``cell`` without its controllers' per-episode final errors (``final_error_m``)."""
+    results = {n: {k: v for k, v in r.items() if k != "final_error_m"} for n, r in cell["results"].items()}
+    return {**cell, "results": results}
+
+
 def run(args: argparse.Namespace, console: Console) -> None:
     from mpc_clone.workflows import options
     from mpc_clone.workflows import robustness_report as report
@@ -191,6 +204,8 @@ def run(args: argparse.Namespace, console: Console) -> None:
             raise InputError(f"{f} is one of the parts: write the merged sweep to another file")
     check_outputs(args)
     payload = merge([(str(s), read_part(s)) for s in args.sweeps])
+    if args.no_episodes:
+        payload = {**payload, "cells": [without_episodes(c) for c in payload["cells"]]}
     report.render_table(console, payload)
     n = len(payload["settings"].get("parts") or [None])
     console.print(f"{len(payload['cells'])} plants from {n} part{'s' if n != 1 else ''}; their wall time"
